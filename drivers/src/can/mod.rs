@@ -1,0 +1,32 @@
+//! CAN transports: a trait shaped like embedded-can, and its implementations.
+
+mod frame;
+
+pub use frame::{CanFrame, CanId, FrameError};
+
+/// Errors of a CAN transport; each names the interface.
+#[derive(Debug, thiserror::Error)]
+pub enum CanError {
+    #[error("cannot open CAN interface {interface:?}: {detail}")]
+    Open { interface: String, detail: String },
+    #[error("CAN interface {interface:?}: transmit failed: {detail}")]
+    Transmit { interface: String, detail: String },
+    #[error("CAN interface {interface:?}: receive failed: {detail}")]
+    Receive { interface: String, detail: String },
+}
+
+/// A CAN bus endpoint, like a socket bound to one interface.
+///
+/// Both calls are non-blocking and must not allocate: the hard loop calls them every
+/// iteration. An endpoint does not receive the frames it transmitted itself; it does receive
+/// every other endpoint's frames on the same bus.
+pub trait CanBus {
+    /// Queues one frame for transmission.
+    fn transmit(&mut self, frame: &CanFrame) -> Result<(), CanError>;
+    /// The next received frame, or `None` when nothing is pending.
+    fn receive(&mut self) -> Result<Option<CanFrame>, CanError>;
+    /// Frames that arrived malformed at this endpoint and were dropped (counted, not returned).
+    fn malformed_frames(&self) -> u64 {
+        0
+    }
+}

@@ -1,0 +1,325 @@
+//! Opening the cell's iceoryx2 node and typed ports for catalogue entries.
+
+use crate::catalogue::{EventSpec, ServiceSpec};
+use crate::fingerprint::{SCHEMA_FINGERPRINT, fingerprint_hex};
+use core::fmt::Debug;
+use iceoryx2::port::listener::Listener;
+use iceoryx2::port::notifier::Notifier;
+use iceoryx2::port::publisher::Publisher;
+use iceoryx2::port::subscriber::Subscriber;
+use iceoryx2::prelude::*;
+use iceoryx2::service::attribute::{AttributeKey, AttributeValue, AttributeVerifier};
+use iceoryx2::service::builder::event::{EventOpenError, EventOpenOrCreateError};
+use iceoryx2::service::builder::publish_subscribe::{
+    PublishSubscribeOpenError, PublishSubscribeOpenOrCreateError,
+};
+
+/// The attribute key every markcell service carries.
+pub const FINGERPRINT_KEY: &str = "markcell.schema";
+
+/// Characters allowed in an instance name (they become part of service names).
+fn valid_instance(name: &str) -> bool {
+    !name.is_empty()
+        && name.len() <= 48
+        && name
+            .bytes()
+            .all(|b| b.is_ascii_alphanumeric() || b == b'-' || b == b'_')
+}
+
+/// What can go wrong talking to the bus. Each variant names the service or node involved.
+#[derive(Debug, thiserror::Error)]
+pub enum BusError {
+    #[error(
+        "instance name {0:?} is invalid: use 1-48 characters from [A-Za-z0-9_-]"
+    )]
+    InvalidInstance(String),
+    #[error("cannot create iceoryx2 node {node:?}: {detail}")]
+    Node { node: String, detail: String },
+    #[error(
+        "service {service:?} was created by a process built from other sources: its schema \
+         fingerprint is {theirs}, ours is {ours}. Rebuild every markcell process from the same \
+         sources (or stop the old ones)."
+    )]
+    SchemaMismatch {
+        service: String,
+        ours: String,
+        theirs: String,
+    },
+    #[error(
+        "service {service:?} exists with another message type or layout (iceoryx2: \
+         IncompatibleTypes): a process built from other sources created it"
+    )]
+    TypeMismatch { service: String },
+    #[error("cannot open service {service:?}: {detail}")]
+    Service { service: String, detail: String },
+    #[error("cannot create a {port} port on {service:?}: {detail}")]
+    Port {
+        service: String,
+        port: &'static str,
+        detail: String,
+    },
+}
+
+/// One process's connection to the cell's shared memory.
+pub struct CellBus {
+    node: Node<ipc::Service>,
+    instance: String,
+    stale_nodes_removed: usize,
+}
+
+impl Debug for CellBus {
+    fn fmt(&self, f: &mut core::fmt::Formatter<'_>) -> core::fmt::Result {
+        f.debug_struct("CellBus")
+            .field("instance", &self.instance)
+            .finish()
+    }
+}
+
+impl CellBus {
+    /// Opens a node named `node_name` in cell `instance`, after removing the shared memory of
+    /// processes that died without cleaning up. Signal handling is left to the caller.
+    pub fn open(instance: &str, node_name: &str) -> Result<Self, BusError> {
+        if !valid_instance(instance) {
+            return Err(BusError::InvalidInstance(instance.to_owned()));
+        }
+        let config = Config::default();
+        let stale_nodes_removed = remove_stale_nodes(&config);
+        let node_err = |detail: String| BusError::Node {
+            node: node_name.to_owned(),
+            detail,
+        };
+        let name = NodeName::new(node_name).map_err(|e| node_err(format!("{e:?}")))?;
+        let node = NodeBuilder::new()
+            .name(&name)
+            .config(&config)
+            .signal_handling_mode(SignalHandlingMode::Disabled)
+            .create::<ipc::Service>()
+            .map_err(|e| node_err(format!("{e:?}")))?;
+        Ok(Self {
+            node,
+            instance: instance.to_owned(),
+            stale_nodes_removed,
+        })
+    }
+
+    pub fn instance(&self) -> &str {
+        &self.instance
+    }
+
+    /// How many dead nodes' resources were removed when this bus was opened.
+    pub fn stale_nodes_removed(&self) -> usize {
+        self.stale_nodes_removed
+    }
+
+    pub fn node(&self) -> &Node<ipc::Service> {
+        &self.node
+    }
+
+    /// Full service name of a catalogue entry: `markcell/<instance>/<name>[/<suffix>]`.
+    pub fn service_name(&self, relative: &str, suffix: Option<&str>) -> String {
+        match suffix {
+            Some(s) => format!("markcell/{}/{}/{}", self.instance, relative, s),
+            None => format!("markcell/{}/{}", self.instance, relative),
+        }
+    }
+
+    fn pubsub<T: Debug + ZeroCopySend + 'static>(
+        &self,
+        spec: &ServiceSpec,
+        suffix: Option<&str>,
+    ) -> Result<
+        (
+            String,
+            iceoryx2::service::port_factory::publish_subscribe::PortFactory<ipc::Service, T, ()>,
+        ),
+        BusError,
+    > {
+        let full = self.service_name(spec.name, suffix);
+        let service_err = |detail: String| BusError::Service {
+            service: full.clone(),
+            detail,
+        };
+        let name = ServiceName::new(&full).map_err(|e| service_err(format!("{e:?}")))?;
+        let verifier = fingerprint_verifier().map_err(|e| service_err(e.to_string()))?;
+        let result = self
+            .node
+            .service_builder(&name)
+            .publish_subscribe::<T>()
+            .history_size(spec.history)
+            .subscriber_max_buffer_size(spec.subscriber_buffer.max(spec.history))
+            .max_publishers(spec.max_publishers)
+            .max_subscribers(spec.max_subscribers)
+            .enable_safe_overflow(true)
+            .open_or_create_with_attributes(&verifier);
+        match result {
+            Ok(factory) => Ok((full, factory)),
+            Err(PublishSubscribeOpenOrCreateError::PublishSubscribeOpenError(
+                PublishSubscribeOpenError::IncompatibleAttributes,
+            )) => Err(BusError::SchemaMismatch {
+                theirs: self.their_fingerprint::<T>(&name),
+                service: full,
+                ours: fingerprint_hex(SCHEMA_FINGERPRINT),
+            }),
+            Err(PublishSubscribeOpenOrCreateError::PublishSubscribeOpenError(
+                PublishSubscribeOpenError::IncompatibleTypes,
+            )) => Err(BusError::TypeMismatch { service: full }),
+            Err(e) => Err(service_err(format!("{e:?}"))),
+        }
+    }
+
+    /// Reads the fingerprint attribute of an existing service, for the error message.
+    fn their_fingerprint<T: Debug + ZeroCopySend + 'static>(&self, name: &ServiceName) -> String {
+        let Ok(factory) = self
+            .node
+            .service_builder(name)
+            .publish_subscribe::<T>()
+            .open()
+        else {
+            return "unknown".to_owned();
+        };
+        let Ok(key) = AttributeKey::new(FINGERPRINT_KEY.as_bytes()) else {
+            return "unknown".to_owned();
+        };
+        factory
+            .attributes()
+            .key_value(&key, 0)
+            .map(|v| v.to_string())
+            .unwrap_or_else(|| "none".to_owned())
+    }
+
+    /// A publisher on a catalogue service.
+    pub fn publisher<T: Debug + ZeroCopySend + 'static>(
+        &self,
+        spec: &ServiceSpec,
+    ) -> Result<Publisher<ipc::Service, T, ()>, BusError> {
+        self.publisher_at(spec, None)
+    }
+
+    /// A publisher on a catalogue service with a run-time suffix (e.g. a CAN bus name).
+    pub fn publisher_at<T: Debug + ZeroCopySend + 'static>(
+        &self,
+        spec: &ServiceSpec,
+        suffix: Option<&str>,
+    ) -> Result<Publisher<ipc::Service, T, ()>, BusError> {
+        let (full, factory) = self.pubsub::<T>(spec, suffix)?;
+        factory
+            .publisher_builder()
+            .create()
+            .map_err(|e| BusError::Port {
+                service: full,
+                port: "publisher",
+                detail: format!("{e:?}"),
+            })
+    }
+
+    /// A subscriber on a catalogue service.
+    pub fn subscriber<T: Debug + ZeroCopySend + 'static>(
+        &self,
+        spec: &ServiceSpec,
+    ) -> Result<Subscriber<ipc::Service, T, ()>, BusError> {
+        self.subscriber_at(spec, None)
+    }
+
+    /// A subscriber on a catalogue service with a run-time suffix.
+    pub fn subscriber_at<T: Debug + ZeroCopySend + 'static>(
+        &self,
+        spec: &ServiceSpec,
+        suffix: Option<&str>,
+    ) -> Result<Subscriber<ipc::Service, T, ()>, BusError> {
+        let (full, factory) = self.pubsub::<T>(spec, suffix)?;
+        factory
+            .subscriber_builder()
+            .create()
+            .map_err(|e| BusError::Port {
+                service: full,
+                port: "subscriber",
+                detail: format!("{e:?}"),
+            })
+    }
+
+    fn event(
+        &self,
+        spec: &EventSpec,
+    ) -> Result<(String, iceoryx2::service::port_factory::event::PortFactory<ipc::Service>), BusError>
+    {
+        let full = self.service_name(spec.name, None);
+        let service_err = |detail: String| BusError::Service {
+            service: full.clone(),
+            detail,
+        };
+        let name = ServiceName::new(&full).map_err(|e| service_err(format!("{e:?}")))?;
+        let verifier = fingerprint_verifier().map_err(|e| service_err(e.to_string()))?;
+        let result = self
+            .node
+            .service_builder(&name)
+            .event()
+            .max_notifiers(spec.max_notifiers)
+            .max_listeners(spec.max_listeners)
+            .open_or_create_with_attributes(&verifier);
+        match result {
+            Ok(factory) => Ok((full, factory)),
+            Err(EventOpenOrCreateError::EventOpenError(EventOpenError::IncompatibleAttributes)) => {
+                Err(BusError::SchemaMismatch {
+                    service: full,
+                    ours: fingerprint_hex(SCHEMA_FINGERPRINT),
+                    theirs: "another".to_owned(),
+                })
+            }
+            Err(e) => Err(service_err(format!("{e:?}"))),
+        }
+    }
+
+    /// A notifier on an event service.
+    pub fn notifier(&self, spec: &EventSpec) -> Result<Notifier<ipc::Service>, BusError> {
+        let (full, factory) = self.event(spec)?;
+        factory
+            .notifier_builder()
+            .create()
+            .map_err(|e| BusError::Port {
+                service: full,
+                port: "notifier",
+                detail: format!("{e:?}"),
+            })
+    }
+
+    /// A listener on an event service.
+    pub fn listener(&self, spec: &EventSpec) -> Result<Listener<ipc::Service>, BusError> {
+        let (full, factory) = self.event(spec)?;
+        factory
+            .listener_builder()
+            .create()
+            .map_err(|e| BusError::Port {
+                service: full,
+                port: "listener",
+                detail: format!("{e:?}"),
+            })
+    }
+}
+
+fn fingerprint_verifier() -> Result<AttributeVerifier, BusError> {
+    let bad = |what: &str| BusError::Service {
+        service: "(attributes)".to_owned(),
+        detail: format!("cannot build the schema attribute: {what}"),
+    };
+    let key = AttributeKey::new(FINGERPRINT_KEY.as_bytes()).map_err(|e| bad(&format!("{e:?}")))?;
+    let value = AttributeValue::new(fingerprint_hex(SCHEMA_FINGERPRINT).as_bytes())
+        .map_err(|e| bad(&format!("{e:?}")))?;
+    AttributeVerifier::new()
+        .require(&key, &value)
+        .map_err(|e| bad(&e.to_string()))
+}
+
+/// Removes the resources of every node whose process died; returns how many were removed.
+/// Failures are ignored on purpose: a node another process is cleaning is not ours to fix.
+pub fn remove_stale_nodes(config: &Config) -> usize {
+    let mut dead = Vec::new();
+    let _ = Node::<ipc::Service>::list(config, |state| {
+        if let NodeState::Dead(view) = state {
+            dead.push(view);
+        }
+        CallbackProgression::Continue
+    });
+    dead.into_iter()
+        .filter(|view| view.clone().try_remove_stale_resources().is_ok())
+        .count()
+}

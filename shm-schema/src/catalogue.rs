@@ -1,0 +1,151 @@
+//! Every iceoryx2 service of the cell, in one table.
+//!
+//! Names are relative: [`crate::CellBus`] prefixes them with `markcell/<instance>/` so that
+//! several cells (or parallel tests) on one host never meet. The creator's limits are the
+//! service's limits (iceoryx2 treats the values given when opening as minimums), so every
+//! process uses these same numbers.
+
+/// Quality of service of one publish-subscribe service.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct ServiceSpec {
+    /// Relative name, e.g. `controller/state`.
+    pub name: &'static str,
+    /// Samples a late-joining subscriber receives.
+    pub history: usize,
+    /// Samples a subscriber buffers before the oldest is dropped (safe overflow).
+    pub subscriber_buffer: usize,
+    pub max_publishers: usize,
+    pub max_subscribers: usize,
+}
+
+/// One event service.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct EventSpec {
+    pub name: &'static str,
+    pub max_notifiers: usize,
+    pub max_listeners: usize,
+}
+
+/// `MotionRequest`, supervisor → controller. Not overwritten silently: 16 deep.
+pub const MOTION_REQUESTS: ServiceSpec = ServiceSpec {
+    name: "controller/requests",
+    history: 0,
+    subscriber_buffer: 16,
+    max_publishers: 2,
+    max_subscribers: 2,
+};
+
+/// `ControllerState`, every loop iteration; readers want the newest.
+pub const CONTROLLER_STATE: ServiceSpec = ServiceSpec {
+    name: "controller/state",
+    history: 1,
+    subscriber_buffer: 4,
+    max_publishers: 1,
+    max_subscribers: 8,
+};
+
+/// `AbortEvent`, one per aborted motion.
+pub const ABORT_EVENTS: ServiceSpec = ServiceSpec {
+    name: "controller/aborts",
+    history: 4,
+    subscriber_buffer: 32,
+    max_publishers: 1,
+    max_subscribers: 8,
+};
+
+/// Wakes the supervisor on an abort or a finished request (ids in `messages::wake`).
+pub const CONTROLLER_WAKE: EventSpec = EventSpec {
+    name: "controller/wake",
+    max_notifiers: 2,
+    max_listeners: 4,
+};
+
+/// `Heartbeat` of the supervisor (watched by the controller and perception).
+pub const SUPERVISOR_HEARTBEAT: ServiceSpec = ServiceSpec {
+    name: "heartbeat/supervisor",
+    history: 1,
+    subscriber_buffer: 8,
+    max_publishers: 1,
+    max_subscribers: 8,
+};
+
+/// `Heartbeat` of the controller.
+pub const CONTROLLER_HEARTBEAT: ServiceSpec = ServiceSpec {
+    name: "heartbeat/controller",
+    history: 1,
+    subscriber_buffer: 8,
+    max_publishers: 1,
+    max_subscribers: 8,
+};
+
+/// `Heartbeat` of the perception process.
+pub const PERCEPTION_HEARTBEAT: ServiceSpec = ServiceSpec {
+    name: "heartbeat/perception",
+    history: 1,
+    subscriber_buffer: 8,
+    max_publishers: 1,
+    max_subscribers: 8,
+};
+
+/// Camera frames: `[u8]` pixels with a `CameraFrameHeader` user header.
+pub const CAMERA_FRAMES: ServiceSpec = ServiceSpec {
+    name: "camera/frames",
+    history: 0,
+    subscriber_buffer: 2,
+    max_publishers: 1,
+    max_subscribers: 4,
+};
+
+/// `MarkObservation`, perception → supervisor.
+pub const MARK_OBSERVATIONS: ServiceSpec = ServiceSpec {
+    name: "perception/marks",
+    history: 0,
+    subscriber_buffer: 64,
+    max_publishers: 1,
+    max_subscribers: 4,
+};
+
+/// `ObjectEstimate`, perception → supervisor; history so a restarted supervisor catches up.
+pub const OBJECT_ESTIMATES: ServiceSpec = ServiceSpec {
+    name: "perception/objects",
+    history: 16,
+    subscriber_buffer: 32,
+    max_publishers: 1,
+    max_subscribers: 4,
+};
+
+/// Quality of service of every virtual CAN bus (`vcan/<bus>`, named at run time): each
+/// node publishes and subscribes raw `CanWireFrame`s, like sockets on one CAN interface.
+pub const VIRTUAL_CAN_BUS: ServiceSpec = ServiceSpec {
+    name: "vcan",
+    history: 0,
+    subscriber_buffer: 1024,
+    max_publishers: 16,
+    max_subscribers: 16,
+};
+
+/// All fixed publish-subscribe services, for listings and tests.
+pub const ALL: &[ServiceSpec] = &[
+    MOTION_REQUESTS,
+    CONTROLLER_STATE,
+    ABORT_EVENTS,
+    SUPERVISOR_HEARTBEAT,
+    CONTROLLER_HEARTBEAT,
+    PERCEPTION_HEARTBEAT,
+    CAMERA_FRAMES,
+    MARK_OBSERVATIONS,
+    OBJECT_ESTIMATES,
+];
+
+#[cfg(test)]
+mod tests {
+    #[test]
+    fn names_are_unique_and_relative() {
+        let mut names: Vec<_> = super::ALL.iter().map(|s| s.name).collect();
+        names.sort();
+        let before = names.len();
+        names.dedup();
+        assert_eq!(before, names.len());
+        assert!(names.iter().all(|n| !n.starts_with('/') && !n.is_empty()));
+    }
+}

@@ -1,0 +1,26 @@
+//! The shared-memory contract of markcell.
+//!
+//! Every process of the cell links this crate, so they all agree on three things:
+//!
+//! * [`messages`]: the `#[repr(C)]`, fixed-capacity, pointer-free message types that travel
+//!   through iceoryx2 zero-copy memory. Each carries a [`Stamp`] (time of validity and a
+//!   sequence number).
+//! * [`catalogue`]: every service the cell uses, with its name, history, buffer sizes and
+//!   port limits, in one table.
+//! * [`fingerprint`]: the schema fingerprint. Services are created with it as an attribute
+//!   and opened only by processes that carry the same one, so a process built from other
+//!   sources refuses to connect with an error that says so ([`bus::BusError::SchemaMismatch`]).
+//!
+//! [`bus::CellBus`] opens the node, cleans stale shared memory of crashed processes and
+//! hands out typed ports for catalogue entries.
+
+pub mod bus;
+pub mod catalogue;
+pub mod fingerprint;
+pub mod messages;
+pub mod time;
+
+pub use bus::{BusError, CellBus};
+pub use catalogue::ServiceSpec;
+pub use fingerprint::{SCHEMA_FINGERPRINT, SCHEMA_VERSION};
+pub use messages::*;
