@@ -1,0 +1,1 @@
+//! Device-side emulators of each protocol, used by the virtual cell and the tests.
