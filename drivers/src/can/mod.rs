@@ -1,8 +1,16 @@
 //! CAN transports: a trait shaped like embedded-can, and its implementations.
 
+mod any;
+#[doc(hidden)]
+pub mod conformance;
 mod frame;
+pub mod socketcan_bus;
+pub mod virtual_bus;
 
+pub use any::{AnyCanBus, CanBusSpec, CanBusSpecError};
 pub use frame::{CanFrame, CanId, FrameError};
+pub use socketcan_bus::SocketCanBus;
+pub use virtual_bus::VirtualCanBus;
 
 /// Errors of a CAN transport; each names the interface.
 #[derive(Debug, thiserror::Error)]
