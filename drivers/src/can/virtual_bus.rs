@@ -35,11 +35,14 @@
 //!
 //! # Real-time behaviour
 //!
-//! After [`VirtualCanBus::open`], [`CanBus::transmit`] and [`CanBus::receive`] do not
-//! allocate, lock a mutex shared with other processes or block, as long as the set of
-//! endpoints on the bus does not change (tested with a counting global allocator in
-//! `drivers/tests/can_no_alloc.rs`). When an endpoint joins or leaves, the next call of every
-//! other endpoint sets up or tears down the connection inside iceoryx2, which does allocate:
+//! After [`VirtualCanBus::open`], neither call blocks or takes a lock shared with other
+//! processes, and [`CanBus::receive`] does not allocate. [`CanBus::transmit`] allocates once
+//! per frame *inside iceoryx2 0.10*: every `Publisher::loan_uninit` creates an `Rc` for the
+//! sample's shared state (upstream issue eclipse-iceoryx/iceoryx2#101) and frees it when the
+//! sample is sent, so it is served from the thread's malloc cache; every iceoryx2 publisher
+//! does the same, not only this bus. Both figures are pinned by a counting-allocator test
+//! (`drivers/tests/can_no_alloc.rs`). When an endpoint joins or leaves, the next call of every
+//! other endpoint also sets up or tears down the connection inside iceoryx2, which allocates:
 //! open every endpoint before the hard loop starts. Error paths allocate (the error names the
 //! bus).
 
