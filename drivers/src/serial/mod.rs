@@ -1,5 +1,13 @@
 //! Serial transports: a non-blocking byte stream.
 
+#[doc(hidden)]
+pub mod conformance;
+pub mod pty;
+mod tty;
+
+pub use pty::{PtyLink, PtyPair};
+pub use tty::TtySerial;
+
 /// Errors of a serial transport; each names the port.
 #[derive(Debug, thiserror::Error)]
 pub enum SerialError {
