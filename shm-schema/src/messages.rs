@@ -319,7 +319,7 @@ pub struct SensorReading {
 pub struct LoopStats {
     pub period_ns: u64,
     pub iterations: u64,
-    /// Iterations that started after their deadline plus one period.
+    /// Iterations that ended after the next deadline (a missed cycle).
     pub overruns: u64,
     /// Largest |actual start − deadline| seen.
     pub max_jitter_ns: u64,

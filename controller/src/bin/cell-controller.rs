@@ -1,0 +1,191 @@
+//! `cell-controller`: the hard-looped motion and proximity-sensor controller process.
+//!
+//! Opens the buses named in its configuration, applies SCHED_FIFO / mlockall / affinity
+//! (warning clearly when refused), and runs the loop until SIGINT or SIGTERM, when it stops
+//! the arm and exits. It always starts stopped: the arm is told to halt and no motion
+//! happens until the supervisor asks for one.
+
+use anyhow::Context;
+use clap::Parser;
+use controller::clock::{Clock, MonotonicClock};
+use controller::config::{ControllerConfig, SensorTransport, WaitStrategy};
+use controller::hard_loop::{ControllerPorts, HardLoop, SensorInputs};
+use drivers::can::{AnyCanBus, CanBusSpec};
+use drivers::serial::TtySerial;
+use shm_schema::CellBus;
+use std::path::PathBuf;
+use std::sync::atomic::{AtomicBool, Ordering};
+
+#[derive(Parser, Debug)]
+#[command(
+    name = "cell-controller",
+    version,
+    about = "markcell hard-looped controller"
+)]
+struct Args {
+    /// Controller configuration (TOML); defaults apply when omitted.
+    #[arg(long)]
+    config: Option<PathBuf>,
+    /// Override bus.instance.
+    #[arg(long)]
+    instance: Option<String>,
+    /// Override bus.sensor_bus (e.g. virtual:sensors, vcan0).
+    #[arg(long)]
+    sensor_bus: Option<String>,
+    /// Override bus.arm_bus.
+    #[arg(long)]
+    arm_bus: Option<String>,
+    /// Read the proximity sensors from this serial port instead of CAN.
+    #[arg(long)]
+    sensor_serial: Option<String>,
+    /// Override loop.rate_hz.
+    #[arg(long)]
+    rate_hz: Option<f64>,
+    /// Override loop.wait (spin-poll or sleep).
+    #[arg(long)]
+    wait: Option<String>,
+    /// Override sensors.count.
+    #[arg(long)]
+    sensors: Option<u8>,
+}
+
+static STOP: AtomicBool = AtomicBool::new(false);
+
+extern "C" fn on_signal(_: libc::c_int) {
+    STOP.store(true, Ordering::Relaxed);
+}
+
+fn install_signal_handlers() {
+    for sig in [libc::SIGINT, libc::SIGTERM] {
+        // SAFETY: the handler only stores to an atomic, which is async-signal-safe.
+        unsafe {
+            libc::signal(
+                sig,
+                on_signal as extern "C" fn(libc::c_int) as libc::sighandler_t,
+            );
+        }
+    }
+}
+
+fn main() -> anyhow::Result<()> {
+    tracing_subscriber::fmt()
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_default_env()
+                .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info")),
+        )
+        .with_writer(std::io::stderr)
+        .init();
+    let args = Args::parse();
+    let mut file = match &args.config {
+        Some(path) => ControllerConfig::load(path)?,
+        None => ControllerConfig::default(),
+    };
+    if let Some(v) = args.instance {
+        file.bus.instance = v;
+    }
+    if let Some(v) = args.sensor_bus {
+        file.bus.sensor_bus = v;
+    }
+    if let Some(v) = args.arm_bus {
+        file.bus.arm_bus = v;
+    }
+    if let Some(v) = args.sensor_serial {
+        file.sensors.transport = SensorTransport::Serial;
+        file.sensors.serial_port = v;
+    }
+    if let Some(v) = args.rate_hz {
+        file.loop_.rate_hz = v;
+    }
+    if let Some(v) = args.sensors {
+        file.sensors.count = v;
+    }
+    if let Some(v) = args.wait {
+        file.loop_.wait = match v.as_str() {
+            "spin-poll" => WaitStrategy::SpinPoll,
+            "sleep" => WaitStrategy::Sleep,
+            other => anyhow::bail!("--wait {other:?}: expected spin-poll or sleep"),
+        };
+    }
+    let cfg = file.resolve()?;
+    install_signal_handlers();
+
+    let bus = CellBus::open(&cfg.instance, "cell-controller")
+        .with_context(|| format!("opening cell instance {:?}", cfg.instance))?;
+    if bus.stale_nodes_removed() > 0 {
+        tracing::warn!(
+            removed = bus.stale_nodes_removed(),
+            "removed shared memory left by crashed processes"
+        );
+    }
+    let ports = ControllerPorts::open(&bus)?;
+    let sensor_can = match cfg.sensor_transport {
+        SensorTransport::Can => Some(
+            CanBusSpec::parse(&cfg.sensor_bus)
+                .context("bus.sensor_bus")?
+                .open(&bus)?,
+        ),
+        SensorTransport::Serial => None,
+    };
+    let serial = match cfg.sensor_transport {
+        SensorTransport::Serial => Some(TtySerial::open(&cfg.serial_port, cfg.serial_baud)?),
+        SensorTransport::Can => None,
+    };
+    let arm_bus: Option<AnyCanBus> = if sensor_can.is_some() && cfg.arm_bus == cfg.sensor_bus {
+        None
+    } else {
+        Some(
+            CanBusSpec::parse(&cfg.arm_bus)
+                .context("bus.arm_bus")?
+                .open(&bus)?,
+        )
+    };
+
+    // Real-time settings last, after every allocation of start-up.
+    let rt = controller::rt::apply(cfg.realtime_priority, cfg.lock_memory, cfg.cpu);
+    match &rt.fifo {
+        Ok(p) => tracing::info!(priority = p, "SCHED_FIFO granted"),
+        Err(e) => tracing::warn!(
+            "NOT real-time: {e}. Loop timing will suffer from other load (run as root or grant CAP_SYS_NICE / rtprio)."
+        ),
+    }
+    if let Err(e) = &rt.memory_locked {
+        tracing::warn!(
+            "memory NOT locked: {e}. Page faults may delay the loop (grant CAP_IPC_LOCK / memlock)."
+        );
+    }
+    match &rt.affinity {
+        Ok(Some(cpu)) => tracing::info!(cpu, "loop pinned"),
+        Ok(None) => {}
+        Err(e) => tracing::warn!("CPU affinity NOT set: {e}"),
+    }
+    tracing::info!(
+        instance = %cfg.instance,
+        rate_hz = 1e9 / cfg.period_ns as f64,
+        wait = ?cfg.wait,
+        sensors = cfg.sensor_count,
+        "controller up, arm halted"
+    );
+
+    let clock = MonotonicClock;
+    let mut hard_loop = HardLoop::new(
+        cfg,
+        SensorInputs {
+            can: sensor_can,
+            serial,
+        },
+        arm_bus,
+        ports,
+        rt.flags(),
+        clock.now_ns(),
+    )?;
+    hard_loop.run(&clock, &STOP);
+    let stats = hard_loop.statistics();
+    tracing::info!(
+        iterations = stats.iterations,
+        overruns = stats.overruns,
+        max_jitter_us = stats.max_jitter_ns as f64 / 1e3,
+        worst_iteration_us = stats.worst_iteration_ns as f64 / 1e3,
+        "controller stopped, arm halted"
+    );
+    Ok(())
+}

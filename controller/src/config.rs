@@ -1,0 +1,430 @@
+//! The controller's configuration: a typed, defaulted struct tree loaded from TOML.
+//!
+//! Files say their units in field names (`_mm`, `_ms`, `_deg`); [`ControllerConfig::resolve`]
+//! validates every field and converts to SI in [`Resolved`], which is all the loop sees.
+//! Unknown fields are errors, so a typo never silently falls back to a default.
+
+use serde::Deserialize;
+use std::path::Path;
+
+/// Why a configuration was refused; names the field.
+#[derive(Debug, thiserror::Error)]
+pub enum ConfigError {
+    #[error("cannot read {path}: {source}")]
+    Read {
+        path: String,
+        source: std::io::Error,
+    },
+    #[error("{path}: {message}")]
+    Parse { path: String, message: String },
+    #[error("invalid value for {field}: {reason}")]
+    Invalid { field: &'static str, reason: String },
+}
+
+fn invalid(field: &'static str, reason: impl Into<String>) -> ConfigError {
+    ConfigError::Invalid {
+        field,
+        reason: reason.into(),
+    }
+}
+
+/// How the loop spends the time between iterations.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize, Default)]
+#[serde(rename_all = "kebab-case")]
+pub enum WaitStrategy {
+    /// Busy-poll the sensor buses until the next deadline, so a trip is acted on within
+    /// microseconds instead of at the next iteration. Costs one core (pin it with `cpu`).
+    #[default]
+    SpinPoll,
+    /// Sleep to the absolute deadline (`clock_nanosleep`); a trip waits for the next iteration.
+    Sleep,
+}
+
+/// How the proximity sensors are connected.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize, Default)]
+#[serde(rename_all = "kebab-case")]
+pub enum SensorTransport {
+    #[default]
+    Can,
+    Serial,
+}
+
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct LoopSection {
+    pub rate_hz: f64,
+    pub wait: WaitStrategy,
+    /// Pin the loop thread to this CPU.
+    pub cpu: Option<usize>,
+    /// SCHED_FIFO priority (1–99); 0 leaves the default scheduler.
+    pub realtime_priority: i32,
+    pub lock_memory: bool,
+}
+
+impl Default for LoopSection {
+    fn default() -> Self {
+        Self {
+            rate_hz: 1000.0,
+            wait: WaitStrategy::SpinPoll,
+            cpu: None,
+            realtime_priority: 80,
+            lock_memory: true,
+        }
+    }
+}
+
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct BusSection {
+    /// iceoryx2 cell instance (service name prefix).
+    pub instance: String,
+    /// CAN bus of the proximity sensors: `virtual:<name>` or a SocketCAN interface.
+    pub sensor_bus: String,
+    /// CAN bus of the arm (may equal `sensor_bus`).
+    pub arm_bus: String,
+}
+
+impl Default for BusSection {
+    fn default() -> Self {
+        Self {
+            instance: "default".into(),
+            sensor_bus: "virtual:sensors".into(),
+            arm_bus: "virtual:arm".into(),
+        }
+    }
+}
+
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct SensorSection {
+    pub transport: SensorTransport,
+    pub count: u8,
+    pub can_base_id: u16,
+    pub serial_port: String,
+    pub serial_baud: u32,
+    /// A sensor silent for longer than this counts as tripped.
+    pub timeout_ms: f64,
+}
+
+impl Default for SensorSection {
+    fn default() -> Self {
+        Self {
+            transport: SensorTransport::Can,
+            count: 4,
+            can_base_id: 0x180,
+            serial_port: String::new(),
+            serial_baud: 921_600,
+            timeout_ms: 5.0,
+        }
+    }
+}
+
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ArmSection {
+    pub can_base_id: u16,
+    /// No status or feedback for this long while moving: fault and stop.
+    pub feedback_timeout_ms: f64,
+}
+
+impl Default for ArmSection {
+    fn default() -> Self {
+        Self {
+            can_base_id: 0x080,
+            feedback_timeout_ms: 50.0,
+        }
+    }
+}
+
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct LimitsSection {
+    pub max_speed_mm_s: f64,
+    pub max_accel_mm_s2: f64,
+    pub max_approach_speed_mm_s: f64,
+    pub max_angular_speed_deg_s: f64,
+    /// Deceleration the controller plans with when it stops a motion itself.
+    pub stop_decel_mm_s2: f64,
+    pub workspace_min_mm: [f64; 3],
+    pub workspace_max_mm: [f64; 3],
+    /// Largest trip distance an approach may ask for (the sensors' range).
+    pub max_trip_distance_mm: f64,
+}
+
+impl Default for LimitsSection {
+    fn default() -> Self {
+        Self {
+            max_speed_mm_s: 500.0,
+            max_accel_mm_s2: 2000.0,
+            max_approach_speed_mm_s: 50.0,
+            max_angular_speed_deg_s: 90.0,
+            stop_decel_mm_s2: 5000.0,
+            workspace_min_mm: [-900.0, -900.0, -50.0],
+            workspace_max_mm: [900.0, 900.0, 1000.0],
+            max_trip_distance_mm: 100.0,
+        }
+    }
+}
+
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct SafetySection {
+    pub supervisor_heartbeat_timeout_ms: f64,
+}
+
+impl Default for SafetySection {
+    fn default() -> Self {
+        Self {
+            supervisor_heartbeat_timeout_ms: 100.0,
+        }
+    }
+}
+
+/// The file as written.
+#[derive(Debug, Clone, Default, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ControllerConfig {
+    #[serde(rename = "loop")]
+    pub loop_: LoopSection,
+    pub bus: BusSection,
+    pub sensors: SensorSection,
+    pub arm: ArmSection,
+    pub limits: LimitsSection,
+    pub safety: SafetySection,
+}
+
+/// Validated, SI configuration.
+#[derive(Debug, Clone)]
+pub struct Resolved {
+    pub period_ns: u64,
+    pub wait: WaitStrategy,
+    pub cpu: Option<usize>,
+    pub realtime_priority: i32,
+    pub lock_memory: bool,
+    pub instance: String,
+    pub sensor_bus: String,
+    pub arm_bus: String,
+    pub sensor_transport: SensorTransport,
+    pub sensor_count: u8,
+    pub sensor_can_base_id: u16,
+    pub serial_port: String,
+    pub serial_baud: u32,
+    pub sensor_timeout_ns: u64,
+    pub arm_can_base_id: u16,
+    pub arm_feedback_timeout_ns: u64,
+    pub max_speed_m_s: f64,
+    pub max_accel_m_s2: f64,
+    pub max_approach_speed_m_s: f64,
+    pub max_angular_speed_rad_s: f64,
+    pub stop_decel_m_s2: f64,
+    pub workspace_min_m: [f64; 3],
+    pub workspace_max_m: [f64; 3],
+    pub max_trip_distance_m: f64,
+    pub heartbeat_timeout_ns: u64,
+}
+
+fn positive(field: &'static str, v: f64, max: f64) -> Result<f64, ConfigError> {
+    if !v.is_finite() || v <= 0.0 || v > max {
+        return Err(invalid(field, format!("{v} is not in (0, {max}]")));
+    }
+    Ok(v)
+}
+
+fn ms_to_ns(field: &'static str, ms: f64) -> Result<u64, ConfigError> {
+    Ok((positive(field, ms, 60_000.0)? * 1e6).round() as u64)
+}
+
+impl ControllerConfig {
+    /// Reads and parses a TOML file (not yet validated: see [`Self::resolve`]).
+    pub fn load(path: &Path) -> Result<Self, ConfigError> {
+        let text = std::fs::read_to_string(path).map_err(|source| ConfigError::Read {
+            path: path.display().to_string(),
+            source,
+        })?;
+        Self::parse(&text, &path.display().to_string())
+    }
+
+    pub fn parse(text: &str, origin: &str) -> Result<Self, ConfigError> {
+        if text.len() > 1 << 20 {
+            return Err(ConfigError::Parse {
+                path: origin.into(),
+                message: "file larger than 1 MiB".into(),
+            });
+        }
+        toml::from_str(text).map_err(|e| ConfigError::Parse {
+            path: origin.into(),
+            message: e.to_string(),
+        })
+    }
+
+    /// Validates every field and converts to SI.
+    pub fn resolve(&self) -> Result<Resolved, ConfigError> {
+        let rate = positive("loop.rate_hz", self.loop_.rate_hz, 20_000.0)?;
+        if rate < 10.0 {
+            return Err(invalid(
+                "loop.rate_hz",
+                "below 10 Hz the sensor-abort path is too slow",
+            ));
+        }
+        if !(0..=99).contains(&self.loop_.realtime_priority) {
+            return Err(invalid("loop.realtime_priority", "must be 0 (off) or 1–99"));
+        }
+        if let Some(cpu) = self.loop_.cpu
+            && cpu >= 1024
+        {
+            return Err(invalid("loop.cpu", format!("{cpu} is not a CPU index")));
+        }
+        let s = &self.sensors;
+        if s.count == 0 || s.count as usize > shm_schema::MAX_SENSORS {
+            return Err(invalid(
+                "sensors.count",
+                format!("{} is not in 1..={}", s.count, shm_schema::MAX_SENSORS),
+            ));
+        }
+        if s.can_base_id as u32 + s.count as u32 > 0x800 {
+            return Err(invalid(
+                "sensors.can_base_id",
+                "sensor ids leave the 11-bit range",
+            ));
+        }
+        if s.transport == SensorTransport::Serial && s.serial_port.is_empty() {
+            return Err(invalid(
+                "sensors.serial_port",
+                "required when transport = \"serial\"",
+            ));
+        }
+        if self.arm.can_base_id > 0x7DD {
+            return Err(invalid("arm.can_base_id", "arm ids leave the 11-bit range"));
+        }
+        let l = &self.limits;
+        let mm = 1e-3;
+        let mut workspace_min_m = [0.0; 3];
+        let mut workspace_max_m = [0.0; 3];
+        for i in 0..3 {
+            let (lo, hi) = (l.workspace_min_mm[i], l.workspace_max_mm[i]);
+            if !lo.is_finite()
+                || !hi.is_finite()
+                || lo >= hi
+                || lo.abs() > 2600.0
+                || hi.abs() > 2600.0
+            {
+                return Err(invalid(
+                    "limits.workspace_min_mm/workspace_max_mm",
+                    format!("axis {i}: [{lo}, {hi}] is not a finite interval within ±2600 mm"),
+                ));
+            }
+            workspace_min_m[i] = lo * mm;
+            workspace_max_m[i] = hi * mm;
+        }
+        let max_speed = positive("limits.max_speed_mm_s", l.max_speed_mm_s, 5000.0)?;
+        let approach = positive(
+            "limits.max_approach_speed_mm_s",
+            l.max_approach_speed_mm_s,
+            max_speed,
+        )?;
+        let accel = positive("limits.max_accel_mm_s2", l.max_accel_mm_s2, 50_000.0)?;
+        let stop = positive("limits.stop_decel_mm_s2", l.stop_decel_mm_s2, 100_000.0)?;
+        if stop < accel {
+            return Err(invalid(
+                "limits.stop_decel_mm_s2",
+                "must be at least limits.max_accel_mm_s2 (a stop may not brake softer than a move)",
+            ));
+        }
+        for name in [&self.bus.sensor_bus, &self.bus.arm_bus] {
+            if name.is_empty() || name.len() > 64 {
+                return Err(invalid(
+                    "bus.sensor_bus/arm_bus",
+                    format!("{name:?} is not a bus name"),
+                ));
+            }
+        }
+        Ok(Resolved {
+            period_ns: (1e9 / rate).round() as u64,
+            wait: self.loop_.wait,
+            cpu: self.loop_.cpu,
+            realtime_priority: self.loop_.realtime_priority,
+            lock_memory: self.loop_.lock_memory,
+            instance: self.bus.instance.clone(),
+            sensor_bus: self.bus.sensor_bus.clone(),
+            arm_bus: self.bus.arm_bus.clone(),
+            sensor_transport: s.transport,
+            sensor_count: s.count,
+            sensor_can_base_id: s.can_base_id,
+            serial_port: s.serial_port.clone(),
+            serial_baud: s.serial_baud,
+            sensor_timeout_ns: ms_to_ns("sensors.timeout_ms", s.timeout_ms)?,
+            arm_can_base_id: self.arm.can_base_id,
+            arm_feedback_timeout_ns: ms_to_ns(
+                "arm.feedback_timeout_ms",
+                self.arm.feedback_timeout_ms,
+            )?,
+            max_speed_m_s: max_speed * mm,
+            max_accel_m_s2: accel * mm,
+            max_approach_speed_m_s: approach * mm,
+            max_angular_speed_rad_s: positive(
+                "limits.max_angular_speed_deg_s",
+                l.max_angular_speed_deg_s,
+                720.0,
+            )?
+            .to_radians(),
+            stop_decel_m_s2: stop * mm,
+            workspace_min_m,
+            workspace_max_m,
+            max_trip_distance_m: positive(
+                "limits.max_trip_distance_mm",
+                l.max_trip_distance_mm,
+                6000.0,
+            )? * mm,
+            heartbeat_timeout_ns: ms_to_ns(
+                "safety.supervisor_heartbeat_timeout_ms",
+                self.safety.supervisor_heartbeat_timeout_ms,
+            )?,
+        })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn defaults_resolve() {
+        let r = ControllerConfig::default().resolve().unwrap();
+        assert_eq!(r.period_ns, 1_000_000);
+        assert!((r.max_speed_m_s - 0.5).abs() < 1e-12);
+    }
+
+    #[test]
+    fn unknown_fields_are_errors() {
+        let err = ControllerConfig::parse("[loop]\nrate_hzz = 500\n", "t.toml").unwrap_err();
+        assert!(err.to_string().contains("rate_hzz"), "{err}");
+    }
+
+    #[test]
+    fn bad_values_name_their_field() {
+        let c = ControllerConfig::parse("[loop]\nrate_hz = -3\n", "t").unwrap();
+        assert!(
+            c.resolve()
+                .unwrap_err()
+                .to_string()
+                .contains("loop.rate_hz")
+        );
+        let c = ControllerConfig::parse("[sensors]\ncount = 9\n", "t").unwrap();
+        assert!(
+            c.resolve()
+                .unwrap_err()
+                .to_string()
+                .contains("sensors.count")
+        );
+        let c = ControllerConfig::parse(
+            "[limits]\nworkspace_min_mm = [0, 0, 0]\nworkspace_max_mm = [0, 1, 1]\n",
+            "t",
+        )
+        .unwrap();
+        assert!(c.resolve().unwrap_err().to_string().contains("workspace"));
+        let c = ControllerConfig::parse("[sensors]\ntransport = \"serial\"\n", "t").unwrap();
+        assert!(c.resolve().unwrap_err().to_string().contains("serial_port"));
+        let c = ControllerConfig::parse("[limits]\nmax_speed_mm_s = nan\n", "t").unwrap();
+        assert!(c.resolve().is_err());
+    }
+}

@@ -1,0 +1,528 @@
+//! The controller's logic, free of I/O: modes, request validation, sensor trips, watchdogs
+//! and motion. The hard loop ([`crate::hard_loop`]) feeds it decoded inputs with the time,
+//! and sends what it leaves in its [`Outbox`]. Every method is bounded and allocation-free;
+//! time is passed in, so tests drive it deterministically.
+//!
+//! Fail-safe rules, all enforced here:
+//! * a watched sensor that reads under the trip distance, reports a bad status, or is silent
+//!   past its timeout aborts the approach in the same call that noticed it;
+//! * a lost supervisor heartbeat stops any motion; no motion is accepted without one;
+//! * missing arm feedback or an arm fault during motion stops the arm;
+//! * a malformed or out-of-workspace request is refused with a reason;
+//! * the controller starts in `Holding` with the arm told to halt.
+
+use crate::config::Resolved;
+use crate::geometry::{from_isometry, to_isometry};
+use crate::motion::{Segment, SegmentLimits, SegmentStatus};
+use drivers::protocol::arm_can::{ArmReport, ArmState, ControlCommand, StopReason};
+use drivers::protocol::proximity::{ProximityReading, SensorStatus};
+use nalgebra::Isometry3;
+use shm_schema::{
+    AbortCause, AbortEvent, ControllerMode, MAX_SENSORS, MotionKind, MotionRequest, Pose, Reason,
+    SensorReading, Stamp,
+};
+
+/// Marker for "no sensor involved" in an abort.
+pub const NO_SENSOR: u32 = u32::MAX;
+
+/// What the loop must send after a call into the core.
+#[derive(Debug, Clone, Copy, Default)]
+pub struct Outbox {
+    /// Send QUICK_STOP first (highest priority).
+    pub quick_stop: Option<StopReason>,
+    pub control: Option<ControlCommand>,
+    pub setpoint: Option<Pose>,
+    pub abort: Option<AbortEvent>,
+    /// A request finished or was refused: wake the supervisor.
+    pub request_done: bool,
+}
+
+impl Outbox {
+    pub fn is_empty(&self) -> bool {
+        self.quick_stop.is_none()
+            && self.control.is_none()
+            && self.setpoint.is_none()
+            && self.abort.is_none()
+            && !self.request_done
+    }
+}
+
+#[derive(Debug, Clone, Copy)]
+struct Motion {
+    request_id: u64,
+    kind: MotionKind,
+    segment: Segment,
+    watched: u32,
+    trip_distance_m: f64,
+}
+
+#[derive(Debug, Clone, Copy, Default)]
+struct SensorSlot {
+    last: Option<ProximityReading>,
+    received_ns: u64,
+    frames: u64,
+}
+
+/// The controller state machine.
+#[derive(Debug, Clone)]
+pub struct ControllerCore {
+    cfg: Resolved,
+    started_ns: u64,
+    mode: ControllerMode,
+    motion: Option<Motion>,
+    sensors: [SensorSlot; MAX_SENSORS],
+    commanded: Isometry3<f64>,
+    measured: Option<Isometry3<f64>>,
+    arm_state: Option<ArmState>,
+    arm_report_ns: u64,
+    arm_streaming_requested: bool,
+    heartbeat_ns: Option<u64>,
+    active_request_id: u64,
+    completed_request_id: u64,
+    refused_request_id: u64,
+    refusal: Reason,
+    aborts: u64,
+    outbox: Outbox,
+}
+
+fn refusal(text: core::fmt::Arguments<'_>) -> Reason {
+    // Formats into a fixed buffer: no allocation.
+    let mut buf = heapless::String::<{ shm_schema::REASON_CAPACITY }>::new();
+    let _ = core::fmt::write(&mut buf, text);
+    Reason::truncated(&buf)
+}
+
+impl ControllerCore {
+    /// A controller that comes up stopped: mode `Holding`, a halt queued for the arm.
+    pub fn new(cfg: Resolved, now_ns: u64) -> Self {
+        Self {
+            cfg,
+            started_ns: now_ns,
+            mode: ControllerMode::Holding,
+            motion: None,
+            sensors: [SensorSlot::default(); MAX_SENSORS],
+            commanded: Isometry3::identity(),
+            measured: None,
+            arm_state: None,
+            arm_report_ns: 0,
+            arm_streaming_requested: false,
+            heartbeat_ns: None,
+            active_request_id: 0,
+            completed_request_id: 0,
+            refused_request_id: 0,
+            refusal: Reason::EMPTY,
+            aborts: 0,
+            outbox: Outbox {
+                control: Some(ControlCommand::Halt),
+                ..Outbox::default()
+            },
+        }
+    }
+
+    pub fn config(&self) -> &Resolved {
+        &self.cfg
+    }
+
+    pub fn mode(&self) -> ControllerMode {
+        self.mode
+    }
+
+    /// Takes what must be sent now.
+    pub fn take_outbox(&mut self) -> Outbox {
+        core::mem::take(&mut self.outbox)
+    }
+
+    fn is_moving(&self) -> bool {
+        self.motion.is_some()
+    }
+
+    fn heartbeat_alive(&self, now_ns: u64) -> bool {
+        matches!(self.heartbeat_ns, Some(t) if now_ns.saturating_sub(t) <= self.cfg.heartbeat_timeout_ns)
+    }
+
+    fn arm_fresh(&self, now_ns: u64) -> bool {
+        self.arm_report_ns != 0
+            && now_ns.saturating_sub(self.arm_report_ns) <= self.cfg.arm_feedback_timeout_ns
+    }
+
+    // ---- inputs -------------------------------------------------------------------------
+
+    /// A supervisor heartbeat arrived.
+    pub fn on_heartbeat(&mut self, now_ns: u64) {
+        self.heartbeat_ns = Some(now_ns);
+    }
+
+    /// An arm status or feedback frame arrived.
+    pub fn on_arm_report(&mut self, report: ArmReport, now_ns: u64) {
+        self.arm_report_ns = now_ns;
+        match report {
+            ArmReport::Feedback { pose } => self.measured = Some(to_isometry(&pose)),
+            ArmReport::Status { state, .. } => {
+                self.arm_state = Some(state);
+                if state == ArmState::Fault && self.is_moving() {
+                    self.abort(AbortCause::ArmFault, NO_SENSOR, f64::NAN, now_ns);
+                    self.mode = ControllerMode::Fault;
+                }
+            }
+        }
+    }
+
+    /// A proximity reading arrived; a trip of a watched sensor aborts at once.
+    pub fn on_sensor(&mut self, reading: ProximityReading, now_ns: u64) {
+        let index = reading.sensor as usize;
+        if index >= self.cfg.sensor_count as usize {
+            return;
+        }
+        let slot = &mut self.sensors[index];
+        slot.last = Some(reading);
+        slot.received_ns = now_ns;
+        slot.frames += 1;
+        if let Some(m) = self.motion
+            && m.kind == MotionKind::Approach
+            && m.watched & (1 << index) != 0
+        {
+            if !reading.status.is_trustworthy() {
+                self.abort(
+                    AbortCause::SensorFault,
+                    index as u32,
+                    reading.distance_m as f64,
+                    now_ns,
+                );
+            } else if (reading.distance_m as f64) < m.trip_distance_m {
+                self.abort(
+                    AbortCause::Proximity,
+                    index as u32,
+                    reading.distance_m as f64,
+                    now_ns,
+                );
+            }
+        }
+    }
+
+    /// A motion request arrived; it is started or refused (with the reason in the state).
+    pub fn on_request(&mut self, req: &MotionRequest, now_ns: u64) {
+        if let Err(reason) = self.try_request(req, now_ns) {
+            self.refused_request_id = req.request_id;
+            self.refusal = reason;
+            self.outbox.request_done = true;
+        }
+    }
+
+    fn try_request(&mut self, req: &MotionRequest, now_ns: u64) -> Result<(), Reason> {
+        if req.request_id == 0 {
+            return Err(refusal(format_args!("request id 0 is reserved")));
+        }
+        let Some(kind) = MotionKind::from_raw(req.kind) else {
+            return Err(refusal(format_args!("unknown motion kind {}", req.kind)));
+        };
+        match kind {
+            MotionKind::Stop => {
+                self.active_request_id = req.request_id;
+                if let Some(m) = self.motion.as_mut() {
+                    m.segment.brake(self.cfg.stop_decel_m_s2);
+                    self.mode = ControllerMode::Stopping;
+                } else {
+                    self.completed_request_id = req.request_id;
+                    self.outbox.request_done = true;
+                }
+                Ok(())
+            }
+            MotionKind::Reset => {
+                if !self.heartbeat_alive(now_ns) {
+                    return Err(refusal(format_args!("no supervisor heartbeat")));
+                }
+                if self.is_moving() {
+                    return Err(refusal(format_args!("cannot reset while moving")));
+                }
+                if self.arm_state == Some(ArmState::Stopping) {
+                    return Err(refusal(format_args!("arm still decelerating")));
+                }
+                if self.arm_state == Some(ArmState::Fault) {
+                    self.outbox.control = Some(ControlCommand::ResetFault);
+                }
+                if let Some(m) = self.measured {
+                    self.commanded = m;
+                }
+                self.mode = ControllerMode::Holding;
+                self.active_request_id = req.request_id;
+                self.completed_request_id = req.request_id;
+                self.outbox.request_done = true;
+                Ok(())
+            }
+            MotionKind::MoveTo | MotionKind::Approach => self.start_motion(req, kind, now_ns),
+        }
+    }
+
+    fn start_motion(
+        &mut self,
+        req: &MotionRequest,
+        kind: MotionKind,
+        now_ns: u64,
+    ) -> Result<(), Reason> {
+        if self.mode != ControllerMode::Holding {
+            return Err(refusal(format_args!(
+                "busy in mode {:?}: stop or reset first",
+                self.mode
+            )));
+        }
+        if !self.heartbeat_alive(now_ns) {
+            return Err(refusal(format_args!("no supervisor heartbeat")));
+        }
+        let Some(measured) = self.measured else {
+            return Err(refusal(format_args!("no arm feedback yet")));
+        };
+        if !self.arm_fresh(now_ns) {
+            return Err(refusal(format_args!("arm feedback is stale")));
+        }
+        if matches!(self.arm_state, Some(ArmState::Fault | ArmState::Stopping)) {
+            return Err(refusal(format_args!("arm is {:?}", self.arm_state)));
+        }
+        if !req.target.is_valid() {
+            return Err(refusal(format_args!(
+                "target pose is not finite or not a unit quaternion"
+            )));
+        }
+        for axis in 0..3 {
+            let v = req.target.translation_m[axis];
+            if v < self.cfg.workspace_min_m[axis] || v > self.cfg.workspace_max_m[axis] {
+                return Err(refusal(format_args!(
+                    "target {} = {:.1} mm is outside the workspace [{:.0}, {:.0}] mm",
+                    ["x", "y", "z"][axis],
+                    v * 1e3,
+                    self.cfg.workspace_min_m[axis] * 1e3,
+                    self.cfg.workspace_max_m[axis] * 1e3
+                )));
+            }
+        }
+        let limit = match kind {
+            MotionKind::Approach => self.cfg.max_approach_speed_m_s,
+            _ => self.cfg.max_speed_m_s,
+        };
+        if !req.speed_m_s.is_finite() || req.speed_m_s < 0.0 {
+            return Err(refusal(format_args!(
+                "speed {} is not a speed",
+                req.speed_m_s
+            )));
+        }
+        if req.speed_m_s > limit + 1e-12 {
+            return Err(refusal(format_args!(
+                "speed {:.1} mm/s exceeds the limit {:.1} mm/s",
+                req.speed_m_s * 1e3,
+                limit * 1e3
+            )));
+        }
+        let speed = if req.speed_m_s == 0.0 {
+            limit
+        } else {
+            req.speed_m_s
+        };
+        if kind == MotionKind::Approach {
+            self.check_approach_sensors(req, now_ns)?;
+        }
+        // Start from where the arm is if it is not streaming: never jump.
+        let streaming = self.arm_state == Some(ArmState::Streaming) && self.arm_streaming_requested;
+        if !streaming {
+            self.commanded = measured;
+            self.outbox.control = Some(ControlCommand::EnableStreaming);
+            self.arm_streaming_requested = true;
+        }
+        let segment = Segment::new(
+            self.commanded,
+            to_isometry(&req.target),
+            SegmentLimits {
+                cruise_speed_m_s: speed,
+                accel_m_s2: self.cfg.max_accel_m_s2,
+                max_angular_speed_rad_s: self.cfg.max_angular_speed_rad_s,
+            },
+        );
+        self.motion = Some(Motion {
+            request_id: req.request_id,
+            kind,
+            segment,
+            watched: if kind == MotionKind::Approach {
+                req.watched_sensors
+            } else {
+                0
+            },
+            trip_distance_m: req.trip_distance_m,
+        });
+        self.active_request_id = req.request_id;
+        self.mode = match kind {
+            MotionKind::Approach => ControllerMode::Approaching,
+            _ => ControllerMode::Moving,
+        };
+        Ok(())
+    }
+
+    fn check_approach_sensors(&self, req: &MotionRequest, now_ns: u64) -> Result<(), Reason> {
+        let count = self.cfg.sensor_count as u32;
+        let all = (1u32 << count) - 1;
+        if req.watched_sensors == 0 {
+            return Err(refusal(format_args!(
+                "an approach must watch at least one sensor"
+            )));
+        }
+        if req.watched_sensors & !all != 0 {
+            return Err(refusal(format_args!(
+                "watched sensor mask {:#x} names sensors beyond the {} configured",
+                req.watched_sensors, count
+            )));
+        }
+        let trip = req.trip_distance_m;
+        if !trip.is_finite() || trip <= 0.0 || trip > self.cfg.max_trip_distance_m {
+            return Err(refusal(format_args!(
+                "trip distance {:.1} mm is not in (0, {:.0}] mm",
+                trip * 1e3,
+                self.cfg.max_trip_distance_m * 1e3
+            )));
+        }
+        for i in 0..count as usize {
+            if req.watched_sensors & (1 << i) == 0 {
+                continue;
+            }
+            let slot = &self.sensors[i];
+            let Some(last) = slot.last else {
+                return Err(refusal(format_args!("sensor {i} has sent nothing")));
+            };
+            if now_ns.saturating_sub(slot.received_ns) > self.cfg.sensor_timeout_ns {
+                return Err(refusal(format_args!("sensor {i} is silent")));
+            }
+            if !last.status.is_trustworthy() {
+                return Err(refusal(format_args!(
+                    "sensor {i} reports {:?}",
+                    last.status
+                )));
+            }
+            if (last.distance_m as f64) < trip {
+                return Err(refusal(format_args!(
+                    "sensor {i} already reads {:.1} mm, under the trip distance",
+                    last.distance_m * 1e3
+                )));
+            }
+        }
+        Ok(())
+    }
+
+    // ---- the cyclic update -------------------------------------------------------------
+
+    /// Checks every watchdog, then advances the motion by `dt_s`, queuing the setpoint.
+    pub fn tick(&mut self, now_ns: u64, dt_s: f64) {
+        self.check_watchdogs(now_ns);
+        let Some(mut m) = self.motion else {
+            return;
+        };
+        let status = m.segment.step(dt_s);
+        self.commanded = m.segment.pose();
+        self.outbox.setpoint = Some(from_isometry(&self.commanded));
+        match status {
+            SegmentStatus::Moving => self.motion = Some(m),
+            SegmentStatus::Done => {
+                self.motion = None;
+                self.mode = ControllerMode::Holding;
+                self.completed_request_id = m.request_id;
+                self.outbox.request_done = true;
+                self.outbox.control = Some(ControlCommand::Halt);
+                self.arm_streaming_requested = false;
+            }
+        }
+    }
+
+    fn check_watchdogs(&mut self, now_ns: u64) {
+        // Supervisor heartbeat: grace after start-up is the timeout itself.
+        let heartbeat_ok = match self.heartbeat_ns {
+            Some(_) => self.heartbeat_alive(now_ns),
+            None => now_ns.saturating_sub(self.started_ns) <= self.cfg.heartbeat_timeout_ns,
+        };
+        if !heartbeat_ok && self.mode != ControllerMode::SupervisorLost {
+            if self.is_moving() {
+                self.abort(AbortCause::SupervisorLost, NO_SENSOR, f64::NAN, now_ns);
+            }
+            if self.mode != ControllerMode::Fault {
+                self.mode = ControllerMode::SupervisorLost;
+            }
+        }
+        if !self.is_moving() {
+            return;
+        }
+        if !self.arm_fresh(now_ns) {
+            self.abort(AbortCause::ArmFault, NO_SENSOR, f64::NAN, now_ns);
+            self.mode = ControllerMode::Fault;
+            return;
+        }
+        if let Some(m) = self.motion
+            && m.kind == MotionKind::Approach
+        {
+            for i in 0..self.cfg.sensor_count as usize {
+                if m.watched & (1 << i) != 0
+                    && now_ns.saturating_sub(self.sensors[i].received_ns)
+                        > self.cfg.sensor_timeout_ns
+                {
+                    self.abort(AbortCause::SensorSilent, i as u32, f64::NAN, now_ns);
+                    return;
+                }
+            }
+        }
+    }
+
+    /// Stops the arm now (quick-stop queued) and records the abort event.
+    fn abort(&mut self, cause: AbortCause, sensor: u32, distance_m: f64, now_ns: u64) {
+        let Some(m) = self.motion.take() else {
+            return;
+        };
+        self.outbox.quick_stop = Some(match cause {
+            AbortCause::Proximity => StopReason::ProximityTrip,
+            AbortCause::SensorFault | AbortCause::SensorSilent => StopReason::SensorFault,
+            AbortCause::SupervisorLost => StopReason::SupervisorLost,
+            AbortCause::ArmFault => StopReason::Requested,
+        });
+        // A quick-stop overrides any setpoint or control queued in the same call.
+        self.outbox.setpoint = None;
+        self.outbox.control = None;
+        self.arm_streaming_requested = false;
+        self.mode = ControllerMode::Aborted;
+        self.aborts += 1;
+        self.outbox.abort = Some(AbortEvent {
+            stamp: Stamp::default(),
+            request_id: m.request_id,
+            cause: cause as u32,
+            sensor,
+            distance_m,
+            tcp: from_isometry(&self.commanded),
+            detected_ns: now_ns,
+            stop_sent_ns: 0,
+        });
+        self.outbox.request_done = true;
+    }
+
+    // ---- outputs ----------------------------------------------------------------------
+
+    /// Fills the state message (everything but the stamp and the loop statistics).
+    pub fn fill_state(&self, state: &mut shm_schema::ControllerState) {
+        state.mode = self.mode as u32;
+        state.active_request_id = self.active_request_id;
+        state.completed_request_id = self.completed_request_id;
+        state.refused_request_id = self.refused_request_id;
+        state.refusal = self.refusal;
+        state.commanded_tcp = from_isometry(&self.commanded);
+        state.measured_tcp = self.measured.map(|m| from_isometry(&m)).unwrap_or_default();
+        state.commanded_speed_m_s = self.motion.map(|m| m.segment.speed_m_s()).unwrap_or(0.0);
+        state.sensor_count = self.cfg.sensor_count as u32;
+        for (out, slot) in state.sensors.iter_mut().zip(self.sensors.iter()) {
+            *out = match slot.last {
+                Some(r) => SensorReading {
+                    distance_m: r.distance_m,
+                    status: r.status as u32,
+                    received_ns: slot.received_ns,
+                    frames: slot.frames,
+                },
+                None => SensorReading {
+                    distance_m: f32::NAN,
+                    status: SensorStatus::Fault as u32,
+                    received_ns: 0,
+                    frames: 0,
+                },
+            };
+        }
+        state.aborts = self.aborts;
+    }
+}

@@ -1,0 +1,483 @@
+//! The hard loop: read → update → write at a fixed period on absolute deadlines.
+//!
+//! Each iteration drains every frame from the buses and the serial line, every heartbeat and
+//! motion request, runs [`ControllerCore::tick`], sends what the core queued, and publishes
+//! the state. Between iterations, with [`WaitStrategy::SpinPoll`], it keeps draining the
+//! sensor inputs, so a trip is turned into a quick-stop within microseconds: that is the
+//! sensor-abort path ([`HardLoop::poll_sensors`]).
+//!
+//! Real-time budget: everything here is allocated and opened in [`HardLoop::new`]; the
+//! cyclic calls do bounded work (at most [`MAX_FRAMES_PER_DRAIN`] frames per bus per call),
+//! never allocate, never lock, and never log (tests/no_alloc.rs proves the first).
+
+use crate::clock::Clock;
+use crate::config::{Resolved, WaitStrategy};
+use crate::core::{ControllerCore, Outbox};
+use crate::stats::LoopStatistics;
+use drivers::can::{CanBus, CanFrame};
+use drivers::protocol::arm_can::{ArmCanLayout, ArmReportDecoder, StopReason};
+use drivers::protocol::proximity_can::ProximityCanLayout;
+use drivers::protocol::proximity_serial::SerialFrameDecoder;
+use drivers::serial::SerialLink;
+use iceoryx2::port::notifier::Notifier;
+use iceoryx2::port::publisher::Publisher;
+use iceoryx2::port::subscriber::Subscriber;
+use iceoryx2::prelude::*;
+use shm_schema::{
+    AbortEvent, CellBus, ControllerState, Heartbeat, MotionRequest, Stamp, catalogue, wake,
+};
+use std::sync::atomic::{AtomicBool, Ordering};
+
+/// Bound on frames taken from one bus in one call, so a babbling node cannot stall the loop.
+pub const MAX_FRAMES_PER_DRAIN: usize = 256;
+/// Bound on requests and heartbeats taken per iteration.
+const MAX_MESSAGES_PER_DRAIN: usize = 32;
+
+/// Why the loop could not be built.
+#[derive(Debug, thiserror::Error)]
+pub enum LoopError {
+    #[error(transparent)]
+    Bus(#[from] shm_schema::BusError),
+    #[error(transparent)]
+    Can(#[from] drivers::can::CanError),
+    #[error(transparent)]
+    Serial(#[from] drivers::serial::SerialError),
+    #[error("configuration: {0}")]
+    Config(String),
+}
+
+/// The iceoryx2 ports of the controller.
+pub struct ControllerPorts {
+    requests: Subscriber<ipc::Service, MotionRequest, ()>,
+    heartbeats: Subscriber<ipc::Service, Heartbeat, ()>,
+    state: Publisher<ipc::Service, ControllerState, ()>,
+    aborts: Publisher<ipc::Service, AbortEvent, ()>,
+    wake: Notifier<ipc::Service>,
+    heartbeat_out: Publisher<ipc::Service, Heartbeat, ()>,
+}
+
+impl ControllerPorts {
+    pub fn open(bus: &CellBus) -> Result<Self, LoopError> {
+        Ok(Self {
+            requests: bus.subscriber(&catalogue::MOTION_REQUESTS)?,
+            heartbeats: bus.subscriber(&catalogue::SUPERVISOR_HEARTBEAT)?,
+            state: bus.publisher(&catalogue::CONTROLLER_STATE)?,
+            aborts: bus.publisher(&catalogue::ABORT_EVENTS)?,
+            wake: bus.notifier(&catalogue::CONTROLLER_WAKE)?,
+            heartbeat_out: bus.publisher(&catalogue::CONTROLLER_HEARTBEAT)?,
+        })
+    }
+}
+
+/// Counters of the I/O layer (the core counts the rest).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct IoCounters {
+    pub malformed_frames: u64,
+    pub transmit_errors: u64,
+    pub receive_errors: u64,
+    pub publish_errors: u64,
+}
+
+/// The sensor inputs: CAN, serial, or both.
+pub struct SensorInputs<B, S> {
+    pub can: Option<B>,
+    pub serial: Option<S>,
+}
+
+/// The controller with its transports and ports.
+pub struct HardLoop<B: CanBus, S: SerialLink> {
+    core: ControllerCore,
+    sensors: SensorInputs<B, S>,
+    /// `None` when the arm shares the sensor bus.
+    arm_bus: Option<B>,
+    ports: ControllerPorts,
+    proximity: ProximityCanLayout,
+    arm_layout: ArmCanLayout,
+    arm_decoder: ArmReportDecoder,
+    serial_decoder: SerialFrameDecoder,
+    serial_buf: [u8; 64],
+    pending_quick_stop: Option<StopReason>,
+    quick_stop_seq: u8,
+    control_seq: u8,
+    setpoint_seq: u8,
+    state_seq: u64,
+    abort_seq: u64,
+    heartbeat_seq: u64,
+    io: IoCounters,
+    stats: LoopStatistics,
+    last_tick_ns: u64,
+}
+
+impl<B: CanBus, S: SerialLink> HardLoop<B, S> {
+    /// Builds the loop; `arm_bus = None` means the arm is on the sensor CAN bus.
+    pub fn new(
+        cfg: Resolved,
+        sensors: SensorInputs<B, S>,
+        arm_bus: Option<B>,
+        ports: ControllerPorts,
+        realtime_flags: u32,
+        now_ns: u64,
+    ) -> Result<Self, LoopError> {
+        if arm_bus.is_none() && sensors.can.is_none() {
+            return Err(LoopError::Config("no CAN bus for the arm".into()));
+        }
+        let proximity = ProximityCanLayout {
+            base_id: cfg.sensor_can_base_id,
+            count: cfg.sensor_count,
+        };
+        proximity
+            .validate()
+            .map_err(|e| LoopError::Config(e.to_string()))?;
+        let arm_layout = ArmCanLayout {
+            base_id: cfg.arm_can_base_id,
+        };
+        arm_layout
+            .validate()
+            .map_err(|e| LoopError::Config(e.to_string()))?;
+        let period = cfg.period_ns;
+        Ok(Self {
+            core: ControllerCore::new(cfg, now_ns),
+            sensors,
+            arm_bus,
+            ports,
+            proximity,
+            arm_layout,
+            arm_decoder: ArmReportDecoder::new(arm_layout),
+            serial_decoder: SerialFrameDecoder::new(),
+            serial_buf: [0; 64],
+            pending_quick_stop: None,
+            quick_stop_seq: 0,
+            control_seq: 0,
+            setpoint_seq: 0,
+            state_seq: 0,
+            abort_seq: 0,
+            heartbeat_seq: 0,
+            io: IoCounters::default(),
+            stats: LoopStatistics::new(period, realtime_flags),
+            last_tick_ns: now_ns,
+        })
+    }
+
+    pub fn core(&self) -> &ControllerCore {
+        &self.core
+    }
+
+    pub fn io_counters(&self) -> IoCounters {
+        self.io
+    }
+
+    pub fn statistics(&self) -> shm_schema::LoopStats {
+        self.stats.snapshot()
+    }
+
+    /// Routes one CAN frame to the sensor or arm decoder.
+    fn route(&mut self, frame: &CanFrame, now_ns: u64) {
+        match self.proximity.decode(frame) {
+            Ok(Some(reading)) => return self.core.on_sensor(reading, now_ns),
+            Ok(None) => {}
+            Err(_) => {
+                self.io.malformed_frames += 1;
+                return;
+            }
+        }
+        match self.arm_decoder.decode(frame) {
+            Ok(Some(report)) => self.core.on_arm_report(report, now_ns),
+            Ok(None) => {}
+            Err(_) => self.io.malformed_frames += 1,
+        }
+    }
+
+    fn drain_can(&mut self, arm: bool, clock: &impl Clock) {
+        for _ in 0..MAX_FRAMES_PER_DRAIN {
+            let bus = if arm {
+                self.arm_bus.as_mut()
+            } else {
+                self.sensors.can.as_mut()
+            };
+            let Some(bus) = bus else { return };
+            match bus.receive() {
+                Ok(Some(frame)) => {
+                    let now = clock.now_ns();
+                    self.route(&frame, now);
+                }
+                Ok(None) => return,
+                Err(_) => {
+                    self.io.receive_errors += 1;
+                    return;
+                }
+            }
+        }
+    }
+
+    fn drain_serial(&mut self, clock: &impl Clock) {
+        let Some(link) = self.sensors.serial.as_mut() else {
+            return;
+        };
+        for _ in 0..8 {
+            let space = self.serial_decoder.space().min(self.serial_buf.len());
+            let n = match link.read(&mut self.serial_buf[..space]) {
+                Ok(n) => n,
+                Err(_) => {
+                    self.io.receive_errors += 1;
+                    return;
+                }
+            };
+            self.serial_decoder.push(&self.serial_buf[..n]);
+            let now = clock.now_ns();
+            while let Some(result) = self.serial_decoder.next_frame() {
+                match result {
+                    Ok(reading) => self.core.on_sensor(reading, now),
+                    Err(_) => self.io.malformed_frames += 1,
+                }
+            }
+            if n < space {
+                return;
+            }
+        }
+    }
+
+    /// The sensor-abort path: drain the sensor inputs and send a quick-stop at once if a
+    /// watched sensor tripped. Called continuously between iterations in spin-poll mode.
+    pub fn poll_sensors(&mut self, clock: &impl Clock) {
+        self.drain_can(false, clock);
+        self.drain_serial(clock);
+        let out = self.core.take_outbox();
+        if !out.is_empty() {
+            self.send(out, clock);
+        }
+        if self.pending_quick_stop.is_some() {
+            self.send_quick_stop(clock);
+        }
+    }
+
+    /// One iteration of the loop at time `now_ns`.
+    pub fn iterate(&mut self, now_ns: u64, clock: &impl Clock) {
+        self.drain_can(false, clock);
+        self.drain_can(true, clock);
+        self.drain_serial(clock);
+        self.drain_supervisor(clock);
+        let dt_s = (now_ns.saturating_sub(self.last_tick_ns)) as f64 * 1e-9;
+        self.last_tick_ns = now_ns;
+        let dt_s = dt_s.clamp(0.0, 4.0 * self.core.config().period_ns as f64 * 1e-9);
+        self.core.tick(now_ns, dt_s);
+        let out = self.core.take_outbox();
+        self.send(out, clock);
+        if self.pending_quick_stop.is_some() {
+            self.send_quick_stop(clock);
+        }
+        self.publish_state(now_ns);
+    }
+
+    fn drain_supervisor(&mut self, clock: &impl Clock) {
+        for _ in 0..MAX_MESSAGES_PER_DRAIN {
+            match self.ports.heartbeats.receive() {
+                Ok(Some(hb)) => {
+                    if hb.schema_fingerprint == shm_schema::SCHEMA_FINGERPRINT {
+                        self.core.on_heartbeat(clock.now_ns());
+                    }
+                }
+                Ok(None) => break,
+                Err(_) => {
+                    self.io.receive_errors += 1;
+                    break;
+                }
+            }
+        }
+        for _ in 0..MAX_MESSAGES_PER_DRAIN {
+            match self.ports.requests.receive() {
+                Ok(Some(req)) => {
+                    let req = *req.payload();
+                    self.core.on_request(&req, clock.now_ns());
+                }
+                Ok(None) => break,
+                Err(_) => {
+                    self.io.receive_errors += 1;
+                    break;
+                }
+            }
+        }
+    }
+
+    fn arm_bus_mut(&mut self) -> Option<&mut B> {
+        match self.arm_bus.as_mut() {
+            Some(b) => Some(b),
+            None => self.sensors.can.as_mut(),
+        }
+    }
+
+    fn transmit_arm(&mut self, frame: &CanFrame) -> bool {
+        let ok = match self.arm_bus_mut() {
+            Some(bus) => bus.transmit(frame).is_ok(),
+            None => false,
+        };
+        if !ok {
+            self.io.transmit_errors += 1;
+        }
+        ok
+    }
+
+    fn send_quick_stop(&mut self, clock: &impl Clock) -> Option<u64> {
+        let reason = self.pending_quick_stop?;
+        self.quick_stop_seq = self.quick_stop_seq.wrapping_add(1);
+        let Ok(frame) = self
+            .arm_layout
+            .quick_stop(reason as u8, self.quick_stop_seq)
+        else {
+            return None;
+        };
+        if self.transmit_arm(&frame) {
+            self.pending_quick_stop = None;
+            Some(clock.now_ns())
+        } else {
+            None
+        }
+    }
+
+    fn send(&mut self, out: Outbox, clock: &impl Clock) {
+        let mut stop_sent_ns = 0;
+        if let Some(reason) = out.quick_stop {
+            // Kept pending until the bus takes it: a failed transmit is retried every poll.
+            self.pending_quick_stop = Some(reason);
+            stop_sent_ns = self.send_quick_stop(clock).unwrap_or(0);
+        }
+        if let Some(command) = out.control {
+            self.control_seq = self.control_seq.wrapping_add(1);
+            if let Ok(frame) = self.arm_layout.control(command, self.control_seq) {
+                self.transmit_arm(&frame);
+            }
+        }
+        if let Some(pose) = out.setpoint
+            && self.pending_quick_stop.is_none()
+        {
+            self.setpoint_seq = self.setpoint_seq.wrapping_add(1);
+            if let Ok(frames) = self.arm_layout.setpoint(&pose, self.setpoint_seq) {
+                for f in &frames {
+                    self.transmit_arm(f);
+                }
+            }
+        }
+        if let Some(mut event) = out.abort {
+            event.stop_sent_ns = stop_sent_ns;
+            self.abort_seq += 1;
+            event.stamp = Stamp {
+                tov_ns: event.detected_ns,
+                seq: self.abort_seq,
+            };
+            if self.ports.aborts.send_copy(event).is_err() {
+                self.io.publish_errors += 1;
+            }
+            if self
+                .ports
+                .wake
+                .notify_with_custom_event_id(EventId::new(wake::ABORT))
+                .is_err()
+            {
+                self.io.publish_errors += 1;
+            }
+        }
+        if out.request_done
+            && self
+                .ports
+                .wake
+                .notify_with_custom_event_id(EventId::new(wake::REQUEST_DONE))
+                .is_err()
+        {
+            self.io.publish_errors += 1;
+        }
+    }
+
+    fn publish_state(&mut self, now_ns: u64) {
+        let malformed = self.io.malformed_frames
+            + self
+                .sensors
+                .can
+                .as_ref()
+                .map_or(0, |b| b.malformed_frames())
+            + self.arm_bus.as_ref().map_or(0, |b| b.malformed_frames());
+        self.stats
+            .set_frame_counters(malformed, self.serial_decoder.garbage_bytes());
+        self.state_seq += 1;
+        let Ok(sample) = self.ports.state.loan_uninit() else {
+            self.io.publish_errors += 1;
+            return;
+        };
+        let mut state = ControllerState {
+            stamp: Stamp {
+                tov_ns: now_ns,
+                seq: self.state_seq,
+            },
+            mode: 0,
+            active_request_id: 0,
+            completed_request_id: 0,
+            refused_request_id: 0,
+            refusal: Default::default(),
+            commanded_tcp: Default::default(),
+            measured_tcp: Default::default(),
+            commanded_speed_m_s: 0.0,
+            sensors: Default::default(),
+            sensor_count: 0,
+            aborts: 0,
+            stats: self.stats.snapshot(),
+        };
+        self.core.fill_state(&mut state);
+        if sample.write_payload(state).send().is_err() {
+            self.io.publish_errors += 1;
+        }
+        // The controller's own heartbeat rides on the state cadence, at 1/10 of it.
+        if self.state_seq % 10 == 1 {
+            self.heartbeat_seq += 1;
+            let hb = Heartbeat {
+                stamp: Stamp {
+                    tov_ns: now_ns,
+                    seq: self.heartbeat_seq,
+                },
+                role: shm_schema::ProcessRole::Controller as u32,
+                pid: std::process::id(),
+                schema_fingerprint: shm_schema::SCHEMA_FINGERPRINT,
+            };
+            if self.ports.heartbeat_out.send_copy(hb).is_err() {
+                self.io.publish_errors += 1;
+            }
+        }
+    }
+
+    /// Runs until `stop` is set: iterations on absolute deadlines, sensor polling (or sleep)
+    /// in between. On exit the arm is told to halt.
+    pub fn run(&mut self, clock: &impl Clock, stop: &AtomicBool) {
+        let period = self.core.config().period_ns;
+        let wait = self.core.config().wait;
+        let mut deadline = clock.now_ns();
+        while !stop.load(Ordering::Relaxed) {
+            let start = clock.now_ns();
+            self.iterate(start, clock);
+            let end = clock.now_ns();
+            let next = deadline + period;
+            let missed = end > next;
+            self.stats.record(deadline, start, end - start, missed);
+            deadline = next;
+            if missed {
+                // Skip the cycles we lost instead of bursting to catch up.
+                let behind = (end - deadline) / period + 1;
+                deadline += behind * period;
+            }
+            match wait {
+                WaitStrategy::SpinPoll => {
+                    while clock.now_ns() < deadline {
+                        self.poll_sensors(clock);
+                        core::hint::spin_loop();
+                    }
+                }
+                WaitStrategy::Sleep => clock.sleep_until(deadline),
+            }
+        }
+        self.shutdown(clock);
+    }
+
+    /// Stops any motion and halts the arm (used on exit).
+    pub fn shutdown(&mut self, clock: &impl Clock) {
+        self.pending_quick_stop = Some(StopReason::Requested);
+        self.send_quick_stop(clock);
+        let now = clock.now_ns();
+        self.publish_state(now);
+    }
+}

@@ -1,0 +1,73 @@
+//! Real-time set-up, done once in `main`: SCHED_FIFO, locked memory, CPU affinity.
+//! Each step reports whether it was granted; the binary warns clearly when it was not.
+
+/// What was granted (`LoopStats::realtime_flags` bits 0, 1, 2).
+#[derive(Debug, Clone)]
+pub struct RealtimeReport {
+    pub fifo: Result<i32, String>,
+    pub memory_locked: Result<(), String>,
+    pub affinity: Result<Option<usize>, String>,
+}
+
+impl RealtimeReport {
+    pub fn flags(&self) -> u32 {
+        (self.fifo.is_ok() as u32)
+            | ((self.memory_locked.is_ok() as u32) << 1)
+            | ((matches!(self.affinity, Ok(Some(_))) as u32) << 2)
+    }
+}
+
+fn errno_text() -> String {
+    std::io::Error::last_os_error().to_string()
+}
+
+/// Applies the requested real-time settings to the calling thread and process.
+pub fn apply(priority: i32, lock_memory: bool, cpu: Option<usize>) -> RealtimeReport {
+    let fifo = if priority == 0 {
+        Err("disabled in the configuration (loop.realtime_priority = 0)".to_owned())
+    } else {
+        let param = libc::sched_param {
+            sched_priority: priority,
+        };
+        // SAFETY: plain syscall on the calling thread with a valid parameter struct.
+        if unsafe { libc::sched_setscheduler(0, libc::SCHED_FIFO, &param) } == 0 {
+            Ok(priority)
+        } else {
+            Err(format!(
+                "sched_setscheduler(SCHED_FIFO, {priority}): {}",
+                errno_text()
+            ))
+        }
+    };
+    let memory_locked = if !lock_memory {
+        Err("disabled in the configuration (loop.lock_memory = false)".to_owned())
+    } else {
+        // SAFETY: mlockall takes flags only.
+        if unsafe { libc::mlockall(libc::MCL_CURRENT | libc::MCL_FUTURE) } == 0 {
+            Ok(())
+        } else {
+            Err(format!("mlockall: {}", errno_text()))
+        }
+    };
+    let affinity = match cpu {
+        None => Ok(None),
+        Some(cpu) => {
+            // SAFETY: cpu_set_t is plain data; CPU_SET indexes within its fixed size (cpu was
+            // bounded by the configuration check).
+            unsafe {
+                let mut set: libc::cpu_set_t = core::mem::zeroed();
+                libc::CPU_SET(cpu, &mut set);
+                if libc::sched_setaffinity(0, core::mem::size_of::<libc::cpu_set_t>(), &set) == 0 {
+                    Ok(Some(cpu))
+                } else {
+                    Err(format!("sched_setaffinity(cpu {cpu}): {}", errno_text()))
+                }
+            }
+        }
+    };
+    RealtimeReport {
+        fifo,
+        memory_locked,
+        affinity,
+    }
+}
