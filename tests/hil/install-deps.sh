@@ -1,0 +1,57 @@
+#!/usr/bin/env bash
+# Installs what the QEMU vcan runner (tests/hil/qemu-runner.sh) needs on Debian 12.
+# Idempotent: installs nothing when every tool is already there.
+#   qemu-system-x86  the emulator (TCG; no KVM needed)
+#   busybox-static   the guest's init, shell, insmod, ip, mount, cpio (static: no host libs in the initramfs)
+#   xz-utils         xz, to unpack vmlinux out of vmlinuz and .ko.xz modules
+#   coreutils (timeout), dpkg (dpkg-deb), apt (apt-get download) are part of every Debian base system.
+# Usage: tests/hil/install-deps.sh [--check]   (--check: report what is missing, install nothing)
+set -euo pipefail
+
+check_only=0
+[[ "${1:-}" == "--check" ]] && check_only=1
+
+# package -> a file that proves it is installed
+declare -A probe=(
+    [qemu-system-x86]=/usr/bin/qemu-system-x86_64
+    [busybox-static]=/bin/busybox
+    [xz-utils]=/usr/bin/xz
+)
+
+missing=()
+for pkg in qemu-system-x86 busybox-static xz-utils; do
+    f=${probe[$pkg]}
+    if [[ ! -x "$f" ]]; then
+        missing+=("$pkg")
+    elif [[ "$pkg" == busybox-static ]] && ! file -L "$f" 2>/dev/null | grep -q 'statically linked' \
+            && ! dpkg-query -W -f='${Status}' busybox-static 2>/dev/null | grep -q 'ok installed'; then
+        # /bin/busybox from the dynamic "busybox" package cannot run in the initramfs.
+        missing+=("$pkg")
+    fi
+done
+for tool in apt-get dpkg-deb timeout; do
+    command -v "$tool" >/dev/null || { echo "install-deps: '$tool' is missing; this script expects a Debian base system" >&2; exit 1; }
+done
+
+if ((${#missing[@]} == 0)); then
+    echo "install-deps: qemu-system-x86, busybox-static, xz-utils already installed"
+    exit 0
+fi
+if ((check_only)); then
+    echo "install-deps: missing: ${missing[*]} (run tests/hil/install-deps.sh as root)" >&2
+    exit 1
+fi
+
+sudo=()
+if ((EUID != 0)); then
+    command -v sudo >/dev/null || { echo "install-deps: need root (or sudo) to install: ${missing[*]}" >&2; exit 1; }
+    sudo=(sudo)
+fi
+echo "install-deps: installing ${missing[*]}"
+export DEBIAN_FRONTEND=noninteractive
+# Refresh the package lists when they are absent or older than a day (a fresh CI box may have none).
+if [[ -z "$(find /var/lib/apt/lists -maxdepth 1 -name '*_Packages*' -mtime -1 -print -quit 2>/dev/null)" ]]; then
+    "${sudo[@]}" apt-get update -qq
+fi
+"${sudo[@]}" apt-get install -y -qq --no-install-recommends "${missing[@]}" >/dev/null
+echo "install-deps: done"

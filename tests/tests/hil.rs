@@ -1,0 +1,333 @@
+//! Hardware-in-loop tests on SocketCAN virtual buses `vcan0` and `vcan1`.
+//!
+//! Run them with `tests/hil/run.sh`: on a host whose kernel has CAN it runs them directly
+//! (after creating vcan0/vcan1), otherwise inside a throw-away QEMU guest that has both
+//! (tests/hil/qemu-runner.sh, see tests/hil/README.md).
+//!
+//! Rules for every test in this file:
+//! - Start with `let Some(_buses) = hil::exclusive("<test name>", &["vcan0", ...]) else { return };`.
+//!   It skips the test (prints `SKIPPED: ...`) when a bus is missing, or fails it when
+//!   `MARKCELL_HIL_REQUIRED=1` (the runner and CI set that), and it holds a lock so that tests
+//!   of this binary never share the buses with each other: each test owns all traffic on them.
+//! - Open sockets with `hil::open(...)` (or the project's own `drivers::can::SocketCanBus`).
+//! - Every wait is bounded by a deadline (`hil::DEADLINE`); no test asserts on timing.
+
+use std::io;
+use std::time::Instant;
+
+use socketcan::{CanFrame, CanSocket, EmbeddedFrame, ExtendedId, Id, StandardId};
+
+/// Helpers shared by every HIL test.
+mod hil {
+    use std::io;
+    use std::sync::{Mutex, MutexGuard};
+    use std::time::{Duration, Instant};
+
+    use socketcan::{CanFrame, CanSocket, Socket};
+
+    /// The longest any single wait in these tests may take before the test fails.
+    /// Generous: the guest runs under emulation (system calls ~8x slower than the host).
+    pub const DEADLINE: Duration = Duration::from_secs(20);
+
+    /// True when a missing bus must fail the test instead of skipping it.
+    pub fn required() -> bool {
+        std::env::var("MARKCELL_HIL_REQUIRED").is_ok_and(|v| v == "1")
+    }
+
+    /// True inside the QEMU guest of tests/hil/qemu-runner.sh.
+    pub fn in_guest() -> bool {
+        std::env::var("MARKCELL_HIL_GUEST").is_ok_and(|v| v == "1")
+    }
+
+    /// Why `iface` cannot be used for CAN, or `None` when a raw CAN socket binds to it.
+    pub fn unavailable(iface: &str) -> Option<String> {
+        match CanSocket::open(iface) {
+            Ok(_) => None,
+            Err(e) => Some(e.to_string()),
+        }
+    }
+
+    /// Skips (returns `false` after printing `SKIPPED: ...`) or, with `MARKCELL_HIL_REQUIRED=1`,
+    /// fails the test when any of `ifaces` cannot be opened.
+    pub fn require_vcans(test: &str, ifaces: &[&str]) -> bool {
+        for iface in ifaces {
+            if let Some(reason) = unavailable(iface) {
+                let msg = format!("{test}: {iface} unavailable ({reason}); run tests/hil/run.sh");
+                assert!(!required(), "MARKCELL_HIL_REQUIRED=1 but {msg}");
+                println!("SKIPPED: {msg}");
+                return false;
+            }
+        }
+        true
+    }
+
+    /// A socket bound to `iface`, or `None` when the test is skipped (see [`require_vcans`]).
+    #[allow(dead_code)] // for tests that need one socket and nothing else
+    pub fn require_vcan(test: &str, iface: &str) -> Option<CanSocket> {
+        if require_vcans(test, &[iface]) {
+            Some(open(iface))
+        } else {
+            None
+        }
+    }
+
+    static BUSES: Mutex<()> = Mutex::new(());
+
+    /// Exclusive use of the vcan buses for one test (tests of a binary run in parallel
+    /// threads; frames of one test must not reach another's sockets). `None`: skip the test.
+    pub fn exclusive(test: &str, ifaces: &[&str]) -> Option<MutexGuard<'static, ()>> {
+        // A test that failed while holding the lock leaves it poisoned; the buses are still fine.
+        let guard = BUSES.lock().unwrap_or_else(|poisoned| poisoned.into_inner());
+        require_vcans(test, ifaces).then_some(guard)
+    }
+
+    /// A raw CAN socket on `iface`, panicking with the interface name on failure.
+    pub fn open(iface: &str) -> CanSocket {
+        match CanSocket::open(iface) {
+            Ok(s) => s,
+            Err(e) => panic!("cannot open a CAN socket on {iface}: {e}"),
+        }
+    }
+
+    /// Sends `frame`, retrying while the kernel's queue is full, until `deadline`.
+    pub fn send(sock: &CanSocket, frame: &CanFrame, deadline: Instant) -> io::Result<()> {
+        loop {
+            match sock.write_frame(frame) {
+                Ok(()) => return Ok(()),
+                Err(e)
+                    if matches!(e.raw_os_error(), Some(libc::ENOBUFS) | Some(libc::EAGAIN))
+                        && Instant::now() < deadline =>
+                {
+                    std::thread::sleep(Duration::from_millis(1));
+                }
+                Err(e) => return Err(e),
+            }
+        }
+    }
+
+    /// The next frame on `sock`, or an error once `deadline` has passed.
+    pub fn recv(sock: &CanSocket, deadline: Instant) -> io::Result<CanFrame> {
+        loop {
+            let left = deadline.saturating_duration_since(Instant::now());
+            if left.is_zero() {
+                return Err(io::Error::new(io::ErrorKind::TimedOut, "no frame before the deadline"));
+            }
+            match sock.read_frame_timeout(left) {
+                Err(e) if e.kind() == io::ErrorKind::Interrupted => continue,
+                other => return other,
+            }
+        }
+    }
+
+    /// Asks the kernel for a receive buffer of `bytes` (beyond `rmem_max` when the process may,
+    /// as root in the guest can); returns what the socket got.
+    pub fn grow_receive_buffer(sock: &CanSocket, bytes: usize) -> usize {
+        use std::os::fd::AsRawFd;
+        let want = libc::c_int::try_from(bytes).unwrap_or(libc::c_int::MAX);
+        let len = libc::socklen_t::try_from(std::mem::size_of::<libc::c_int>()).unwrap_or(4);
+        // SAFETY: a valid socket fd and a pointer to a live c_int of the stated length.
+        let forced = unsafe {
+            libc::setsockopt(
+                sock.as_raw_fd(),
+                libc::SOL_SOCKET,
+                libc::SO_RCVBUFFORCE,
+                (&want as *const libc::c_int).cast(),
+                len,
+            )
+        };
+        if forced != 0 {
+            let _ = sock.as_raw_socket().set_recv_buffer_size(bytes);
+        }
+        sock.as_raw_socket().recv_buffer_size().unwrap_or(0)
+    }
+}
+
+fn std_id(raw: u16) -> Id {
+    Id::Standard(StandardId::new(raw).expect("standard id fits 11 bits"))
+}
+
+fn ext_id(raw: u32) -> Id {
+    Id::Extended(ExtendedId::new(raw).expect("extended id fits 29 bits"))
+}
+
+fn frame(id: Id, data: &[u8]) -> CanFrame {
+    CanFrame::new(id, data).expect("a classic CAN data frame of at most 8 bytes")
+}
+
+fn deadline() -> Instant {
+    Instant::now() + hil::DEADLINE
+}
+
+/// Sends each frame on `tx` and checks that `rx` receives exactly it: same id, same
+/// standard/extended format, same data, nothing else in between.
+fn assert_round_trip(tx: &CanSocket, rx: &CanSocket, frames: &[CanFrame]) {
+    for sent in frames {
+        hil::send(tx, sent, deadline()).unwrap_or_else(|e| panic!("send {sent:?}: {e}"));
+        let got = hil::recv(rx, deadline()).unwrap_or_else(|e| panic!("receive {sent:?}: {e}"));
+        assert_eq!(got.id(), sent.id(), "id of {got:?} (sent {sent:?})");
+        assert_eq!(got.is_extended(), sent.is_extended(), "id format of {got:?} (sent {sent:?})");
+        assert!(!got.is_remote_frame(), "{got:?} arrived as a remote frame");
+        assert_eq!(got.data(), sent.data(), "data of {got:?} (sent {sent:?})");
+        assert_eq!(got, *sent);
+    }
+}
+
+#[test]
+fn standard_frames_arrive_exactly() {
+    let Some(_buses) = hil::exclusive("standard_frames_arrive_exactly", &["vcan0"]) else {
+        return;
+    };
+    let tx = hil::open("vcan0");
+    let rx = hil::open("vcan0");
+    assert_round_trip(
+        &tx,
+        &rx,
+        &[
+            frame(std_id(0x123), &[0xde, 0xad, 0xbe, 0xef]),
+            frame(std_id(0x000), &[]),
+            frame(std_id(0x7ff), &[0, 1, 2, 3, 4, 5, 6, 7]),
+            frame(std_id(0x555), &[0xff; 8]),
+            frame(std_id(0x001), &[0x80]),
+        ],
+    );
+}
+
+#[test]
+fn extended_frames_arrive_exactly() {
+    let Some(_buses) = hil::exclusive("extended_frames_arrive_exactly", &["vcan0"]) else {
+        return;
+    };
+    let tx = hil::open("vcan0");
+    let rx = hil::open("vcan0");
+    assert_round_trip(
+        &tx,
+        &rx,
+        &[
+            frame(ext_id(0x1abc_de0f), &[1, 2, 3, 4, 5, 6, 7, 8]),
+            frame(ext_id(0x1fff_ffff), &[]),
+            frame(ext_id(0x0000_0000), &[0x42]),
+            // Same numeric value as a standard id: the format bit must survive the trip.
+            frame(ext_id(0x0000_0123), &[0xde, 0xad, 0xbe, 0xef]),
+            frame(std_id(0x123), &[0xde, 0xad, 0xbe, 0xef]),
+        ],
+    );
+}
+
+#[test]
+fn every_socket_on_the_bus_receives_a_frame_but_not_its_sender() {
+    let Some(_buses) = hil::exclusive("every_socket_on_the_bus_receives_a_frame_but_not_its_sender", &["vcan0"])
+    else {
+        return;
+    };
+    let tx = hil::open("vcan0");
+    let rx_a = hil::open("vcan0");
+    let rx_b = hil::open("vcan0");
+    let first = frame(std_id(0x2a0), &[1]);
+    let second = frame(std_id(0x2a1), &[2]);
+    hil::send(&tx, &first, deadline()).expect("send first");
+    for rx in [&rx_a, &rx_b] {
+        assert_eq!(hil::recv(rx, deadline()).expect("first frame"), first);
+    }
+    // The sender must not read its own frame back (CAN_RAW_RECV_OWN_MSGS is off by default):
+    // after another socket's frame, that frame is the first thing the sender sees.
+    hil::send(&rx_a, &second, deadline()).expect("send second");
+    assert_eq!(hil::recv(&tx, deadline()).expect("second frame at the first sender"), second);
+    assert_eq!(hil::recv(&rx_b, deadline()).expect("second frame at rx_b"), second);
+}
+
+#[test]
+fn vcan0_and_vcan1_are_separate_buses() {
+    let Some(_buses) = hil::exclusive("vcan0_and_vcan1_are_separate_buses", &["vcan0", "vcan1"]) else {
+        return;
+    };
+    let tx0 = hil::open("vcan0");
+    let rx0 = hil::open("vcan0");
+    let tx1 = hil::open("vcan1");
+    let rx1 = hil::open("vcan1");
+    let on0 = frame(std_id(0x100), &[0, 0]);
+    let on1 = frame(std_id(0x101), &[1, 1]);
+
+    // A frame on vcan0 reaches vcan0's receiver ...
+    hil::send(&tx0, &on0, deadline()).expect("send on vcan0");
+    assert_eq!(hil::recv(&rx0, deadline()).expect("frame on vcan0"), on0);
+    // ... and not vcan1's: had it leaked, it would be queued there before this next frame.
+    // (Ordering proves absence without waiting for a timeout.)
+    hil::send(&tx1, &on1, deadline()).expect("send on vcan1");
+    assert_eq!(hil::recv(&rx1, deadline()).expect("frame on vcan1"), on1, "vcan1 saw a vcan0 frame");
+    // And the other way round.
+    let on0_again = frame(ext_id(0x100), &[0xaa]);
+    hil::send(&tx0, &on0_again, deadline()).expect("send on vcan0 again");
+    assert_eq!(hil::recv(&rx0, deadline()).expect("next frame on vcan0"), on0_again, "vcan0 saw a vcan1 frame");
+}
+
+#[test]
+fn burst_of_1000_frames_arrives_complete_and_in_order() {
+    const N: u32 = 1000;
+    const ID: u16 = 0x321;
+    let Some(_buses) = hil::exclusive("burst_of_1000_frames_arrives_complete_and_in_order", &["vcan0"]) else {
+        return;
+    };
+    let tx = hil::open("vcan0");
+    let rx = hil::open("vcan0");
+    // Room for the whole burst even if the receiving thread is not scheduled during it
+    // (a classic CAN skb takes well under 1 KiB; where the kernel caps the buffer below that,
+    // the concurrent reader below still keeps up in practice).
+    let rcvbuf = hil::grow_receive_buffer(&rx, 4 << 20);
+    let end = deadline();
+
+    let reader = std::thread::spawn(move || -> (Vec<CanFrame>, Option<io::Error>) {
+        let mut got = Vec::with_capacity(N as usize);
+        while got.len() < N as usize {
+            match hil::recv(&rx, end) {
+                Ok(f) => got.push(f),
+                Err(e) => return (got, Some(e)),
+            }
+        }
+        (got, None)
+    });
+
+    for seq in 0..N {
+        let s = seq.to_le_bytes();
+        let f = frame(std_id(ID), &[s[0], s[1], s[2], s[3], 0x5a, 0xa5, (seq % 251) as u8, 0xff]);
+        hil::send(&tx, &f, end).unwrap_or_else(|e| panic!("send frame {seq} of the burst: {e}"));
+    }
+    let (got, err) = reader.join().expect("reader thread");
+
+    for (i, f) in got.iter().enumerate() {
+        let d = f.data();
+        assert_eq!(f.id(), std_id(ID), "frame {i}: {f:?}");
+        assert_eq!(d.len(), 8, "frame {i}: {f:?}");
+        let seq = u32::from_le_bytes([d[0], d[1], d[2], d[3]]);
+        assert_eq!(
+            seq, i as u32,
+            "frame {i} of the burst carries sequence number {seq}: lost or reordered frames"
+        );
+        assert_eq!(&d[4..], &[0x5a, 0xa5, (seq % 251) as u8, 0xff], "payload of frame {i}");
+    }
+    assert!(
+        err.is_none() && got.len() == N as usize,
+        "received {} of {N} frames (receive buffer {rcvbuf} bytes): {err:?}",
+        got.len()
+    );
+}
+
+#[test]
+fn guest_matches_the_host_process_environment() {
+    // Checks the runner's plumbing; meaningful only inside its guest.
+    if !hil::in_guest() {
+        println!("SKIPPED: guest_matches_the_host_process_environment: not inside the QEMU guest");
+        return;
+    }
+    // cargo runs a test binary in its package's directory; the runner keeps that cwd.
+    let cwd = std::env::current_dir().expect("cwd");
+    assert_eq!(cwd, std::path::Path::new(env!("CARGO_MANIFEST_DIR")), "cwd in the guest");
+    // Fresh, writable /dev/shm (iceoryx2 needs it) and /tmp.
+    for dir in ["/dev/shm", "/tmp"] {
+        let p = std::path::Path::new(dir).join(format!("markcell-hil-probe-{}", std::process::id()));
+        std::fs::write(&p, b"x").unwrap_or_else(|e| panic!("{dir} not writable in the guest: {e}"));
+        std::fs::remove_file(&p).expect("remove probe");
+    }
+    // The host's / is visible, read-only beneath a throw-away overlay: writes work and vanish.
+    let exe = std::env::current_exe().expect("current_exe");
+    assert!(exe.is_file(), "test binary visible at its own path {exe:?}");
+}
