@@ -1,1 +1,24 @@
-//! perception
+//! perception: marks — object descriptions, the QR payload, the printable mark generator,
+//! the calibrated camera model, and reading a mark's 6-D pose and payload from one image.
+//!
+//! Frames: `camera` (x right, y down, z forward), `mark` (origin at the centre of the
+//! magenta square, x right and y up on the upright print, z out of the printed face),
+//! `object`. `camera_from_mark` maps mark coordinates into the camera frame. SI units inside.
+
+pub mod camera;
+pub mod cli;
+pub mod description;
+pub mod detect;
+pub mod geometry;
+pub mod mark;
+pub mod payload;
+pub mod pose;
+pub mod qr;
+pub mod reader;
+
+pub use camera::Camera;
+pub use description::ObjectDescription;
+pub use geometry::Pose;
+pub use mark::MarkDesign;
+pub use payload::MarkPayload;
+pub use reader::{FrameResult, MarkObservation, MarkReader, ReaderConfig, RejectReason, Rejection};

@@ -1,1 +1,5 @@
-//! sim
+//! sim: the virtual cell. This crate so far holds the virtual hand camera
+//! ([`camera`]) and the perception benchmark ([`bench_perception`]).
+
+pub mod bench_perception;
+pub mod camera;

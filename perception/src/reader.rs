@@ -1,0 +1,303 @@
+//! The mark reader: one image in, every mark's pose and payload out — or, for each mark
+//! that was seen but not accepted, the reason. A mark is accepted only when its band edges
+//! fit the model tightly all round, the orientation hole is unambiguous, the planar
+//! ambiguity is resolved, the code decodes, the payload passes its CRC and validation, and
+//! the payload's geometry (size, surface) agrees with the fit.
+
+use crate::camera::Camera;
+use crate::detect::{Candidate, MAGENTA_THRESHOLD, find_candidates, magenta_score};
+use crate::geometry::Pose;
+use crate::mark::{EdgeSample, HOLE_CENTRE, edge_samples};
+use crate::payload::{MarkPayload, PayloadError};
+use crate::pose::{Channel, Fit, apply_h, homography, poses_from_homography, project_mark, refine};
+use crate::qr;
+use image::RgbImage;
+use nalgebra::{Point2, Translation3};
+
+/// Tunables of the reader (defaults are what the benchmark uses).
+#[derive(Debug, Clone, Copy)]
+pub struct ReaderConfig {
+    /// Smallest magenta component considered, in half-resolution pixels.
+    pub min_component_px: usize,
+    /// Largest accepted RMS edge residual, pixels.
+    pub max_rms_px: f64,
+    /// Smallest accepted fraction of band edge samples found and fitting.
+    pub min_inlier_fraction: f64,
+    /// The second planar solution must fit this much worse (RMS ratio) unless both agree.
+    pub ambiguity_ratio: f64,
+    /// Edge samples per band side (8 sides).
+    pub edge_samples_per_side: usize,
+    /// Smallest edge gradient, grey levels per pixel.
+    pub min_edge_contrast: f64,
+}
+
+impl Default for ReaderConfig {
+    fn default() -> Self {
+        ReaderConfig {
+            min_component_px: 40,
+            max_rms_px: 0.5,
+            min_inlier_fraction: 0.85,
+            ambiguity_ratio: 1.5,
+            edge_samples_per_side: 16,
+            min_edge_contrast: 5.0,
+        }
+    }
+}
+
+/// Which planar solution was kept and why.
+#[derive(Debug, Clone)]
+pub struct Choice {
+    /// The other solution (units: metres), if it converged.
+    pub alternative: Option<Pose>,
+    pub alternative_rms_px: Option<f64>,
+    pub reason: String,
+}
+
+/// An accepted mark.
+#[derive(Debug, Clone)]
+pub struct MarkObservation {
+    pub payload: MarkPayload,
+    /// Pose of the mark in the camera frame (metres).
+    pub camera_from_mark: Pose,
+    /// Outer band corners in pixels: mark (−S/2, +S/2) [top-left, with the hole], (+,+), (+,−), (−,−).
+    pub corners_px: [[f64; 2]; 4],
+    /// RMS edge reprojection error, pixels.
+    pub reprojection_rms_px: f64,
+    pub edge_inlier_fraction: f64,
+    /// Curvature used (S / radius; 0 = flat).
+    pub kappa: f64,
+    pub qr_version: u8,
+    pub px_per_module: f64,
+    pub choice: Choice,
+}
+
+/// Why a seen mark was not accepted.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum RejectReason {
+    #[error("magenta region is not a mark band (fill ratio {0:.2})")]
+    NotABand(f64),
+    #[error("orientation hole not found or ambiguous (corner scores {0:?})")]
+    OrientationUnclear([f64; 4]),
+    #[error("no pose from the coarse corners")]
+    NoInitialPose,
+    #[error("band edges not found all round (fraction {inlier_fraction:.2}, rms {rms_px:.2} px): occluded, out of view or blurred")]
+    EdgesNotFound { inlier_fraction: f64, rms_px: f64 },
+    #[error("band edges fit poorly (rms {0:.2} px)")]
+    PoorFit(f64),
+    #[error("pose ambiguous: both planar solutions fit (rms {best:.3} vs {other:.3} px)")]
+    Ambiguous { best: f64, other: f64 },
+    #[error("QR code unreadable: {0}")]
+    Qr(#[from] qr::QrError),
+    #[error("payload rejected: {0}")]
+    Payload(#[from] PayloadError),
+    #[error("payload geometry disagrees with the image: {0}")]
+    Geometry(String),
+}
+
+/// A seen but rejected mark.
+#[derive(Debug, Clone)]
+pub struct Rejection {
+    pub centre_px: [f64; 2],
+    pub corners_px: [[f64; 2]; 4],
+    pub reason: RejectReason,
+}
+
+/// All marks of one frame.
+#[derive(Debug, Clone, Default)]
+pub struct FrameResult {
+    pub marks: Vec<MarkObservation>,
+    pub rejected: Vec<Rejection>,
+}
+
+/// The reader.
+#[derive(Debug, Clone)]
+pub struct MarkReader {
+    pub camera: Camera,
+    pub config: ReaderConfig,
+    samples: Vec<EdgeSample>,
+}
+
+fn better(a: &Fit, b: &Fit) -> bool {
+    // More of the band found wins by a clear margin; otherwise the tighter fit.
+    if (a.inlier_fraction - b.inlier_fraction).abs() > 0.05 {
+        return a.inlier_fraction > b.inlier_fraction;
+    }
+    a.rms_px < b.rms_px
+}
+
+impl MarkReader {
+    pub fn new(camera: Camera, config: ReaderConfig) -> Self {
+        let samples = edge_samples(config.edge_samples_per_side);
+        MarkReader { camera, config, samples }
+    }
+
+    /// Read every mark in an image. The image must match the camera's size.
+    pub fn read(&self, img: &RgbImage) -> FrameResult {
+        let mut res = FrameResult::default();
+        if img.width() != self.camera.width_px || img.height() != self.camera.height_px || img.width() < 16 || img.height() < 16 {
+            return res;
+        }
+        for cand in find_candidates(img, self.config.min_component_px) {
+            let corners = cand.quad.map(|p| [p.x, p.y]);
+            match self.read_candidate(img, &cand) {
+                Ok(obs) => res.marks.push(obs),
+                Err(reason) => res.rejected.push(Rejection {
+                    centre_px: [cand.centre.x, cand.centre.y],
+                    corners_px: corners,
+                    reason,
+                }),
+            }
+        }
+        res
+    }
+
+    fn orientation(&self, img: &RgbImage, quad: &[Point2<f64>; 4]) -> Result<usize, RejectReason> {
+        let src = [(-0.5, 0.5), (0.5, 0.5), (0.5, -0.5), (-0.5, -0.5)];
+        let dst = quad.map(|p| (p.x, p.y));
+        let h = homography(&src, &dst).ok_or(RejectReason::NoInitialPose)?;
+        let chans = [0usize, 1, 2].map(|c| Channel {
+            data: img.as_raw(),
+            width: img.width() as usize,
+            height: img.height() as usize,
+            channel: c,
+        });
+        let mut scores = [0.0; 4];
+        for (j, (su, sv)) in src.iter().enumerate() {
+            let (cu, cv) = (su.signum() * HOLE_CENTRE, sv.signum() * HOLE_CENTRE);
+            let mut acc = 0.0;
+            let mut n = 0.0;
+            for du in [-0.012, 0.0, 0.012] {
+                for dv in [-0.012, 0.0, 0.012] {
+                    let (x, y) = apply_h(&h, cu + du, cv + dv);
+                    let (Some(r), Some(g), Some(b)) = (chans[0].sample(x, y), chans[1].sample(x, y), chans[2].sample(x, y)) else {
+                        continue;
+                    };
+                    acc += magenta_score(r, g, b);
+                    n += 1.0;
+                }
+            }
+            scores[j] = if n > 0.0 { acc / n } else { f64::NAN };
+        }
+        if scores.iter().any(|s| !s.is_finite()) {
+            return Err(RejectReason::OrientationUnclear(scores));
+        }
+        let mut idx = [0usize, 1, 2, 3];
+        idx.sort_by(|a, b| scores[*a].partial_cmp(&scores[*b]).unwrap_or(std::cmp::Ordering::Equal));
+        let (lo, second) = (scores[idx[0]], scores[idx[1]]);
+        if lo > 0.6 * MAGENTA_THRESHOLD || second < lo + 0.5 * MAGENTA_THRESHOLD {
+            return Err(RejectReason::OrientationUnclear(scores));
+        }
+        Ok(idx[0])
+    }
+
+    fn read_candidate(&self, img: &RgbImage, cand: &Candidate) -> Result<MarkObservation, RejectReason> {
+        if !(0.12..=0.75).contains(&cand.fill_ratio) {
+            return Err(RejectReason::NotABand(cand.fill_ratio));
+        }
+        let j = self.orientation(img, &cand.quad)?;
+        let quad: [Point2<f64>; 4] = [0, 1, 2, 3].map(|i| cand.quad[(i + j) % 4]);
+        let cam = &self.camera;
+        let src = [(-0.5, 0.5), (0.5, 0.5), (0.5, -0.5), (-0.5, -0.5)];
+        let dst = quad.map(|p| cam.undistort_px(p.x, p.y));
+        let h = homography(&src, &dst).ok_or(RejectReason::NoInitialPose)?;
+        let [pa, pb] = poses_from_homography(&h).ok_or(RejectReason::NoInitialPose)?;
+        let side_px = (0..4).map(|i| (quad[i] - quad[(i + 1) % 4]).norm()).fold(f64::INFINITY, f64::min);
+        let range = (0.05 * side_px).clamp(2.0, 8.0);
+        let g = Channel {
+            data: img.as_raw(),
+            width: img.width() as usize,
+            height: img.height() as usize,
+            channel: 1,
+        };
+        let c = &self.config;
+        let fa = refine(&g, cam, &pa, 0.0, false, &self.samples, range, c.min_edge_contrast);
+        let fb = refine(&g, cam, &pb, 0.0, false, &self.samples, range, c.min_edge_contrast);
+        let good = |f: &Fit| f.inlier_fraction >= c.min_inlier_fraction && f.rms_px <= c.max_rms_px;
+        let mut fits: Vec<Fit> = [fa, fb].into_iter().flatten().collect();
+        if fits.is_empty() {
+            return Err(RejectReason::NoInitialPose);
+        }
+        // If no planar fit is tight, try the cylinder-wrapped model (curvature free).
+        if !fits.iter().any(good) {
+            let mut extra = Vec::new();
+            for f in &fits {
+                for k0 in [0.0, 1.2] {
+                    if let Some(fc) = refine(&g, cam, &f.pose, k0, true, &self.samples, range, c.min_edge_contrast) {
+                        extra.push(fc);
+                    }
+                }
+            }
+            fits.extend(extra);
+        }
+        fits.sort_by(|a, b| if better(a, b) { std::cmp::Ordering::Less } else { std::cmp::Ordering::Greater });
+        let best = fits[0].clone();
+        if best.inlier_fraction < c.min_inlier_fraction {
+            return Err(RejectReason::EdgesNotFound {
+                inlier_fraction: best.inlier_fraction,
+                rms_px: best.rms_px,
+            });
+        }
+        // The other planar-ambiguity solution: a distinct pose that fits nearly as well.
+        let other = fits[1..].iter().find(|f| (f.pose.rotation.inverse() * best.pose.rotation).angle() > 3f64.to_radians()).cloned();
+        let mut reason = "only one solution converged".to_string();
+        if let Some(o) = &other {
+            if o.inlier_fraction >= c.min_inlier_fraction && o.rms_px < c.ambiguity_ratio * best.rms_px {
+                return Err(RejectReason::Ambiguous {
+                    best: best.rms_px,
+                    other: o.rms_px,
+                });
+            }
+            reason = format!(
+                "kept the solution with {:.0}% of edges at rms {:.3} px; the other had {:.0}% at {:.3} px",
+                best.inlier_fraction * 100.0,
+                best.rms_px,
+                o.inlier_fraction * 100.0,
+                o.rms_px
+            );
+        } else if fits.len() > 1 {
+            reason = "both solutions converged to the same pose".to_string();
+        }
+        let read = qr::read(g, cam, &best.pose, best.kappa)?;
+        let payload = MarkPayload::decode(&read.bytes)?;
+        // The payload's surface fixes the curvature: refit with it and check the geometry.
+        let kappa_p = payload.surface.curvature_per_side(payload.size_m);
+        let mut fit = best.clone();
+        if (kappa_p - best.kappa).abs() > 1e-9 {
+            fit = refine(&g, cam, &best.pose, kappa_p, false, &self.samples, 3.0, c.min_edge_contrast).ok_or(RejectReason::Geometry(
+                format!("no fit with the payload's curvature {kappa_p:.3} (image suggested {:.3})", best.kappa),
+            ))?;
+        }
+        if fit.inlier_fraction < c.min_inlier_fraction {
+            return Err(RejectReason::EdgesNotFound {
+                inlier_fraction: fit.inlier_fraction,
+                rms_px: fit.rms_px,
+            });
+        }
+        if fit.rms_px > c.max_rms_px {
+            return Err(if (kappa_p - best.kappa).abs() > 0.3 {
+                RejectReason::Geometry(format!("payload curvature {kappa_p:.3} vs fitted {:.3} (rms {:.2} px)", best.kappa, fit.rms_px))
+            } else {
+                RejectReason::PoorFit(fit.rms_px)
+            });
+        }
+        let scale = |p: &Pose| Pose::from_parts(Translation3::from(p.translation.vector * payload.size_m), p.rotation);
+        let corners_px = [(-0.5, 0.5), (0.5, 0.5), (0.5, -0.5), (-0.5, -0.5)].map(|(u, v)| {
+            project_mark(cam, &fit.pose, u, v, fit.kappa).map(|p| [p.x, p.y]).unwrap_or([f64::NAN; 2])
+        });
+        Ok(MarkObservation {
+            camera_from_mark: scale(&fit.pose),
+            corners_px,
+            reprojection_rms_px: fit.rms_px,
+            edge_inlier_fraction: fit.inlier_fraction,
+            kappa: fit.kappa,
+            qr_version: read.version,
+            px_per_module: read.px_per_module,
+            choice: Choice {
+                alternative: other.as_ref().map(|o| scale(&o.pose)),
+                alternative_rms_px: other.as_ref().map(|o| o.rms_px),
+                reason,
+            },
+            payload,
+        })
+    }
+}
