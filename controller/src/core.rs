@@ -74,7 +74,7 @@ pub struct ControllerCore {
     commanded: Isometry3<f64>,
     measured: Option<Isometry3<f64>>,
     arm_state: Option<ArmState>,
-    arm_report_ns: u64,
+    arm_report_ns: Option<u64>,
     arm_streaming_requested: bool,
     heartbeat_ns: Option<u64>,
     active_request_id: u64,
@@ -104,7 +104,7 @@ impl ControllerCore {
             commanded: Isometry3::identity(),
             measured: None,
             arm_state: None,
-            arm_report_ns: 0,
+            arm_report_ns: None,
             arm_streaming_requested: false,
             heartbeat_ns: None,
             active_request_id: 0,
@@ -141,8 +141,7 @@ impl ControllerCore {
     }
 
     fn arm_fresh(&self, now_ns: u64) -> bool {
-        self.arm_report_ns != 0
-            && now_ns.saturating_sub(self.arm_report_ns) <= self.cfg.arm_feedback_timeout_ns
+        matches!(self.arm_report_ns, Some(t) if now_ns.saturating_sub(t) <= self.cfg.arm_feedback_timeout_ns)
     }
 
     // ---- inputs -------------------------------------------------------------------------
@@ -154,7 +153,7 @@ impl ControllerCore {
 
     /// An arm status or feedback frame arrived.
     pub fn on_arm_report(&mut self, report: ArmReport, now_ns: u64) {
-        self.arm_report_ns = now_ns;
+        self.arm_report_ns = Some(now_ns);
         match report {
             ArmReport::Feedback { pose } => self.measured = Some(to_isometry(&pose)),
             ArmReport::Status { state, .. } => {
