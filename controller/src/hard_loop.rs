@@ -22,6 +22,7 @@ use drivers::serial::SerialLink;
 use iceoryx2::port::notifier::Notifier;
 use iceoryx2::port::publisher::Publisher;
 use iceoryx2::port::subscriber::Subscriber;
+use iceoryx2::port::update_connections::UpdateConnections;
 use iceoryx2::prelude::*;
 use shm_schema::{
     AbortEvent, CellBus, ControllerState, Heartbeat, MotionRequest, Stamp, catalogue, wake,
@@ -30,6 +31,8 @@ use std::sync::atomic::{AtomicBool, Ordering};
 
 /// Bound on frames taken from one bus in one call, so a babbling node cannot stall the loop.
 pub const MAX_FRAMES_PER_DRAIN: usize = 256;
+/// Iterations before the loop enters its allocation-free cyclic section.
+pub const WARM_UP_ITERATIONS: u32 = 100;
 /// Bound on requests and heartbeats taken per iteration.
 const MAX_MESSAGES_PER_DRAIN: usize = 32;
 
@@ -266,6 +269,12 @@ impl<B: CanBus, S: SerialLink> HardLoop<B, S> {
             self.send_quick_stop(clock);
         }
         self.publish_state(now_ns);
+        // Connect late-joining abort subscribers now, not on the abort path (iceoryx2 would
+        // otherwise set the connection up inside the first abort's send). Cheap when nothing
+        // changed.
+        if self.ports.aborts.update_connections().is_err() {
+            self.io.publish_errors += 1;
+        }
     }
 
     fn drain_supervisor(&mut self, clock: &impl Clock) {
@@ -447,7 +456,15 @@ impl<B: CanBus, S: SerialLink> HardLoop<B, S> {
         let period = self.core.config().period_ns;
         let wait = self.core.config().wait;
         let mut deadline = clock.now_ns();
+        // The first iterations connect every port (iceoryx2 allocates for that); from then
+        // on the loop runs in a cyclic section (see `rt_alloc`).
+        let mut cyclic = None;
+        let mut iterations = 0u32;
         while !stop.load(Ordering::Relaxed) {
+            iterations = iterations.saturating_add(1);
+            if iterations == WARM_UP_ITERATIONS {
+                cyclic = Some(crate::rt_alloc::CyclicSection::enter());
+            }
             let start = clock.now_ns();
             self.iterate(start, clock);
             let end = clock.now_ns();
@@ -470,6 +487,7 @@ impl<B: CanBus, S: SerialLink> HardLoop<B, S> {
                 WaitStrategy::Sleep => clock.sleep_until(deadline),
             }
         }
+        drop(cyclic);
         self.shutdown(clock);
     }
 

@@ -13,4 +13,5 @@ pub mod geometry;
 pub mod hard_loop;
 pub mod motion;
 pub mod rt;
+pub mod rt_alloc;
 pub mod stats;

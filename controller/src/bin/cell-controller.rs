@@ -49,6 +49,9 @@ struct Args {
     sensors: Option<u8>,
 }
 
+#[global_allocator]
+static ALLOC: controller::rt_alloc::RtAllocator = controller::rt_alloc::RtAllocator;
+
 static STOP: AtomicBool = AtomicBool::new(false);
 
 extern "C" fn on_signal(_: libc::c_int) {
@@ -187,5 +190,12 @@ fn main() -> anyhow::Result<()> {
         worst_iteration_us = stats.worst_iteration_ns as f64 / 1e3,
         "controller stopped, arm halted"
     );
+    let heap = controller::rt_alloc::stats();
+    if heap.system_allocations_in_cyclic > 0 {
+        tracing::warn!(
+            count = heap.system_allocations_in_cyclic,
+            "the loop reached the system allocator (a peer joined or left mid-run?)"
+        );
+    }
     Ok(())
 }

@@ -1,0 +1,176 @@
+//! The hard loop never reaches the system allocator once it runs.
+//!
+//! The real loop, over the real transports (shared-memory virtual CAN for sensors and arm,
+//! iceoryx2 ports for the supervisor), runs thousands of iterations with traffic on every
+//! input — sensor frames, arm feedback, heartbeats, motion requests, a refused request, an
+//! approach aborted by a proximity trip, a reset — inside a `CyclicSection`, with
+//! `RtAllocator` installed. Any allocation that reaches the system heap is counted, and the
+//! count must be zero. (iceoryx2's per-sample handle is served from the allocator's
+//! pre-allocated pool: see `controller::rt_alloc`.)
+
+use controller::clock::{Clock, MonotonicClock};
+use controller::config::{ControllerConfig, WaitStrategy};
+use controller::hard_loop::{ControllerPorts, HardLoop, SensorInputs};
+use controller::rt_alloc::{self, CyclicSection, RtAllocator};
+use drivers::can::{CanBus, VirtualCanBus};
+use drivers::protocol::arm_can::{ArmCanLayout, ArmState};
+use drivers::protocol::proximity::{ProximityReading, SensorStatus};
+use drivers::protocol::proximity_can::ProximityCanLayout;
+use drivers::serial::PtyLink;
+use shm_schema::{
+    CellBus, ControllerMode, ControllerState, Heartbeat, MotionKind, MotionRequest, Pose, Stamp,
+    catalogue,
+};
+
+#[global_allocator]
+static ALLOC: RtAllocator = RtAllocator;
+
+fn pose(z: f64) -> Pose {
+    Pose {
+        translation_m: [0.4, 0.0, z],
+        rotation_xyzw: [1.0, 0.0, 0.0, 0.0],
+    }
+}
+
+#[test]
+fn the_loop_allocates_nothing_from_the_system_heap() {
+    let instance = format!("noalloc{}", std::process::id());
+    let cell = CellBus::open(&instance, "noalloc").unwrap();
+    let mut file = ControllerConfig::default();
+    file.bus.instance = instance.clone();
+    file.sensors.count = 2;
+    file.loop_.wait = WaitStrategy::Sleep;
+    let cfg = file.resolve().unwrap();
+    let clock = MonotonicClock;
+
+    let sensors_bus = VirtualCanBus::open(&cell, "sens").unwrap();
+    let arm_bus = VirtualCanBus::open(&cell, "arm").unwrap();
+    let mut sensor_node = VirtualCanBus::open(&cell, "sens").unwrap();
+    let mut arm_node = VirtualCanBus::open(&cell, "arm").unwrap();
+    let ports = ControllerPorts::open(&cell).unwrap();
+    let requests = cell
+        .publisher::<MotionRequest>(&catalogue::MOTION_REQUESTS)
+        .unwrap();
+    let heartbeats = cell
+        .publisher::<Heartbeat>(&catalogue::SUPERVISOR_HEARTBEAT)
+        .unwrap();
+    let state = cell
+        .subscriber::<ControllerState>(&catalogue::CONTROLLER_STATE)
+        .unwrap();
+    let aborts = cell
+        .subscriber::<shm_schema::AbortEvent>(&catalogue::ABORT_EVENTS)
+        .unwrap();
+
+    let mut hard_loop: HardLoop<VirtualCanBus, PtyLink> = HardLoop::new(
+        cfg,
+        SensorInputs {
+            can: Some(sensors_bus),
+            serial: None,
+        },
+        Some(arm_bus),
+        ports,
+        0,
+        clock.now_ns(),
+    )
+    .unwrap();
+
+    let proximity = ProximityCanLayout {
+        base_id: 0x180,
+        count: 2,
+    };
+    let arm = ArmCanLayout::default();
+    let mut seq = 0u8;
+    let mut distance = 0.5f32;
+    let mut request_id = 0u64;
+    let mut send_request = |kind: MotionKind, target: Pose, watched: u32| {
+        request_id += 1;
+        requests
+            .send_copy(MotionRequest {
+                stamp: Stamp::default(),
+                request_id,
+                kind: kind as u32,
+                target,
+                speed_m_s: 0.01,
+                watched_sensors: watched,
+                trip_distance_m: 0.02,
+            })
+            .unwrap();
+    };
+    let mut world =
+        |hard_loop: &mut HardLoop<VirtualCanBus, PtyLink>, distance: f32, arm_state: ArmState| {
+            seq = seq.wrapping_add(1);
+            for sensor in 0..2 {
+                let frame = proximity
+                    .encode(&ProximityReading {
+                        sensor,
+                        distance_m: distance,
+                        status: SensorStatus::Ok,
+                        seq,
+                    })
+                    .unwrap();
+                sensor_node.transmit(&frame).unwrap();
+            }
+            arm_node
+                .transmit(&arm.status(arm_state, 0, 0, 0).unwrap())
+                .unwrap();
+            for f in arm.feedback(&pose(0.3), seq).unwrap() {
+                arm_node.transmit(&f).unwrap();
+            }
+            while arm_node.receive().unwrap().is_some() {}
+            heartbeats
+                .send_copy(Heartbeat {
+                    schema_fingerprint: shm_schema::SCHEMA_FINGERPRINT,
+                    ..Heartbeat::default()
+                })
+                .unwrap();
+            let now = clock.now_ns();
+            hard_loop.iterate(now, &clock);
+            hard_loop.poll_sensors(&clock);
+            while state.receive().unwrap().is_some() {}
+            while aborts.receive().unwrap().is_some() {}
+        };
+
+    // Warm-up outside the cyclic section: ports connect (iceoryx2 allocates for that).
+    for _ in 0..50 {
+        world(&mut hard_loop, distance, ArmState::Idle);
+    }
+    let before = rt_alloc::stats();
+    let mut saw_abort = false;
+    {
+        let _cyclic = CyclicSection::enter();
+        for round in 0..4 {
+            send_request(MotionKind::MoveTo, pose(9.0), 0); // refused: outside the workspace
+            send_request(MotionKind::Approach, pose(0.2), 0b11);
+            for i in 0..500 {
+                if i == 200 + round * 10 {
+                    distance = 0.01; // trip
+                }
+                world(&mut hard_loop, distance, ArmState::Streaming);
+                if hard_loop.core().mode() == ControllerMode::Aborted {
+                    saw_abort = true;
+                    distance = 0.5;
+                    send_request(MotionKind::Reset, Pose::IDENTITY, 0);
+                }
+            }
+        }
+    }
+    let after = rt_alloc::stats();
+    assert!(saw_abort, "the scenario never tripped");
+    assert!(
+        hard_loop.core().mode() == ControllerMode::Holding
+            || hard_loop.core().mode() == ControllerMode::Approaching
+    );
+    assert_eq!(
+        after.system_allocations_in_cyclic - before.system_allocations_in_cyclic,
+        0,
+        "the hard loop reached the system allocator"
+    );
+    assert_eq!(
+        after.pool_exhausted, before.pool_exhausted,
+        "the pool ran dry"
+    );
+    println!(
+        "pool allocations served in the cyclic section: {}",
+        after.pool_allocations - before.pool_allocations
+    );
+}
