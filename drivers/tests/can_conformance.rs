@@ -5,7 +5,7 @@
 mod common;
 
 use common::{unique_instance, with_watchdog};
-use drivers::can::conformance::{self, Failure, VirtualFixture};
+use drivers::can::conformance::{self, Failure, Fixture, VirtualFixture};
 
 fn run(tag: &'static str, case: fn(&mut VirtualFixture) -> Result<(), Failure>) {
     with_watchdog(tag, move || {
@@ -85,4 +85,49 @@ fn virtual_a_dropped_endpoint_does_not_disturb_the_others() {
 #[test]
 fn virtual_whole_suite_in_one_cell() {
     run("all", conformance::run_all);
+}
+
+/// The same suite through `AnyCanBus` (static dispatch over the virtual bus).
+struct AnyFixture(VirtualFixture);
+
+impl Fixture for AnyFixture {
+    type Bus = drivers::can::AnyCanBus;
+
+    fn open(&mut self, n: usize) -> Result<Vec<Self::Bus>, String> {
+        Ok(self.0.open(n)?.into_iter().map(Into::into).collect())
+    }
+    fn join(&mut self) -> Result<Self::Bus, String> {
+        self.0.join().map(Into::into)
+    }
+    fn inject_raw(&mut self, can_id: u32, len: u8, data: [u8; 8]) -> Result<bool, String> {
+        self.0.inject_raw(can_id, len, data)
+    }
+}
+
+#[test]
+fn any_can_bus_over_the_virtual_bus_passes_the_suite() {
+    with_watchdog("any", || {
+        let mut fixture = AnyFixture(VirtualFixture::new(&unique_instance("any")).unwrap());
+        if let Err(failure) = conformance::run_all(&mut fixture) {
+            panic!("{failure}");
+        }
+    });
+}
+
+#[test]
+fn a_spec_opens_the_transport_it_names() {
+    with_watchdog("spec", || {
+        let cell = shm_schema::CellBus::open(&unique_instance("spec"), "spec").unwrap();
+        let spec: drivers::can::CanBusSpec = "cellbus".parse().unwrap();
+        assert!(matches!(
+            spec.open(&cell).unwrap(),
+            drivers::can::AnyCanBus::Virtual(_)
+        ));
+        // SocketCAN: opens in a guest with vcan0; here the error names the interface.
+        let spec: drivers::can::CanBusSpec = "vcan0".parse().unwrap();
+        match spec.open(&cell) {
+            Ok(bus) => assert!(matches!(bus, drivers::can::AnyCanBus::SocketCan(_))),
+            Err(e) => assert!(e.to_string().contains("\"vcan0\""), "{e}"),
+        }
+    });
 }
