@@ -330,11 +330,27 @@ qemu_cmd=("$qemu" -M pc -accel tcg -cpu max -smp "$smp" -m "$mem"
     -virtfs "local,path=/,mount_tag=hostroot,security_model=none,readonly=on,multidevs=remap")
 vnote "booting: ${qemu_cmd[*]}"
 
-# --foreground: stay in the caller's process group so Ctrl-C reaches QEMU.
+# The watchdog. --foreground: timeout stays in the caller's process group, so a Ctrl-C on the
+# terminal reaches QEMU too. It runs in the background so that a signal to this script
+# (Ctrl-C, or a test harness's TERM) is handled at once: passed on to timeout, which passes it
+# on to QEMU.
+interrupted=
 set +e
-timeout --foreground -k 10 "$timeout_s" "${qemu_cmd[@]}" < /dev/null
-qrc=$?
+timeout --foreground -k 10 "$timeout_s" "${qemu_cmd[@]}" < /dev/null &
+tpid=$!
+trap 'interrupted=1; kill -TERM "$tpid" 2>/dev/null' INT TERM HUP
+while :; do
+    wait "$tpid"
+    qrc=$?
+    kill -0 "$tpid" 2>/dev/null || break # still running: wait was cut short by a signal
+done
 set -e
+trap - INT TERM HUP
+
+if [[ -n "$interrupted" ]]; then
+    note "interrupted: the guest was stopped"
+    exit 130
+fi
 
 if ((qrc == 124 || qrc == 137)); then
     note "watchdog: the guest did not finish within ${timeout_s} s (MARKCELL_HIL_TIMEOUT) and was killed"
