@@ -38,17 +38,35 @@ pub enum CanBusSpecError {
         "CAN bus spec {spec:?}: virtual bus name {name:?} is invalid: use 1-{MAX_BUS_NAME_LEN} \
          characters from [A-Za-z0-9_-]"
     )]
-    InvalidVirtualName { spec: String, name: String },
+    /// The virtual bus name is not 1-15 characters from `[A-Za-z0-9_-]`.
+    InvalidVirtualName {
+        /// The whole spec as given.
+        spec: String,
+        /// The name part.
+        name: String,
+    },
     #[error(
         "CAN bus spec {spec:?}: interface name {name:?} is invalid: use 1-{MAX_IFNAME_LEN} \
          characters from [A-Za-z0-9_.-]"
     )]
-    InvalidInterfaceName { spec: String, name: String },
+    /// The interface name is not 1-15 characters from `[A-Za-z0-9_.-]`.
+    InvalidInterfaceName {
+        /// The whole spec as given.
+        spec: String,
+        /// The name part.
+        name: String,
+    },
     #[error(
         "CAN bus spec {spec:?}: unknown transport {prefix:?}: use virtual:<name> or \
          socketcan:<ifname>"
     )]
-    UnknownTransport { spec: String, prefix: String },
+    /// The part before `:` is neither `virtual` nor `socketcan`.
+    UnknownTransport {
+        /// The whole spec as given.
+        spec: String,
+        /// The part before `:`.
+        prefix: String,
+    },
 }
 
 /// Whether a bare name looks like a Linux CAN interface (`can0`, `vcan12`, `vxcan1`,
@@ -132,7 +150,9 @@ impl fmt::Display for CanBusSpec {
 /// Any of the cell's CAN transports, dispatched statically (no `Box<dyn CanBus>`).
 #[derive(Debug)]
 pub enum AnyCanBus {
+    /// A shared-memory virtual bus endpoint.
     Virtual(VirtualCanBus),
+    /// A SocketCAN socket.
     SocketCan(SocketCanBus),
 }
 

@@ -1,6 +1,6 @@
 //! CAN transports: a trait shaped like embedded-can, and its implementations.
 
-mod any;
+pub mod any;
 #[doc(hidden)]
 pub mod conformance;
 mod frame;

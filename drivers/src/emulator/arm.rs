@@ -44,12 +44,17 @@ pub struct ArmConfig {
     pub report_period_ns: u64,
     /// Longest gap between setpoints while streaming before the arm faults.
     pub watchdog_ns: u64,
+    /// TCP speed limit while streaming.
     pub max_speed_m_s: f64,
+    /// TCP acceleration limit while streaming, and the braking rate of a halt.
     pub max_accel_m_s2: f64,
     /// Braking rate of a quick-stop or a fault (category-1 stop).
     pub quick_stop_decel_m_s2: f64,
+    /// TCP angular speed limit while streaming.
     pub max_angular_speed_rad_s: f64,
+    /// TCP angular acceleration limit while streaming, and the angular braking of a halt.
     pub max_angular_accel_rad_s2: f64,
+    /// Angular braking rate of a quick-stop or a fault.
     pub quick_stop_angular_decel_rad_s2: f64,
     /// Setpoints further than this from the robot origin fault with `UNREACHABLE`.
     pub reach_m: f64,
@@ -135,8 +140,9 @@ pub struct QuickStopRecord {
     pub step_now_ns: u64,
     /// `CLOCK_MONOTONIC` when the frame was read from the bus (for latency benchmarks).
     pub rx_monotonic_ns: u64,
-    /// The frame's reason and sequence bytes.
+    /// The frame's reason byte ([`crate::protocol::arm_can::StopReason`] values).
     pub reason: u8,
+    /// The frame's sequence byte.
     pub seq: u8,
     /// The state the arm was in.
     pub state_before: ArmState,

@@ -30,26 +30,38 @@ use crate::serial::SerialError;
 /// What went wrong in an emulator; each variant names the emulated device.
 #[derive(Debug, thiserror::Error)]
 pub enum EmulatorError {
+    /// The CAN transport failed (the error names the bus).
     #[error("emulated {device}: {source}")]
     Can {
+        /// The emulated device.
         device: &'static str,
+        /// The transport's error.
         #[source]
         source: CanError,
     },
+    /// The serial transport failed (the error names the port).
     #[error("emulated {device}: {source}")]
     Serial {
+        /// The emulated device.
         device: &'static str,
+        /// The transport's error.
         #[source]
         source: SerialError,
     },
+    /// The configuration is unusable; nothing was sent.
     #[error("emulated {device}: invalid configuration: {detail}")]
     Config {
+        /// The emulated device.
         device: &'static str,
+        /// What is wrong.
         detail: String,
     },
+    /// The protocol encoder refused a value (not expected with a valid configuration).
     #[error("emulated {device}: cannot encode a frame: {detail}")]
     Encode {
+        /// The emulated device.
         device: &'static str,
+        /// The encoder's error.
         detail: String,
     },
 }
