@@ -22,3 +22,18 @@ pub use geometry::Pose;
 pub use mark::MarkDesign;
 pub use payload::MarkPayload;
 pub use reader::{FrameResult, MarkObservation, MarkReader, ReaderConfig, RejectReason, Rejection};
+
+/// The object descriptions shipped with the project (perception/objects/*.toml).
+pub mod objects {
+    pub const BOTTLE_500ML: &str = include_str!("../objects/bottle_500ml.toml");
+    pub const JUICE_250ML: &str = include_str!("../objects/juice_250ml.toml");
+    pub const FLASHLIGHT: &str = include_str!("../objects/flashlight.toml");
+    pub const TABLE: &str = include_str!("../objects/table.toml");
+    /// All of them, with their file names.
+    pub const ALL: [(&str, &str); 4] = [
+        ("bottle_500ml.toml", BOTTLE_500ML),
+        ("juice_250ml.toml", JUICE_250ML),
+        ("flashlight.toml", FLASHLIGHT),
+        ("table.toml", TABLE),
+    ];
+}

@@ -19,6 +19,11 @@ pub struct Channel<'a> {
     pub channel: usize,
 }
 
+/// `Channel::channel` value selecting the synthetic "anti-magenta" channel
+/// G − (R + B) / 2: low on the band, about 0 on white, black and grey, so the band's edges
+/// stand out and the QR modules vanish.
+pub const ANTI_MAGENTA: usize = 3;
+
 impl Channel<'_> {
     /// Bilinear sample; `None` outside the image.
     #[inline]
@@ -30,12 +35,20 @@ impl Channel<'_> {
         let y0 = (y as usize).min(self.height - 2);
         let ax = x - x0 as f64;
         let ay = y - y0 as f64;
-        let i = 3 * (y0 * self.width + x0) + self.channel;
+        let base = 3 * (y0 * self.width + x0);
         let s = 3 * self.width;
-        let p00 = self.data[i] as f64;
-        let p10 = self.data[i + 3] as f64;
-        let p01 = self.data[i + s] as f64;
-        let p11 = self.data[i + s + 3] as f64;
+        let d = self.data;
+        let at = |i: usize| -> f64 {
+            if self.channel == ANTI_MAGENTA {
+                d[i + 1] as f64 - 0.5 * (d[i] as f64 + d[i + 2] as f64)
+            } else {
+                d[i + self.channel] as f64
+            }
+        };
+        let p00 = at(base);
+        let p10 = at(base + 3);
+        let p01 = at(base + s);
+        let p11 = at(base + s + 3);
         Some((p00 * (1.0 - ax) + p10 * ax) * (1.0 - ay) + (p01 * (1.0 - ax) + p11 * ax) * ay)
     }
 }
@@ -158,14 +171,20 @@ fn search_edges(
         .iter()
         .map(|s| {
             let p0 = project_mark(cam, pose, s.u, s.v, kappa)?;
-            let eps = 0.01;
-            let p1 = project_mark(cam, pose, s.u + eps * s.nu, s.v + eps * s.nv, kappa)?;
-            let d = p1 - p0;
-            let len = d.norm();
-            if len < 1e-9 {
+            // Image normal: perpendicular to the projected edge tangent, oriented like the
+            // projected surface normal (they differ under strong perspective).
+            let eps = 0.005;
+            let pn = project_mark(cam, pose, s.u + eps * s.nu, s.v + eps * s.nv, kappa)?;
+            let pt = project_mark(cam, pose, s.u - eps * s.nv, s.v + eps * s.nu, kappa)?;
+            let t = pt - p0;
+            let tl = t.norm();
+            if tl < 1e-9 {
                 return None;
             }
-            let m = d / len;
+            let mut m = nalgebra::Vector2::new(-t.y, t.x) / tl;
+            if m.dot(&(pn - p0)) < 0.0 {
+                m = -m;
+            }
             let mut vals = Vec::with_capacity((2 * n_steps + 3) as usize);
             for k in -n_steps - 1..=n_steps + 1 {
                 let q = p0 + m * (k as f64 * step);

@@ -5,14 +5,14 @@
 //! the payload's geometry (size, surface) agrees with the fit.
 
 use crate::camera::Camera;
-use crate::detect::{Candidate, MAGENTA_THRESHOLD, find_candidates, magenta_score};
+use crate::detect::{Candidate, find_candidates};
 use crate::geometry::Pose;
 use crate::mark::{EdgeSample, HOLE_CENTRE, edge_samples};
 use crate::payload::{MarkPayload, PayloadError};
-use crate::pose::{Channel, Fit, apply_h, homography, poses_from_homography, project_mark, refine};
+use crate::pose::{ANTI_MAGENTA, Channel, Fit, homography, poses_from_homography, project_mark, refine};
 use crate::qr;
 use image::RgbImage;
-use nalgebra::{Point2, Translation3};
+use nalgebra::Translation3;
 
 /// Tunables of the reader (defaults are what the benchmark uses).
 #[derive(Debug, Clone, Copy)]
@@ -151,41 +151,39 @@ impl MarkReader {
         res
     }
 
-    fn orientation(&self, img: &RgbImage, quad: &[Point2<f64>; 4]) -> Result<usize, RejectReason> {
-        let src = [(-0.5, 0.5), (0.5, 0.5), (0.5, -0.5), (-0.5, -0.5)];
-        let dst = quad.map(|p| (p.x, p.y));
-        let h = homography(&src, &dst).ok_or(RejectReason::NoInitialPose)?;
-        let chans = [0usize, 1, 2].map(|c| Channel {
-            data: img.as_raw(),
-            width: img.width() as usize,
-            height: img.height() as usize,
-            channel: c,
-        });
-        let mut scores = [0.0; 4];
-        for (j, (su, sv)) in src.iter().enumerate() {
-            let (cu, cv) = (su.signum() * HOLE_CENTRE, sv.signum() * HOLE_CENTRE);
+    /// Which corner of the band (0 TL, 1 TR, 2 BR, 3 BL in the fit's mark frame) holds the
+    /// orientation hole, measured on the anti-magenta channel with a refined pose.
+    fn hole_corner(&self, ch: &Channel, fit: &Fit) -> Result<usize, RejectReason> {
+        let cam = &self.camera;
+        let avg = |pts: &[(f64, f64)], d: f64| -> Option<f64> {
             let mut acc = 0.0;
             let mut n = 0.0;
-            for du in [-0.012, 0.0, 0.012] {
-                for dv in [-0.012, 0.0, 0.012] {
-                    let (x, y) = apply_h(&h, cu + du, cv + dv);
-                    let (Some(r), Some(g), Some(b)) = (chans[0].sample(x, y), chans[1].sample(x, y), chans[2].sample(x, y)) else {
-                        continue;
-                    };
-                    acc += magenta_score(r, g, b);
+            for &(u, v) in pts {
+                for (du, dv) in [(0.0, 0.0), (d, 0.0), (-d, 0.0), (0.0, d), (0.0, -d)] {
+                    let p = project_mark(cam, &fit.pose, u + du, v + dv, fit.kappa)?;
+                    acc += ch.sample(p.x, p.y)?;
                     n += 1.0;
                 }
             }
-            scores[j] = if n > 0.0 { acc / n } else { f64::NAN };
+            Some(acc / n)
+        };
+        let g = 0.5 * (crate::mark::QR_HALF + crate::mark::INNER);
+        let b = 0.5 * (crate::mark::OUTER + crate::mark::INNER);
+        let unclear = |s| RejectReason::OrientationUnclear(s);
+        let white = avg(&[(0.0, g), (0.0, -g), (g, 0.0), (-g, 0.0)], 0.005).ok_or(unclear([f64::NAN; 4]))?;
+        let band = avg(&[(0.0, b), (0.0, -b), (b, 0.0), (-b, 0.0)], 0.01).ok_or(unclear([f64::NAN; 4]))?;
+        if white - band < 20.0 {
+            return Err(unclear([f64::NAN; 4]));
         }
-        if scores.iter().any(|s| !s.is_finite()) {
-            return Err(RejectReason::OrientationUnclear(scores));
+        let mut scores = [0.0; 4];
+        for (j, (su, sv)) in [(-1.0, 1.0), (1.0, 1.0), (1.0, -1.0), (-1.0, -1.0)].iter().enumerate() {
+            let v = avg(&[(su * HOLE_CENTRE, sv * HOLE_CENTRE)], 0.01).ok_or(unclear([f64::NAN; 4]))?;
+            scores[j] = (v - band) / (white - band);
         }
         let mut idx = [0usize, 1, 2, 3];
-        idx.sort_by(|a, b| scores[*a].partial_cmp(&scores[*b]).unwrap_or(std::cmp::Ordering::Equal));
-        let (lo, second) = (scores[idx[0]], scores[idx[1]]);
-        if lo > 0.6 * MAGENTA_THRESHOLD || second < lo + 0.5 * MAGENTA_THRESHOLD {
-            return Err(RejectReason::OrientationUnclear(scores));
+        idx.sort_by(|a, b| scores[*b].partial_cmp(&scores[*a]).unwrap_or(std::cmp::Ordering::Equal));
+        if scores[idx[0]] < 0.5 || scores[idx[1]] > 0.3 {
+            return Err(unclear(scores));
         }
         Ok(idx[0])
     }
@@ -194,8 +192,7 @@ impl MarkReader {
         if !(0.12..=0.75).contains(&cand.fill_ratio) {
             return Err(RejectReason::NotABand(cand.fill_ratio));
         }
-        let j = self.orientation(img, &cand.quad)?;
-        let quad: [Point2<f64>; 4] = [0, 1, 2, 3].map(|i| cand.quad[(i + j) % 4]);
+        let quad = cand.quad;
         let cam = &self.camera;
         let src = [(-0.5, 0.5), (0.5, 0.5), (0.5, -0.5), (-0.5, -0.5)];
         let dst = quad.map(|p| cam.undistort_px(p.x, p.y));
@@ -209,27 +206,59 @@ impl MarkReader {
             height: img.height() as usize,
             channel: 1,
         };
+        let e = Channel { channel: ANTI_MAGENTA, ..g };
         let c = &self.config;
-        let fa = refine(&g, cam, &pa, 0.0, false, &self.samples, range, c.min_edge_contrast);
-        let fb = refine(&g, cam, &pb, 0.0, false, &self.samples, range, c.min_edge_contrast);
+        let fa = refine(&e, cam, &pa, 0.0, false, &self.samples, range, c.min_edge_contrast);
+        let fb = refine(&e, cam, &pb, 0.0, false, &self.samples, range, c.min_edge_contrast);
         let good = |f: &Fit| f.inlier_fraction >= c.min_inlier_fraction && f.rms_px <= c.max_rms_px;
         let mut fits: Vec<Fit> = [fa, fb].into_iter().flatten().collect();
         if fits.is_empty() {
             return Err(RejectReason::NoInitialPose);
         }
-        // If no planar fit is tight, try the cylinder-wrapped model (curvature free).
-        if !fits.iter().any(good) {
-            let mut extra = Vec::new();
+        fits.sort_by(|a, b| if better(a, b) { std::cmp::Ordering::Less } else { std::cmp::Ordering::Greater });
+        if std::env::var_os("PERCEPTION_DEBUG").is_some() {
             for f in &fits {
-                for k0 in [0.0, 1.2] {
-                    if let Some(fc) = refine(&g, cam, &f.pose, k0, true, &self.samples, range, c.min_edge_contrast) {
-                        extra.push(fc);
+                eprintln!("planar fit: t {:?} rms {:.3} inl {:.2} contrast {:.1} view {:.1}", f.pose.translation.vector, f.rms_px, f.inlier_fraction, f.mean_contrast, crate::geometry::view_angle(&f.pose).to_degrees());
+            }
+            eprintln!("init A {:?} view {:.1}; B view {:.1}", pa.translation.vector, crate::geometry::view_angle(&pa).to_degrees(), crate::geometry::view_angle(&pb).to_degrees());
+        }
+        // If no planar fit is tight, fit the cylinder-wrapped model (curvature free). The
+        // cylinder axis is the mark's y axis, so try both in-plane axis assignments.
+        if !fits.iter().any(good) {
+            // The four outer corners of a wrapped mark are coplanar, at (±a, ±0.5, z0) with
+            // a = sin(k/2)/k, z0 = -(1 - cos(k/2))/k: a homography per curvature hypothesis
+            // gives a close start for each axis assignment.
+            let mut extra = Vec::new();
+            for shift in [0usize, 1] {
+                let q: [(f64, f64); 4] = [0, 1, 2, 3].map(|i| dst[(i + shift) % 4]);
+                for k0 in [0.7f64, 1.4, 2.1] {
+                    let a = (k0 / 2.0).sin() / k0;
+                    let z0 = -(1.0 - (k0 / 2.0).cos()) / k0;
+                    let src_c = [(-a, 0.5), (a, 0.5), (a, -0.5), (-a, -0.5)];
+                    let Some(hc) = homography(&src_c, &q) else { continue };
+                    let Some(sols) = poses_from_homography(&hc) else { continue };
+                    for sol in sols {
+                        let p0 = sol * Pose::translation(0.0, 0.0, -z0);
+                        if let Some(fc) = refine(&e, cam, &p0, k0, true, &self.samples, range, c.min_edge_contrast) {
+                            extra.push(fc);
+                        }
                     }
                 }
             }
             fits.extend(extra);
         }
         fits.sort_by(|a, b| if better(a, b) { std::cmp::Ordering::Less } else { std::cmp::Ordering::Greater });
+        // Turn the mark frame so the orientation hole is at the top-left corner (a wrapped
+        // mark may only turn by 180 degrees: its y axis is the cylinder axis).
+        let j = self.hole_corner(&e, &fits[0])?;
+        if fits[0].kappa.abs() > 0.05 && j % 2 == 1 {
+            return Err(RejectReason::Geometry("orientation hole says the cylinder axis is the mark's x axis".into()));
+        }
+        let alpha = [0.0, 270.0, 180.0, 90.0][j] * std::f64::consts::PI / 180.0;
+        let turn = Pose::rotation(nalgebra::Vector3::z() * alpha);
+        for f in fits.iter_mut() {
+            f.pose *= turn;
+        }
         let best = fits[0].clone();
         if best.inlier_fraction < c.min_inlier_fraction {
             return Err(RejectReason::EdgesNotFound {
@@ -263,7 +292,7 @@ impl MarkReader {
         let kappa_p = payload.surface.curvature_per_side(payload.size_m);
         let mut fit = best.clone();
         if (kappa_p - best.kappa).abs() > 1e-9 {
-            fit = refine(&g, cam, &best.pose, kappa_p, false, &self.samples, 3.0, c.min_edge_contrast).ok_or(RejectReason::Geometry(
+            fit = refine(&e, cam, &best.pose, kappa_p, false, &self.samples, 3.0, c.min_edge_contrast).ok_or(RejectReason::Geometry(
                 format!("no fit with the payload's curvature {kappa_p:.3} (image suggested {:.3})", best.kappa),
             ))?;
         }

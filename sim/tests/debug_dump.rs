@@ -1,0 +1,32 @@
+//! Debug helper (ignored): renders benchmark cases to /tmp and prints what the reader says.
+use sim::bench_perception::*;
+use sim::camera::VirtualCamera;
+
+#[test]
+#[ignore]
+fn dump_cases() {
+    let cam = bench_camera();
+    let vc = VirtualCamera::new(cam);
+    let reader = perception::MarkReader::new(cam, perception::ReaderConfig::default());
+    let (juice, _) = texture_of(perception::objects::JUICE_250ML, 0).unwrap();
+    let (bottle, _) = texture_of(perception::objects::BOTTLE_500ML, 0).unwrap();
+    let which: Vec<u64> = std::env::var("CASES").unwrap_or("0,1,2".into()).split(',').filter_map(|s| s.parse().ok()).collect();
+    let cyl = std::env::var("CYL").is_ok();
+    for i in which {
+        let case = if cyl {
+            cylinder_case(&cam, &bottle, 0.033, 2003u64.wrapping_mul(7_000_003).wrapping_add(i))
+        } else {
+            planar_case(&cam, &juice, 2003u64.wrapping_mul(1_000_003).wrapping_add(i), true)
+        };
+        let f = vc.render(&case.scene);
+        f.image.save(format!("/tmp/case_{}{i}.png", if cyl { "c" } else { "p" })).unwrap();
+        let r = reader.read(&f.image);
+        println!("case {i}: truth {:?} ppm {:.2} view {:.1}", perception::geometry::translation_mm(&f.truth[0].camera_from_mark), f.truth[0].px_per_module, f.truth[0].view_angle_rad.to_degrees());
+        for m in &r.marks {
+            println!("  mark {} t {:?} rms {:.3} inl {:.2} kappa {:.3}", m.payload.name, perception::geometry::translation_mm(&m.camera_from_mark), m.reprojection_rms_px, m.edge_inlier_fraction, m.kappa);
+        }
+        for j in &r.rejected {
+            println!("  rejected at {:?}: {} corners {:?}", j.centre_px, j.reason, j.corners_px);
+        }
+    }
+}
