@@ -74,9 +74,10 @@ mkdir -p /mnt/lower /mnt/rw /newroot
 mount -t 9p -o ro,trans=virtio,version=9p2000.L,msize=262144,cache=loose hostroot /mnt/lower \
     || fail "cannot mount the host's / over 9p (mount_tag hostroot)"
 [ -r "/mnt/lower$job/job.sh" ] || fail "job $job/job.sh not visible through the 9p share"
-hil_stdout_tty=0 hil_keep= hil_mkdirs=
+hil_stdout_tty=0 hil_keep='' hil_mkdirs=''
 # init.conf sets: hil_stdout_tty (0|1), hil_keep (directories under /tmp to keep visible),
 # hil_mkdirs (directories to create in the fresh /tmp).
+# shellcheck disable=SC1090
 . "/mnt/lower$job/init.conf" || fail "cannot read $job/init.conf"
 
 mount -t tmpfs -o mode=0755 tmpfs /mnt/rw || fail "cannot mount tmpfs for the overlay"

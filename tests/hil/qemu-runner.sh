@@ -7,7 +7,7 @@
 #
 # The guest sees the host's / read-only over 9p under a tmpfs overlay, chroots into it and runs
 # BINARY at its own path with ARGS, the current directory and the environment (see
-# hil_env_denied below), plus MARKCELL_HIL_GUEST=1. Writes vanish when the guest ends; the
+# hil_env_denied below), plus MARKCELL_HIL_GUEST=1 and MARKCELL_HIL_REQUIRED=1. Writes vanish when the guest ends; the
 # guest has loopback, vcan0 and vcan1 only. Output (stdout and stderr merged) appears on stdout.
 #
 # Exit status: the binary's; 124 when the watchdog killed the guest; 125 when the guest could
@@ -42,7 +42,8 @@ for tool in apt-get apt-cache dpkg-deb xz timeout flock sha256sum; do
     command -v "$tool" >/dev/null || die "'$tool' not found: run tests/hil/install-deps.sh"
 done
 
-cache=${MARKCELL_HIL_CACHE:-${XDG_CACHE_HOME:-$HOME/.cache}/markcell-hil}
+default_cache=${XDG_CACHE_HOME:-${HOME:+$HOME/.cache}}
+cache=${MARKCELL_HIL_CACHE:-${default_cache:-/tmp/markcell-hil-cache-$EUID}/markcell-hil}
 timeout_s=${MARKCELL_HIL_TIMEOUT:-600}
 mem=${MARKCELL_HIL_MEM:-256M}
 smp=${MARKCELL_HIL_SMP:-1}
@@ -53,8 +54,8 @@ smp=${MARKCELL_HIL_SMP:-1}
 modules_wanted=(can-dev can can-raw can-bcm can-gw can-isotp vcan vxcan
     virtio_pci 9pnet_virtio 9p overlay)
 
-mkdir -p -- "$cache"
-exec 9>"$cache/lock"
+mkdir -p -- "$cache" || die "cannot create the cache folder $cache (set MARKCELL_HIL_CACHE)"
+exec 9>"$cache/lock" || die "cannot write to the cache folder $cache (set MARKCELL_HIL_CACHE)"
 
 # Everything temporary goes into this list and is removed at exit, whatever the exit.
 tmp_paths=()
@@ -68,7 +69,7 @@ trap cleanup EXIT
 
 lists_fingerprint() {
     # shellcheck disable=SC2012
-    { ls -l --time-style=+%s /var/lib/apt/lists/ 2>/dev/null || true; echo "${MARKCELL_HIL_KERNEL_PKG:-}"; } \
+    { ls -l --time-style=+%s /var/lib/apt/lists/*_Packages* 2>/dev/null || true; echo "${MARKCELL_HIL_KERNEL_PKG:-}"; } \
         | sha256sum | cut -c1-16
 }
 
@@ -92,17 +93,30 @@ lookup_kernel() {
     echo "$pkg $ver"
 }
 
+newest_ready_kernel() {
+    local d
+    # shellcheck disable=SC2045 # newest first; the names are ours (no blanks)
+    for d in $(ls -dt "$cache"/linux-image-*/ 2>/dev/null); do
+        [[ -f "$d/ready" ]] && { echo "${d%/}"; return 0; }
+    done
+    return 1
+}
+
+use_cached_kernel() { # why
+    kdir=$(newest_ready_kernel) || return 1
+    note "$1; using the cached kernel $(basename -- "$kdir")"
+    kpkg=${kdir##*/}
+    kpkg=${kpkg%_*}
+    kver=${kdir##*_}
+}
+
 if kv=$(lookup_kernel); then
     read -r kpkg kver <<< "$kv"
     kdir="$cache/${kpkg}_${kver}"
 else
-    # No apt lists (or no network yet): use the newest kernel already in the cache.
-    kdir=$(ls -dt "$cache"/linux-image-*/ 2>/dev/null | while read -r d; do [[ -f "$d/ready" ]] && { echo "${d%/}"; break; }; done) || true
-    [[ -n "$kdir" ]] || die "cannot find the kernel package (apt-cache show linux-image-amd64 failed): run 'apt-get update' (tests/hil/install-deps.sh does)"
-    note "apt-cache lookup failed; using the cached kernel $(basename -- "$kdir")"
-    kpkg=${kdir##*/}
-    kpkg=${kpkg%_*}
-    kver=${kdir##*_}
+    # No apt lists: use the newest kernel already in the cache.
+    use_cached_kernel "apt-cache found no kernel package ${MARKCELL_HIL_KERNEL_PKG:-for linux-image-amd64}" \
+        || die "cannot find the kernel package (apt-cache show linux-image-amd64 found nothing): run 'apt-get update' (tests/hil/install-deps.sh does)"
 fi
 
 # ---------------------------------------------------------------------------------------------
@@ -132,8 +146,12 @@ build_kernel_cache() {
     note "first run for $kpkg $kver: downloading and unpacking the kernel (once per kernel version)"
     local aptopt=()
     ((EUID == 0)) && aptopt=(-o APT::Sandbox::User=root)
-    (cd -- "$tmp" && apt-get download -qq "${aptopt[@]}" "$kpkg=$kver" >/dev/null) \
-        || die "apt-get download $kpkg=$kver failed (run 'apt-get update'?)"
+    if ! (cd -- "$tmp" && apt-get download -qq "${aptopt[@]}" "$kpkg=$kver" >/dev/null); then
+        # Offline, or the lists name a version the mirror no longer has: an older cached
+        # kernel serves as well.
+        use_cached_kernel "apt-get download $kpkg=$kver failed" && return 0
+        die "apt-get download $kpkg=$kver failed (no network to the Debian mirror, or stale lists: run 'apt-get update')"
+    fi
     deb=$(ls "$tmp"/*.deb)
     root="$tmp/root"
     dpkg-deb -x "$deb" "$root" || die "dpkg-deb -x $deb failed"
@@ -168,10 +186,10 @@ build_kernel_cache() {
     }
     visit() { # depth-first: dependencies before the module
         local n=${1//-/_} out deps d
-        [[ "${state[$n]:-}" == done ]] && return 0
+        [[ "${state[$n]:-}" == "done" ]] && return 0
         [[ "${state[$n]:-}" == busy ]] && die "module dependency cycle at $n"
         if [[ -z "${file_of[$n]:-}" ]]; then
-            [[ "$builtin" == *" $n "* ]] && { state[$n]=done; return 0; }
+            [[ "$builtin" == *" $n "* ]] && { state[$n]="done"; return 0; }
             die "kernel $release has no module $n"
         fi
         state[$n]=busy
@@ -179,7 +197,7 @@ build_kernel_cache() {
         plain_ko "${file_of[$n]}" > "$out" || die "cannot decompress ${file_of[$n]}"
         deps=$(tr '\0' '\n' < "$out" | sed -n 's/^depends=//p' | head -n1)
         for d in ${deps//,/ }; do visit "$d"; done
-        state[$n]=done
+        state[$n]="done"
         order+=("$n.ko")
     }
     local m
@@ -237,6 +255,7 @@ if [[ ! -f "$initrd" ]]; then
     vnote "initramfs built: $initrd"
 fi
 flock -u 9
+exec 9>&-
 vmlinux="$kdir/vmlinux"
 
 # ---------------------------------------------------------------------------------------------
@@ -264,11 +283,12 @@ envargs=()
 while IFS= read -r -d '' kv; do
     name=${kv%%=*}
     [[ "$name" =~ ^[A-Za-z_][A-Za-z0-9_]*$ ]] || continue
-    [[ "$name" == MARKCELL_HIL_GUEST ]] && continue
+    [[ "$name" == MARKCELL_HIL_GUEST || "$name" == MARKCELL_HIL_REQUIRED ]] && continue
     hil_env_denied "$name" && continue
     envargs+=("$(q "$kv")")
 done < <(env -0)
-envargs+=("$(q MARKCELL_HIL_GUEST=1)")
+# The guest always has vcan0 and vcan1: a test that finds them missing must fail, not skip.
+envargs+=("$(q MARKCELL_HIL_GUEST=1)" "$(q MARKCELL_HIL_REQUIRED=1)")
 
 argv=("$(q "$bin")")
 for a in "$@"; do argv+=("$(q "$a")"); done
@@ -322,6 +342,7 @@ else
 fi
 append+=" hil_job=$jobdir"
 
+# shellcheck disable=SC2054 # the commas are QEMU option syntax
 qemu_cmd=("$qemu" -M pc -accel tcg -cpu max -smp "$smp" -m "$mem"
     -nodefaults -no-user-config -display none -no-reboot
     -serial stdio -serial "file:$rcfile"

@@ -25,7 +25,7 @@ created=()
 cleanup() {
     local i
     for i in "${created[@]-}"; do
-        [[ -n "$i" ]] && ip link del dev "$i" 2>/dev/null || true
+        if [[ -n "$i" ]]; then ip link del dev "$i" 2>/dev/null || true; fi
     done
 }
 trap cleanup EXIT

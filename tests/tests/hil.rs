@@ -331,3 +331,14 @@ fn guest_matches_the_host_process_environment() {
     let exe = std::env::current_exe().expect("current_exe");
     assert!(exe.is_file(), "test binary visible at its own path {exe:?}");
 }
+
+#[test]
+fn socketcan_bus_passes_the_can_conformance_suite() {
+    let Some(_buses) = hil::exclusive("socketcan_bus_passes_the_can_conformance_suite", &["vcan0"]) else {
+        return;
+    };
+    let mut fixture = drivers::can::conformance::SocketCanFixture::new("vcan0");
+    if let Err(failure) = drivers::can::conformance::run_all(&mut fixture) {
+        panic!("{failure}");
+    }
+}
