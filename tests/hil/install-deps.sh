@@ -33,12 +33,18 @@ for tool in apt-get dpkg-deb timeout; do
     command -v "$tool" >/dev/null || { echo "install-deps: '$tool' is missing; this script expects a Debian base system" >&2; exit 1; }
 done
 
-if ((${#missing[@]} == 0)); then
+# The runner looks the guest kernel up with apt-cache and fetches it with apt-get download:
+# without package lists (a freshly cleaned image) that finds nothing.
+lists_missing=0
+compgen -G '/var/lib/apt/lists/*_Packages*' >/dev/null || lists_missing=1
+
+if ((${#missing[@]} == 0 && lists_missing == 0)); then
     echo "install-deps: qemu-system-x86, busybox-static, xz-utils already installed"
     exit 0
 fi
 if ((check_only)); then
-    echo "install-deps: missing: ${missing[*]} (run tests/hil/install-deps.sh as root)" >&2
+    ((${#missing[@]} == 0)) || echo "install-deps: missing: ${missing[*]} (run tests/hil/install-deps.sh as root)" >&2
+    ((lists_missing == 0)) || echo "install-deps: no apt package lists (run apt-get update)" >&2
     exit 1
 fi
 
@@ -47,11 +53,14 @@ if ((EUID != 0)); then
     command -v sudo >/dev/null || { echo "install-deps: need root (or sudo) to install: ${missing[*]}" >&2; exit 1; }
     sudo=(sudo)
 fi
-echo "install-deps: installing ${missing[*]}"
 export DEBIAN_FRONTEND=noninteractive
 # Refresh the package lists when they are absent or older than a day (a fresh CI box may have none).
 if [[ -z "$(find /var/lib/apt/lists -maxdepth 1 -name '*_Packages*' -mtime -1 -print -quit 2>/dev/null)" ]]; then
+    echo "install-deps: apt-get update"
     "${sudo[@]}" apt-get update -qq
 fi
-"${sudo[@]}" apt-get install -y -qq --no-install-recommends "${missing[@]}" >/dev/null
+if ((${#missing[@]})); then
+    echo "install-deps: installing ${missing[*]}"
+    "${sudo[@]}" apt-get install -y -qq --no-install-recommends "${missing[@]}" >/dev/null
+fi
 echo "install-deps: done"

@@ -146,7 +146,19 @@ build_kernel_cache() {
     note "first run for $kpkg $kver: downloading and unpacking the kernel (once per kernel version)"
     local aptopt=()
     ((EUID == 0)) && aptopt=(-o APT::Sandbox::User=root)
-    if ! (cd -- "$tmp" && apt-get download -qq "${aptopt[@]}" "$kpkg=$kver" >/dev/null); then
+    download() { (cd -- "$tmp" && apt-get download -qq "${aptopt[@]}" "$kpkg=$kver" >/dev/null); }
+    if ! download && ((EUID == 0)) && [[ "${MARKCELL_HIL_APT_UPDATE:-1}" == 1 ]]; then
+        # Stale lists name a version the mirror has dropped: refresh them once and look again.
+        note "apt-get download failed; running apt-get update once"
+        rm -f -- "$cache/lookup"
+        if apt-get update -qq >/dev/null 2>&1 && kv=$(lookup_kernel); then
+            read -r kpkg kver <<< "$kv"
+            kdir="$cache/${kpkg}_${kver}"
+            [[ -f "$kdir/ready" ]] && return 0
+        fi
+        download || true
+    fi
+    if ! compgen -G "$tmp/*.deb" >/dev/null; then
         # Offline, or the lists name a version the mirror no longer has: an older cached
         # kernel serves as well.
         use_cached_kernel "apt-get download $kpkg=$kver failed" && return 0
