@@ -53,6 +53,8 @@ pub fn find_candidates(img: &RgbImage, min_pixels: usize) -> Vec<Candidate> {
     let mut out = Vec::new();
     let mut stack = Vec::new();
     let mut next = 0u32;
+    let mut row_ext = vec![(usize::MAX, usize::MAX); h];
+    let mut touched: Vec<usize> = Vec::new();
     for start in 0..w * h {
         if !mask[start] || label[start] != u32::MAX {
             continue;
@@ -63,16 +65,21 @@ pub fn find_candidates(img: &RgbImage, min_pixels: usize) -> Vec<Candidate> {
         let mut border = false;
         stack.push(start);
         label[start] = next;
-        let mut row_ext: std::collections::HashMap<usize, (usize, usize)> = std::collections::HashMap::new();
+        touched.clear();
         while let Some(i) = stack.pop() {
             count += 1;
             let (x, y) = (i % w, i / w);
             if x == 0 || y == 0 || x == w - 1 || y == h - 1 {
                 border = true;
             }
-            let e = row_ext.entry(y).or_insert((x, x));
-            e.0 = e.0.min(x);
-            e.1 = e.1.max(x);
+            let e = &mut row_ext[y];
+            if e.0 == usize::MAX {
+                *e = (x, x);
+                touched.push(y);
+            } else {
+                e.0 = e.0.min(x);
+                e.1 = e.1.max(x);
+            }
             let mut push = |j: usize| {
                 if mask[j] && label[j] == u32::MAX {
                     label[j] = next;
@@ -93,11 +100,13 @@ pub fn find_candidates(img: &RgbImage, min_pixels: usize) -> Vec<Candidate> {
             }
         }
         next += 1;
+        for &y in &touched {
+            let (a, b) = row_ext[y];
+            rows.push((y as i32, a as i32, b as i32));
+            row_ext[y] = (usize::MAX, usize::MAX);
+        }
         if count < min_pixels {
             continue;
-        }
-        for (y, (a, b)) in row_ext {
-            rows.push((y as i32, a as i32, b as i32));
         }
         let mut pts: Vec<(f64, f64)> = Vec::with_capacity(rows.len() * 2);
         for (y, a, b) in rows {

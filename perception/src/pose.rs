@@ -249,7 +249,7 @@ pub fn refine(
     let mut r = Vec::new();
     let mut r2 = Vec::new();
     let mut last_obs_count = 0;
-    for round in 0..5 {
+    for round in 0..4 {
         let found = search_edges(img, cam, &pose, kappa, samples, range, min_contrast);
         let obs: Vec<&EdgeObs> = found.iter().flatten().collect();
         last_obs_count = obs.len();
@@ -257,12 +257,12 @@ pub fn refine(
             return None;
         }
         let huber = if round == 0 { range } else { 1.0 };
-        for _ in 0..4 {
+        for _ in 0..3 {
             if !residuals(cam, &pose, kappa, &obs, &mut r) {
                 return None;
             }
-            let mut jtj = nalgebra::DMatrix::<f64>::zeros(np, np);
-            let mut jtr = nalgebra::DVector::<f64>::zeros(np);
+            let mut jtj = SMatrix::<f64, 7, 7>::zeros();
+            let mut jtr = SVector::<f64, 7>::zeros();
             let h = 1e-6;
             let mut jac = vec![[0.0f64; 7]; obs.len()];
             for k in 0..np {
@@ -290,7 +290,11 @@ pub fn refine(
                     }
                 }
             }
-            for a in 0..np {
+            for a in 0..7 {
+                if a >= np {
+                    jtj[(a, a)] = 1.0;
+                    jtr[a] = 0.0;
+                }
                 jtj[(a, a)] *= 1.0 + 1e-6;
                 jtj[(a, a)] += 1e-9;
             }

@@ -8,6 +8,9 @@ use crate::geometry::Pose;
 use crate::mark::{INNER, QR_HALF};
 use crate::pose::{Channel, project_mark};
 
+/// Unsharp-mask strengths tried in turn.
+const ATTEMPTS: [f64; 3] = [0.5, 0.0, 1.0];
+
 /// A successfully read code.
 #[derive(Debug, Clone)]
 pub struct QrRead {
@@ -57,6 +60,36 @@ impl Sampler<'_> {
     }
 }
 
+/// Sample all modules of an n-module code: one projection per module centre, then the
+/// mean of 5 samples (centre and ±0.2 module along both grid directions).
+fn sample_grid(s: &Sampler, n: usize) -> Option<Vec<f64>> {
+    let m = 2.0 * QR_HALF / n as f64;
+    let mut centres = Vec::with_capacity(n * n);
+    for row in 0..n {
+        for col in 0..n {
+            let u = -QR_HALF + (col as f64 + 0.5) * m;
+            let v = QR_HALF - (row as f64 + 0.5) * m;
+            centres.push(project_mark(s.cam, s.pose, u, v, s.kappa)?);
+        }
+    }
+    let mut out = Vec::with_capacity(n * n);
+    for row in 0..n {
+        for col in 0..n {
+            let c = centres[row * n + col];
+            let (c0, c1) = (col.saturating_sub(1), (col + 1).min(n - 1));
+            let (r0, r1) = (row.saturating_sub(1), (row + 1).min(n - 1));
+            let du = (centres[row * n + c1] - centres[row * n + c0]) / (c1 - c0) as f64 * 0.2;
+            let dv = (centres[r1 * n + col] - centres[r0 * n + col]) / (r1 - r0) as f64 * 0.2;
+            let mut acc = 0.0;
+            for p in [c, c + du, c - du, c + dv, c - dv] {
+                acc += s.img.sample(p.x, p.y)?;
+            }
+            out.push(acc / 5.0);
+        }
+    }
+    Some(out)
+}
+
 fn plane_fit(pts: &[(f64, f64, f64)]) -> Option<[f64; 3]> {
     let mut a = nalgebra::Matrix3::<f64>::zeros();
     let mut b = nalgebra::Vector3::<f64>::zeros();
@@ -93,9 +126,12 @@ pub fn read(img: Channel, cam: &Camera, pose: &Pose, kappa: f64) -> Result<QrRea
     for version in 1..=10u8 {
         let n = crate::mark::modules_of_version(version);
         let mut vals = Vec::new();
+        let m = 2.0 * QR_HALF / n as f64;
+        let c6 = -QR_HALF + 6.5 * m;
         for k in 8..n - 8 {
-            let a = s.module(n, k, 6).ok_or(QrError::OutOfImage)?;
-            let b = s.module(n, 6, k).ok_or(QrError::OutOfImage)?;
+            let t = -QR_HALF + (k as f64 + 0.5) * m;
+            let a = s.at(t, -c6).ok_or(QrError::OutOfImage)?; // row 6, column k
+            let b = s.at(c6, -t).ok_or(QrError::OutOfImage)?; // column 6, row k
             vals.push((k, a));
             vals.push((k, b));
         }
@@ -132,7 +168,7 @@ pub fn read(img: Channel, cam: &Camera, pose: &Pose, kappa: f64) -> Result<QrRea
             }
         }
         let bplane = plane_fit(&black).ok_or(QrError::NoContrast)?;
-        let mut vals = vec![0.0; n * n];
+        let vals = sample_grid(&s, n).ok_or(QrError::OutOfImage)?;
         let mut thr = vec![0.0; n * n];
         for row in 0..n {
             for col in 0..n {
@@ -143,15 +179,34 @@ pub fn read(img: Channel, cam: &Camera, pose: &Pose, kappa: f64) -> Result<QrRea
                 if w - b < 10.0 {
                     return Err(QrError::NoContrast);
                 }
-                vals[row * n + col] = s.module(n, col, row).ok_or(QrError::OutOfImage)?;
                 thr[row * n + col] = 0.5 * (w + b);
             }
         }
-        for bias in [0.0, 0.08, -0.08] {
+        let dbg = std::env::var_os("PERCEPTION_DEBUG").is_some();
+        // Blur mixes neighbouring modules: an unsharp mask on the module grid (beta) undoes
+        // part of it. Attempts are ordered by how often they succeed; a failed rqrr decode
+        // costs about a millisecond.
+        for beta in ATTEMPTS {
+            let t0 = std::time::Instant::now();
+            let sharp: Vec<f64> = (0..n * n)
+                .map(|i| {
+                    let (r, c) = (i / n, i % n);
+                    let mut acc = 0.0;
+                    let mut k = 0.0;
+                    for (dr, dc) in [(-1i64, 0i64), (1, 0), (0, -1), (0, 1)] {
+                        let (rr, cc) = (r as i64 + dr, c as i64 + dc);
+                        if rr >= 0 && cc >= 0 && (rr as usize) < n && (cc as usize) < n {
+                            acc += vals[rr as usize * n + cc as usize];
+                            k += 1.0;
+                        }
+                    }
+                    vals[i] + beta * (vals[i] - acc / k)
+                })
+                .collect();
+            let bias = 0.0;
             let grid = rqrr::SimpleGrid::from_func(n, |x, y| {
                 let i = y * n + x;
-                let w = wplane[0];
-                vals[i] < thr[i] + bias * w
+                sharp[i] < thr[i] + bias
             });
             let mut out = Vec::new();
             match rqrr::Grid::new(grid).decode_to(&mut out) {
@@ -164,7 +219,12 @@ pub fn read(img: Channel, cam: &Camera, pose: &Pose, kappa: f64) -> Result<QrRea
                         px_per_module: px,
                     });
                 }
-                Err(e) => last_err = format!("{e:?} (version {version})"),
+                Err(e) => {
+                    if dbg {
+                        eprintln!("qr decode v{version} beta {beta}: {e:?} in {:?}", t0.elapsed());
+                    }
+                    last_err = format!("{e:?} (version {version})")
+                }
             }
         }
     }

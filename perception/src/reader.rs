@@ -38,7 +38,7 @@ impl Default for ReaderConfig {
             max_rms_px: 0.5,
             min_inlier_fraction: 0.85,
             ambiguity_ratio: 1.5,
-            edge_samples_per_side: 16,
+            edge_samples_per_side: 12,
             min_edge_contrast: 5.0,
         }
     }
@@ -208,6 +208,8 @@ impl MarkReader {
         };
         let e = Channel { channel: ANTI_MAGENTA, ..g };
         let c = &self.config;
+        let dbg = std::env::var_os("PERCEPTION_DEBUG").is_some();
+        let t0 = std::time::Instant::now();
         let fa = refine(&e, cam, &pa, 0.0, false, &self.samples, range, c.min_edge_contrast);
         let fb = refine(&e, cam, &pb, 0.0, false, &self.samples, range, c.min_edge_contrast);
         let good = |f: &Fit| f.inlier_fraction >= c.min_inlier_fraction && f.rms_px <= c.max_rms_px;
@@ -216,7 +218,8 @@ impl MarkReader {
             return Err(RejectReason::NoInitialPose);
         }
         fits.sort_by(|a, b| if better(a, b) { std::cmp::Ordering::Less } else { std::cmp::Ordering::Greater });
-        if std::env::var_os("PERCEPTION_DEBUG").is_some() {
+        if dbg {
+            eprintln!("planar refines {:?}", t0.elapsed());
             for f in &fits {
                 eprintln!("planar fit: t {:?} rms {:.3} inl {:.2} contrast {:.1} view {:.1}", f.pose.translation.vector, f.rms_px, f.inlier_fraction, f.mean_contrast, crate::geometry::view_angle(&f.pose).to_degrees());
             }
@@ -228,10 +231,14 @@ impl MarkReader {
             // The four outer corners of a wrapped mark are coplanar, at (±a, ±0.5, z0) with
             // a = sin(k/2)/k, z0 = -(1 - cos(k/2))/k: a homography per curvature hypothesis
             // gives a close start for each axis assignment.
-            let mut extra = Vec::new();
-            for shift in [0usize, 1] {
-                let q: [(f64, f64); 4] = [0, 1, 2, 3].map(|i| dst[(i + shift) % 4]);
-                for k0 in [0.7f64, 1.4, 2.1] {
+            let mut extra: Vec<Fit> = Vec::new();
+            let worth_it = fits.iter().any(|f| f.inlier_fraction >= 0.3);
+            'hyp: for k0 in [1.4f64, 0.7, 2.1] {
+                if !worth_it {
+                    break;
+                }
+                for shift in [0usize, 1] {
+                    let q: [(f64, f64); 4] = [0, 1, 2, 3].map(|i| dst[(i + shift) % 4]);
                     let a = (k0 / 2.0).sin() / k0;
                     let z0 = -(1.0 - (k0 / 2.0).cos()) / k0;
                     let src_c = [(-a, 0.5), (a, 0.5), (a, -0.5), (-a, -0.5)];
@@ -240,7 +247,11 @@ impl MarkReader {
                     for sol in sols {
                         let p0 = sol * Pose::translation(0.0, 0.0, -z0);
                         if let Some(fc) = refine(&e, cam, &p0, k0, true, &self.samples, range, c.min_edge_contrast) {
+                            let done = good(&fc);
                             extra.push(fc);
+                            if done && extra.iter().filter(|f| good(f)).count() >= 2 {
+                                break 'hyp;
+                            }
                         }
                     }
                 }
@@ -286,7 +297,14 @@ impl MarkReader {
         } else if fits.len() > 1 {
             reason = "both solutions converged to the same pose".to_string();
         }
-        let read = qr::read(g, cam, &best.pose, best.kappa)?;
+        if dbg {
+            eprintln!("before qr {:?} ({} fits)", t0.elapsed(), fits.len());
+        }
+        let read = qr::read(g, cam, &best.pose, best.kappa);
+        if dbg {
+            eprintln!("after qr {:?}", t0.elapsed());
+        }
+        let read = read?;
         let payload = MarkPayload::decode(&read.bytes)?;
         // The payload's surface fixes the curvature: refit with it and check the geometry.
         let kappa_p = payload.surface.curvature_per_side(payload.size_m);

@@ -218,6 +218,19 @@ pub fn cylinder_case(cam: &Camera, tex: &Arc<MarkTexture>, radius_m: f64, seed: 
     }
 }
 
+/// CPU time consumed by the calling thread, seconds (immune to other processes on a
+/// shared machine, unlike the wall clock).
+pub fn thread_cpu_s() -> f64 {
+    let mut ts = libc::timespec { tv_sec: 0, tv_nsec: 0 };
+    // SAFETY: clock_gettime writes into the timespec we own; CLOCK_THREAD_CPUTIME_ID is
+    // supported on Linux.
+    let rc = unsafe { libc::clock_gettime(libc::CLOCK_THREAD_CPUTIME_ID, &mut ts) };
+    if rc != 0 {
+        return f64::NAN;
+    }
+    ts.tv_sec as f64 + ts.tv_nsec as f64 * 1e-9
+}
+
 /// Outcome of one frame.
 #[derive(Debug, Clone, Serialize)]
 pub struct FrameOutcome {
@@ -230,6 +243,9 @@ pub struct FrameOutcome {
     pub wrong: bool,
     pub err_mm: Option<f64>,
     pub err_deg: Option<f64>,
+    /// Wall-clock milliseconds of `MarkReader::read`.
+    pub wall_ms: f64,
+    /// Thread CPU milliseconds of `MarkReader::read`.
     pub ms: f64,
     pub reject: Option<String>,
 }
@@ -238,8 +254,10 @@ pub struct FrameOutcome {
 pub fn run_case(vc: &VirtualCamera, reader: &MarkReader, case: &Case) -> FrameOutcome {
     let frame = vc.render(&case.scene);
     let t0 = Instant::now();
+    let c0 = thread_cpu_s();
     let res = reader.read(&frame.image);
-    let ms = t0.elapsed().as_secs_f64() * 1e3;
+    let ms = (thread_cpu_s() - c0) * 1e3;
+    let wall_ms = t0.elapsed().as_secs_f64() * 1e3;
     let truth = &frame.truth[0];
     let obs = res.marks.first();
     let (mut err_mm, mut err_deg, mut wrong) = (None, None, false);
@@ -260,6 +278,7 @@ pub fn run_case(vc: &VirtualCamera, reader: &MarkReader, case: &Case) -> FrameOu
         err_mm,
         err_deg,
         ms,
+        wall_ms,
         reject: if obs.is_none() { res.rejected.first().map(|r| r.reason.to_string()) } else { None },
     }
 }
@@ -286,8 +305,10 @@ pub struct Summary {
     pub frames: usize,
     pub decoded: usize,
     pub wrong_poses: usize,
+    /// Per frame, thread CPU time of the reader (see `median_wall_ms` for wall clock).
     pub median_ms: f64,
     pub p99_ms: f64,
+    pub median_wall_ms: f64,
     pub median_err_mm: f64,
     pub median_err_deg: f64,
     pub cylinder_frames: usize,
@@ -309,6 +330,7 @@ pub fn summarise(o: &[FrameOutcome]) -> Summary {
     let planar: Vec<&FrameOutcome> = o.iter().filter(|f| !f.cylinder).collect();
     let cyl: Vec<&FrameOutcome> = o.iter().filter(|f| f.cylinder).collect();
     let mut ms: Vec<f64> = planar.iter().map(|f| f.ms).collect();
+    let mut wall: Vec<f64> = planar.iter().map(|f| f.wall_ms).collect();
     let mut e_mm: Vec<f64> = planar.iter().filter_map(|f| f.err_mm).collect();
     let mut e_deg: Vec<f64> = planar.iter().filter_map(|f| f.err_deg).collect();
     let near: Vec<&&FrameOutcome> = planar.iter().filter(|f| f.distance_mm <= 300.0).collect();
@@ -324,6 +346,7 @@ pub fn summarise(o: &[FrameOutcome]) -> Summary {
         wrong_poses: planar.iter().filter(|f| f.wrong).count(),
         median_ms: median(&mut ms),
         p99_ms: percentile(&mut ms, 0.99),
+        median_wall_ms: median(&mut wall),
         median_err_mm: median(&mut e_mm),
         median_err_deg: median(&mut e_deg),
         cylinder_frames: cyl.len(),

@@ -20,7 +20,18 @@ fn dump_cases() {
         };
         let f = vc.render(&case.scene);
         f.image.save(format!("/tmp/case_{}{i}.png", if cyl { "c" } else { "p" })).unwrap();
-        let r = reader.read(&f.image);
+        let c0 = thread_cpu_s();
+        let mut cands = Vec::new();
+        for _ in 0..20 {
+            cands = perception::detect::find_candidates(&f.image, 40);
+        }
+        let c1 = thread_cpu_s();
+        let mut r = reader.read(&f.image);
+        for _ in 0..19 {
+            r = reader.read(&f.image);
+        }
+        let c2 = thread_cpu_s();
+        println!("cpu: find_candidates {:.3} ms ({} cands), read total {:.3} ms", (c1 - c0) * 50.0, cands.len(), (c2 - c1) * 50.0);
         println!("case {i}: truth {:?} ppm {:.2} view {:.1}", perception::geometry::translation_mm(&f.truth[0].camera_from_mark), f.truth[0].px_per_module, f.truth[0].view_angle_rad.to_degrees());
         for m in &r.marks {
             println!("  mark {} t {:?} rms {:.3} inl {:.2} kappa {:.3}", m.payload.name, perception::geometry::translation_mm(&m.camera_from_mark), m.reprojection_rms_px, m.edge_inlier_fraction, m.kappa);
