@@ -1,0 +1,276 @@
+//! The command-line edge of planning: `cell plan SCENE.toml [--json]` and
+//! `cell bench plan [--json]`. The only place in planning that reads files, prints or
+//! looks at a clock.
+
+use std::hint::black_box;
+use std::io::Read;
+use std::path::PathBuf;
+use std::time::Instant;
+
+use anyhow::Context;
+
+use super::bench_scenes::random_scene;
+use super::scene::Scene;
+use super::scene_file::{MAX_SCENE_BYTES, parse_scene};
+use super::{explain, plan};
+
+/// `cell plan SCENE.toml [--json]`: plan a scene file and print the plan.
+#[derive(clap::Args, Debug, Clone)]
+pub struct PlanArgs {
+    /// Scene file (TOML, millimetres and degrees; see controller/scenes/).
+    pub scene: PathBuf,
+    /// Print the plan as JSON (with the explanation as a list of lines) instead of text.
+    #[arg(long)]
+    pub json: bool,
+}
+
+/// Reads at most [`MAX_SCENE_BYTES`] (+1 to notice more) from a file.
+fn read_bounded(path: &PathBuf) -> anyhow::Result<String> {
+    let file = std::fs::File::open(path).with_context(|| format!("opening {}", path.display()))?;
+    let mut bytes = Vec::new();
+    file.take(MAX_SCENE_BYTES as u64 + 1)
+        .read_to_end(&mut bytes)
+        .with_context(|| format!("reading {}", path.display()))?;
+    if bytes.len() > MAX_SCENE_BYTES {
+        anyhow::bail!(
+            "{}: larger than {MAX_SCENE_BYTES} bytes; not a scene file",
+            path.display()
+        );
+    }
+    String::from_utf8(bytes).with_context(|| format!("{}: not UTF-8 text", path.display()))
+}
+
+/// Runs `cell plan`.
+///
+/// # Errors
+/// The file cannot be read, or the scene is invalid (the error names the field).
+pub fn run_plan(args: &PlanArgs) -> anyhow::Result<()> {
+    let text = read_bounded(&args.scene)?;
+    let scene = parse_scene(&text).with_context(|| format!("scene {}", args.scene.display()))?;
+    let plan = plan(&scene).with_context(|| format!("planning {}", args.scene.display()))?;
+    let text = explain(&plan);
+    if args.json {
+        let mut value = serde_json::to_value(&plan)?;
+        if let Some(map) = value.as_object_mut() {
+            map.insert(
+                "explanation".to_string(),
+                serde_json::Value::Array(
+                    text.lines()
+                        .map(|l| serde_json::Value::String(l.to_string()))
+                        .collect(),
+                ),
+            );
+        }
+        println!("{}", serde_json::to_string_pretty(&value)?);
+    } else {
+        print!("{text}");
+    }
+    Ok(())
+}
+
+/// `cell bench plan [--json] [--scaling] [--svg PATH]`: time the planner on seeded random
+/// scenes, single-threaded.
+#[derive(clap::Args, Debug, Clone)]
+pub struct BenchPlanArgs {
+    /// Print `{"small_median_us", "large_median_ms"}` (plus `"scaling"` with --scaling).
+    #[arg(long)]
+    pub json: bool,
+    /// Also measure the scaling curve: 3 to 200 objects x 24 candidates.
+    #[arg(long)]
+    pub scaling: bool,
+    /// Write the scaling curve as an SVG chart to this file (implies --scaling).
+    #[arg(long)]
+    pub svg: Option<PathBuf>,
+    /// Seed of the first random scene (scene i uses seed + i).
+    #[arg(long, default_value_t = 2003)]
+    pub seed: u64,
+}
+
+/// Median, 10th and 90th percentile of samples (seconds) and their count.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Timing {
+    /// Median (s).
+    pub median_s: f64,
+    /// 10th percentile (s).
+    pub p10_s: f64,
+    /// 90th percentile (s).
+    pub p90_s: f64,
+    /// Number of timed plans.
+    pub runs: usize,
+}
+
+/// Times `plan` on `scenes`, `reps` rounds over all of them after one warm-up round.
+pub fn time_plans(scenes: &[Scene], reps: usize) -> Timing {
+    for s in scenes {
+        let _ = black_box(plan(black_box(s)));
+    }
+    let mut samples = Vec::with_capacity(scenes.len() * reps);
+    for _ in 0..reps {
+        for s in scenes {
+            let start = Instant::now();
+            let out = plan(black_box(s));
+            let elapsed = start.elapsed().as_secs_f64();
+            let _ = black_box(out);
+            samples.push(elapsed);
+        }
+    }
+    samples.sort_unstable_by(f64::total_cmp);
+    let at = |q: f64| {
+        samples
+            .get(((samples.len().saturating_sub(1)) as f64 * q).round() as usize)
+            .copied()
+            .unwrap_or(f64::NAN)
+    };
+    Timing {
+        median_s: at(0.5),
+        p10_s: at(0.1),
+        p90_s: at(0.9),
+        runs: samples.len(),
+    }
+}
+
+/// Object counts of the scaling curve (x 24 candidates).
+pub const SCALING_OBJECTS: [usize; 7] = [3, 6, 12, 25, 50, 100, 200];
+
+fn scenes(seed: u64, count: usize, objects: usize, candidates: usize) -> Vec<Scene> {
+    (0..count as u64)
+        .map(|i| random_scene(seed.wrapping_add(i), objects, candidates))
+        .collect()
+}
+
+fn svg_chart(points: &[(usize, Timing)]) -> String {
+    let (w, h, left, bottom, top, right) = (560.0, 340.0, 60.0, 40.0, 20.0, 20.0);
+    let max_x = points.iter().map(|p| p.0).max().unwrap_or(1) as f64;
+    let max_y = points.iter().map(|p| p.1.p90_s * 1e3).fold(1e-3, f64::max) * 1.1;
+    let x = |v: f64| left + (w - left - right) * v / max_x;
+    let y = |v: f64| h - bottom - (h - bottom - top) * v / max_y;
+    let mut s = format!(
+        "<svg xmlns=\"http://www.w3.org/2000/svg\" width=\"{w}\" height=\"{h}\" font-family=\"sans-serif\" font-size=\"12\">\n<rect width=\"100%\" height=\"100%\" fill=\"white\"/>\n"
+    );
+    s += &format!(
+        "<line x1=\"{left}\" y1=\"{}\" x2=\"{}\" y2=\"{}\" stroke=\"black\"/>\n<line x1=\"{left}\" y1=\"{top}\" x2=\"{left}\" y2=\"{}\" stroke=\"black\"/>\n",
+        h - bottom,
+        w - right,
+        h - bottom,
+        h - bottom
+    );
+    for i in 0..=4 {
+        let v = max_y * i as f64 / 4.0;
+        s += &format!(
+            "<text x=\"{}\" y=\"{:.1}\" text-anchor=\"end\">{v:.1}</text>\n",
+            left - 6.0,
+            y(v) + 4.0
+        );
+    }
+    for (n, _) in points {
+        s += &format!(
+            "<text x=\"{:.1}\" y=\"{}\" text-anchor=\"middle\">{n}</text>\n",
+            x(*n as f64),
+            h - bottom + 16.0
+        );
+    }
+    let line: Vec<String> = points
+        .iter()
+        .map(|(n, t)| format!("{:.1},{:.1}", x(*n as f64), y(t.median_s * 1e3)))
+        .collect();
+    s += &format!(
+        "<polyline fill=\"none\" stroke=\"#1f77b4\" stroke-width=\"2\" points=\"{}\"/>\n",
+        line.join(" ")
+    );
+    for (n, t) in points {
+        let cx = x(*n as f64);
+        s += &format!(
+            "<line x1=\"{cx:.1}\" y1=\"{:.1}\" x2=\"{cx:.1}\" y2=\"{:.1}\" stroke=\"#1f77b4\"/>\n<circle cx=\"{cx:.1}\" cy=\"{:.1}\" r=\"3\" fill=\"#1f77b4\"/>\n",
+            y(t.p10_s * 1e3),
+            y(t.p90_s * 1e3),
+            y(t.median_s * 1e3)
+        );
+    }
+    s += &format!(
+        "<text x=\"{}\" y=\"{}\" text-anchor=\"middle\">objects on the table (24 candidates each)</text>\n",
+        (left + w - right) / 2.0,
+        h - 6.0
+    );
+    s += &format!(
+        "<text x=\"14\" y=\"{}\" transform=\"rotate(-90 14 {})\" text-anchor=\"middle\">plan time, ms (median, p10–p90)</text>\n</svg>\n",
+        (top + h - bottom) / 2.0,
+        (top + h - bottom) / 2.0
+    );
+    s
+}
+
+/// Runs `cell bench plan`.
+///
+/// # Errors
+/// The SVG file cannot be written, or JSON serialisation fails.
+pub fn run_bench_plan(args: &BenchPlanArgs) -> anyhow::Result<()> {
+    let small = time_plans(&scenes(args.seed, 16, 3, 6), 400);
+    let large = time_plans(&scenes(args.seed, 8, 50, 24), 25);
+    let scaling: Vec<(usize, Timing)> = if args.scaling || args.svg.is_some() {
+        SCALING_OBJECTS
+            .iter()
+            .map(|&n| {
+                let reps = (600 / n).clamp(3, 100);
+                (n, time_plans(&scenes(args.seed, 4, n, 24), reps))
+            })
+            .collect()
+    } else {
+        Vec::new()
+    };
+    if let Some(path) = &args.svg {
+        std::fs::write(path, svg_chart(&scaling))
+            .with_context(|| format!("writing {}", path.display()))?;
+    }
+    if args.json {
+        let mut out = serde_json::json!({
+            "small_median_us": small.median_s * 1e6,
+            "large_median_ms": large.median_s * 1e3,
+        });
+        if !scaling.is_empty()
+            && let Some(map) = out.as_object_mut()
+        {
+            map.insert(
+                "scaling".to_string(),
+                scaling
+                    .iter()
+                    .map(|(n, t)| {
+                        serde_json::json!({
+                            "objects": n,
+                            "candidates": 24,
+                            "median_ms": t.median_s * 1e3,
+                            "p10_ms": t.p10_s * 1e3,
+                            "p90_ms": t.p90_s * 1e3,
+                            "runs": t.runs,
+                        })
+                    })
+                    .collect(),
+            );
+        }
+        println!("{out}");
+    } else {
+        println!(
+            "small (3 objects x 6 candidates): median {:.1} µs (p10 {:.1}, p90 {:.1}) over {} plans; target ≤ 100 µs",
+            small.median_s * 1e6,
+            small.p10_s * 1e6,
+            small.p90_s * 1e6,
+            small.runs
+        );
+        println!(
+            "large (50 objects x 24 candidates): median {:.2} ms (p10 {:.2}, p90 {:.2}) over {} plans; target ≤ 20 ms",
+            large.median_s * 1e3,
+            large.p10_s * 1e3,
+            large.p90_s * 1e3,
+            large.runs
+        );
+        for (n, t) in &scaling {
+            println!(
+                "scaling: {n:>3} objects x 24 candidates: median {:.3} ms (p10 {:.3}, p90 {:.3}) over {} plans",
+                t.median_s * 1e3,
+                t.p10_s * 1e3,
+                t.p90_s * 1e3,
+                t.runs
+            );
+        }
+    }
+    Ok(())
+}
