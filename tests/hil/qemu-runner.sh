@@ -291,21 +291,22 @@ hil_env_denied() {
     return 1
 }
 
+cwd=$(pwd -P)
 envargs=()
 while IFS= read -r -d '' kv; do
     name=${kv%%=*}
     [[ "$name" =~ ^[A-Za-z_][A-Za-z0-9_]*$ ]] || continue
-    [[ "$name" == MARKCELL_HIL_GUEST || "$name" == MARKCELL_HIL_REQUIRED ]] && continue
+    [[ "$name" == MARKCELL_HIL_GUEST || "$name" == MARKCELL_HIL_REQUIRED || "$name" == MARKCELL_HIL_HOST_CWD ]] && continue
     hil_env_denied "$name" && continue
     envargs+=("$(q "$kv")")
 done < <(env -0)
 # The guest always has vcan0 and vcan1: a test that finds them missing must fail, not skip.
-envargs+=("$(q MARKCELL_HIL_GUEST=1)" "$(q MARKCELL_HIL_REQUIRED=1)")
+# MARKCELL_HIL_HOST_CWD lets a test check that it runs where it was started.
+envargs+=("$(q MARKCELL_HIL_GUEST=1)" "$(q MARKCELL_HIL_REQUIRED=1)" "$(q "MARKCELL_HIL_HOST_CWD=$cwd")")
 
 argv=("$(q "$bin")")
 for a in "$@"; do argv+=("$(q "$a")"); done
 
-cwd=$PWD
 # Directories under /tmp (which gets a fresh tmpfs in the guest) that must stay visible.
 keep=() mkdirs=()
 add_keep() {

@@ -77,7 +77,9 @@ mod hil {
     /// threads; frames of one test must not reach another's sockets). `None`: skip the test.
     pub fn exclusive(test: &str, ifaces: &[&str]) -> Option<MutexGuard<'static, ()>> {
         // A test that failed while holding the lock leaves it poisoned; the buses are still fine.
-        let guard = BUSES.lock().unwrap_or_else(|poisoned| poisoned.into_inner());
+        let guard = BUSES
+            .lock()
+            .unwrap_or_else(|poisoned| poisoned.into_inner());
         require_vcans(test, ifaces).then_some(guard)
     }
 
@@ -110,7 +112,10 @@ mod hil {
         loop {
             let left = deadline.saturating_duration_since(Instant::now());
             if left.is_zero() {
-                return Err(io::Error::new(io::ErrorKind::TimedOut, "no frame before the deadline"));
+                return Err(io::Error::new(
+                    io::ErrorKind::TimedOut,
+                    "no frame before the deadline",
+                ));
             }
             match sock.read_frame_timeout(left) {
                 Err(e) if e.kind() == io::ErrorKind::Interrupted => continue,
@@ -165,7 +170,11 @@ fn assert_round_trip(tx: &CanSocket, rx: &CanSocket, frames: &[CanFrame]) {
         hil::send(tx, sent, deadline()).unwrap_or_else(|e| panic!("send {sent:?}: {e}"));
         let got = hil::recv(rx, deadline()).unwrap_or_else(|e| panic!("receive {sent:?}: {e}"));
         assert_eq!(got.id(), sent.id(), "id of {got:?} (sent {sent:?})");
-        assert_eq!(got.is_extended(), sent.is_extended(), "id format of {got:?} (sent {sent:?})");
+        assert_eq!(
+            got.is_extended(),
+            sent.is_extended(),
+            "id format of {got:?} (sent {sent:?})"
+        );
         assert!(!got.is_remote_frame(), "{got:?} arrived as a remote frame");
         assert_eq!(got.data(), sent.data(), "data of {got:?} (sent {sent:?})");
         assert_eq!(got, *sent);
@@ -215,8 +224,10 @@ fn extended_frames_arrive_exactly() {
 
 #[test]
 fn every_socket_on_the_bus_receives_a_frame_but_not_its_sender() {
-    let Some(_buses) = hil::exclusive("every_socket_on_the_bus_receives_a_frame_but_not_its_sender", &["vcan0"])
-    else {
+    let Some(_buses) = hil::exclusive(
+        "every_socket_on_the_bus_receives_a_frame_but_not_its_sender",
+        &["vcan0"],
+    ) else {
         return;
     };
     let tx = hil::open("vcan0");
@@ -231,13 +242,20 @@ fn every_socket_on_the_bus_receives_a_frame_but_not_its_sender() {
     // The sender must not read its own frame back (CAN_RAW_RECV_OWN_MSGS is off by default):
     // after another socket's frame, that frame is the first thing the sender sees.
     hil::send(&rx_a, &second, deadline()).expect("send second");
-    assert_eq!(hil::recv(&tx, deadline()).expect("second frame at the first sender"), second);
-    assert_eq!(hil::recv(&rx_b, deadline()).expect("second frame at rx_b"), second);
+    assert_eq!(
+        hil::recv(&tx, deadline()).expect("second frame at the first sender"),
+        second
+    );
+    assert_eq!(
+        hil::recv(&rx_b, deadline()).expect("second frame at rx_b"),
+        second
+    );
 }
 
 #[test]
 fn vcan0_and_vcan1_are_separate_buses() {
-    let Some(_buses) = hil::exclusive("vcan0_and_vcan1_are_separate_buses", &["vcan0", "vcan1"]) else {
+    let Some(_buses) = hil::exclusive("vcan0_and_vcan1_are_separate_buses", &["vcan0", "vcan1"])
+    else {
         return;
     };
     let tx0 = hil::open("vcan0");
@@ -253,18 +271,29 @@ fn vcan0_and_vcan1_are_separate_buses() {
     // ... and not vcan1's: had it leaked, it would be queued there before this next frame.
     // (Ordering proves absence without waiting for a timeout.)
     hil::send(&tx1, &on1, deadline()).expect("send on vcan1");
-    assert_eq!(hil::recv(&rx1, deadline()).expect("frame on vcan1"), on1, "vcan1 saw a vcan0 frame");
+    assert_eq!(
+        hil::recv(&rx1, deadline()).expect("frame on vcan1"),
+        on1,
+        "vcan1 saw a vcan0 frame"
+    );
     // And the other way round.
     let on0_again = frame(ext_id(0x100), &[0xaa]);
     hil::send(&tx0, &on0_again, deadline()).expect("send on vcan0 again");
-    assert_eq!(hil::recv(&rx0, deadline()).expect("next frame on vcan0"), on0_again, "vcan0 saw a vcan1 frame");
+    assert_eq!(
+        hil::recv(&rx0, deadline()).expect("next frame on vcan0"),
+        on0_again,
+        "vcan0 saw a vcan1 frame"
+    );
 }
 
 #[test]
 fn burst_of_1000_frames_arrives_complete_and_in_order() {
     const N: u32 = 1000;
     const ID: u16 = 0x321;
-    let Some(_buses) = hil::exclusive("burst_of_1000_frames_arrives_complete_and_in_order", &["vcan0"]) else {
+    let Some(_buses) = hil::exclusive(
+        "burst_of_1000_frames_arrives_complete_and_in_order",
+        &["vcan0"],
+    ) else {
         return;
     };
     let tx = hil::open("vcan0");
@@ -288,7 +317,10 @@ fn burst_of_1000_frames_arrives_complete_and_in_order() {
 
     for seq in 0..N {
         let s = seq.to_le_bytes();
-        let f = frame(std_id(ID), &[s[0], s[1], s[2], s[3], 0x5a, 0xa5, (seq % 251) as u8, 0xff]);
+        let f = frame(
+            std_id(ID),
+            &[s[0], s[1], s[2], s[3], 0x5a, 0xa5, (seq % 251) as u8, 0xff],
+        );
         hil::send(&tx, &f, end).unwrap_or_else(|e| panic!("send frame {seq} of the burst: {e}"));
     }
     let (got, err) = reader.join().expect("reader thread");
@@ -302,7 +334,11 @@ fn burst_of_1000_frames_arrives_complete_and_in_order() {
             seq, i as u32,
             "frame {i} of the burst carries sequence number {seq}: lost or reordered frames"
         );
-        assert_eq!(&d[4..], &[0x5a, 0xa5, (seq % 251) as u8, 0xff], "payload of frame {i}");
+        assert_eq!(
+            &d[4..],
+            &[0x5a, 0xa5, (seq % 251) as u8, 0xff],
+            "payload of frame {i}"
+        );
     }
     assert!(
         err.is_none() && got.len() == N as usize,
@@ -318,12 +354,16 @@ fn guest_matches_the_host_process_environment() {
         println!("SKIPPED: guest_matches_the_host_process_environment: not inside the QEMU guest");
         return;
     }
-    // cargo runs a test binary in its package's directory; the runner keeps that cwd.
+    // The runner starts the binary in the directory it was started in on the host
+    // (cargo: the package's directory) and says which that was.
     let cwd = std::env::current_dir().expect("cwd");
-    assert_eq!(cwd, std::path::Path::new(env!("CARGO_MANIFEST_DIR")), "cwd in the guest");
+    let host_cwd =
+        std::env::var_os("MARKCELL_HIL_HOST_CWD").expect("MARKCELL_HIL_HOST_CWD set by the runner");
+    assert_eq!(cwd, std::path::Path::new(&host_cwd), "cwd in the guest");
     // Fresh, writable /dev/shm (iceoryx2 needs it) and /tmp.
     for dir in ["/dev/shm", "/tmp"] {
-        let p = std::path::Path::new(dir).join(format!("markcell-hil-probe-{}", std::process::id()));
+        let p =
+            std::path::Path::new(dir).join(format!("markcell-hil-probe-{}", std::process::id()));
         std::fs::write(&p, b"x").unwrap_or_else(|e| panic!("{dir} not writable in the guest: {e}"));
         std::fs::remove_file(&p).expect("remove probe");
     }
@@ -334,7 +374,8 @@ fn guest_matches_the_host_process_environment() {
 
 #[test]
 fn socketcan_bus_passes_the_can_conformance_suite() {
-    let Some(_buses) = hil::exclusive("socketcan_bus_passes_the_can_conformance_suite", &["vcan0"]) else {
+    let Some(_buses) = hil::exclusive("socketcan_bus_passes_the_can_conformance_suite", &["vcan0"])
+    else {
         return;
     };
     let mut fixture = drivers::can::conformance::SocketCanFixture::new("vcan0");
