@@ -45,8 +45,10 @@ pub fn find_candidates(img: &RgbImage, min_pixels: usize) -> Vec<Candidate> {
                 s[1] += raw[i + 1] as u32;
                 s[2] += raw[i + 2] as u32;
             }
-            let (r, g, b) = (s[0] as f64, s[1] as f64, s[2] as f64);
-            mask[y * w + x] = r.max(b) > 4.0 * 30.0 && magenta_score(r, g, b) > MAGENTA_THRESHOLD;
+            // Integer form of magenta_score > 0.3 (MAGENTA_THRESHOLD) on the 2x2 sums.
+            let (r, g, b) = (s[0] as i32, s[1] as i32, s[2] as i32);
+            let mx = r.max(g).max(b);
+            mask[y * w + x] = r.max(b) > 4 * 30 && 10 * (r.min(b) - g) > 3 * mx;
         }
     }
     let mut label = vec![u32::MAX; w * h];

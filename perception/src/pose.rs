@@ -307,7 +307,7 @@ pub fn refine(
             if fit_kappa {
                 kappa = (kappa + delta[6]).clamp(-3.0, 3.0);
             }
-            if delta.norm() < 1e-9 {
+            if delta.norm() < 1e-6 {
                 break;
             }
         }

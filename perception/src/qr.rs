@@ -148,8 +148,10 @@ pub fn read(img: Channel, cam: &Camera, pose: &Pose, kappa: f64) -> Result<QrRea
     }
     scores.sort_by(|a, b| b.0.partial_cmp(&a.0).unwrap_or(std::cmp::Ordering::Equal));
     let mut last_err = String::new();
+    let top = scores[0].0;
     for &(score, n, version) in scores.iter().take(2) {
-        if score < 0.7 {
+        // A runner-up version is worth a (costly) decode only when its timing fits as well.
+        if score < 0.7 || score < top - 0.1 {
             break;
         }
         // Black level: the finder cores (3x3 modules at the centre of each finder).

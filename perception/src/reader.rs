@@ -38,7 +38,7 @@ impl Default for ReaderConfig {
             max_rms_px: 0.5,
             min_inlier_fraction: 0.85,
             ambiguity_ratio: 1.5,
-            edge_samples_per_side: 12,
+            edge_samples_per_side: 8,
             min_edge_contrast: 5.0,
         }
     }
@@ -211,7 +211,10 @@ impl MarkReader {
         let dbg = std::env::var_os("PERCEPTION_DEBUG").is_some();
         let t0 = std::time::Instant::now();
         let fa = refine(&e, cam, &pa, 0.0, false, &self.samples, range, c.min_edge_contrast);
-        let fb = refine(&e, cam, &pb, 0.0, false, &self.samples, range, c.min_edge_contrast);
+        // Near a frontal view both homography solutions coincide: refine the second only
+        // when it is a distinct start.
+        let distinct = (pa.rotation.inverse() * pb.rotation).angle() > 1f64.to_radians();
+        let fb = if distinct { refine(&e, cam, &pb, 0.0, false, &self.samples, range, c.min_edge_contrast) } else { None };
         let good = |f: &Fit| f.inlier_fraction >= c.min_inlier_fraction && f.rms_px <= c.max_rms_px;
         let mut fits: Vec<Fit> = [fa, fb].into_iter().flatten().collect();
         if fits.is_empty() {
@@ -279,7 +282,11 @@ impl MarkReader {
         }
         // The other planar-ambiguity solution: a distinct pose that fits nearly as well.
         let other = fits[1..].iter().find(|f| (f.pose.rotation.inverse() * best.pose.rotation).angle() > 3f64.to_radians()).cloned();
-        let mut reason = "only one solution converged".to_string();
+        let mut reason = if distinct {
+            "only one planar solution converged".to_string()
+        } else {
+            "near-frontal view: the two planar solutions coincide".to_string()
+        };
         if let Some(o) = &other {
             if o.inlier_fraction >= c.min_inlier_fraction && o.rms_px < c.ambiguity_ratio * best.rms_px {
                 return Err(RejectReason::Ambiguous {
@@ -294,8 +301,8 @@ impl MarkReader {
                 o.inlier_fraction * 100.0,
                 o.rms_px
             );
-        } else if fits.len() > 1 {
-            reason = "both solutions converged to the same pose".to_string();
+        } else if fits.len() > 1 && distinct {
+            reason = "both planar solutions converged to the same pose".to_string();
         }
         if dbg {
             eprintln!("before qr {:?} ({} fits)", t0.elapsed(), fits.len());

@@ -309,6 +309,8 @@ pub struct Summary {
     pub median_ms: f64,
     pub p99_ms: f64,
     pub median_wall_ms: f64,
+    /// Median thread CPU time over the planar frames that decoded.
+    pub median_ms_decoded: f64,
     pub median_err_mm: f64,
     pub median_err_deg: f64,
     pub cylinder_frames: usize,
@@ -347,6 +349,7 @@ pub fn summarise(o: &[FrameOutcome]) -> Summary {
         median_ms: median(&mut ms),
         p99_ms: percentile(&mut ms, 0.99),
         median_wall_ms: median(&mut wall),
+        median_ms_decoded: median(&mut planar.iter().filter(|f| f.decoded).map(|f| f.ms).collect::<Vec<_>>()),
         median_err_mm: median(&mut e_mm),
         median_err_deg: median(&mut e_deg),
         cylinder_frames: cyl.len(),
