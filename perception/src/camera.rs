@@ -127,10 +127,18 @@ impl Camera {
         }
         let (w, h) = (self.width_px as f64, self.height_px as f64);
         if !self.cx_px.is_finite() || self.cx_px < 0.0 || self.cx_px > w {
-            return inv("cx_px", self.cx_px, "principal point must lie inside the image");
+            return inv(
+                "cx_px",
+                self.cx_px,
+                "principal point must lie inside the image",
+            );
         }
         if !self.cy_px.is_finite() || self.cy_px < 0.0 || self.cy_px > h {
-            return inv("cy_px", self.cy_px, "principal point must lie inside the image");
+            return inv(
+                "cy_px",
+                self.cy_px,
+                "principal point must lie inside the image",
+            );
         }
         let d = self.distortion;
         for (field, v) in [

@@ -63,9 +63,11 @@ pub fn make_marks(desc: &ObjectDescription, out: &Path, dpi: f64) -> anyhow::Res
         let stem = format!("{}_mark{}", desc.name, i);
         let (png, side_m) = design.render_png(dpi);
         let png_path = out.join(format!("{stem}.png"));
-        png.save(&png_path).with_context(|| format!("cannot write {}", png_path.display()))?;
+        png.save(&png_path)
+            .with_context(|| format!("cannot write {}", png_path.display()))?;
         let svg_path = out.join(format!("{stem}.svg"));
-        std::fs::write(&svg_path, design.render_svg()).with_context(|| format!("cannot write {}", svg_path.display()))?;
+        std::fs::write(&svg_path, design.render_svg())
+            .with_context(|| format!("cannot write {}", svg_path.display()))?;
         lines.push(format!(
             "{stem}: mark {:.1} mm (print {:.1} mm incl. white margin; PNG {} px at {dpi} dpi = {:.2} mm), payload {} bytes, QR version {} ({} modules of {:.2} mm){}",
             design.size_m * 1e3,
@@ -87,7 +89,13 @@ pub fn make_marks(desc: &ObjectDescription, out: &Path, dpi: f64) -> anyhow::Res
     std::fs::write(&sheet_svg, render_sheet_svg(&sheet))?;
     let sheet_png = out.join(format!("{}_sheet.png", desc.name));
     render_sheet_png(&sheet, dpi).save(&sheet_png)?;
-    lines.push(format!("{}: A4 sheet with {} marks ({} and {})", desc.name, sheet.len(), sheet_svg.display(), sheet_png.display()));
+    lines.push(format!(
+        "{}: A4 sheet with {} marks ({} and {})",
+        desc.name,
+        sheet.len(),
+        sheet_svg.display(),
+        sheet_png.display()
+    ));
     Ok(lines)
 }
 
@@ -124,14 +132,23 @@ pub fn load_image(path: &Path) -> anyhow::Result<RgbImage> {
         .with_context(|| format!("cannot read image {}", path.display()))?;
     match reader.format() {
         Some(image::ImageFormat::Png) | Some(image::ImageFormat::Jpeg) => {}
-        other => bail!("image {}: format {:?} is not PNG or JPEG", path.display(), other),
+        other => bail!(
+            "image {}: format {:?} is not PNG or JPEG",
+            path.display(),
+            other
+        ),
     }
     let mut limits = image::Limits::default();
     limits.max_image_width = Some(MAX_IMAGE_SIDE);
     limits.max_image_height = Some(MAX_IMAGE_SIDE);
     limits.max_alloc = Some(1 << 30);
     reader.limits(limits);
-    let img = reader.decode().with_context(|| format!("image {}: cannot decode (truncated or corrupt?)", path.display()))?;
+    let img = reader.decode().with_context(|| {
+        format!(
+            "image {}: cannot decode (truncated or corrupt?)",
+            path.display()
+        )
+    })?;
     Ok(img.to_rgb8())
 }
 
@@ -265,7 +282,9 @@ pub fn run_mark_read(args: MarkReadArgs) -> anyhow::Result<()> {
             m.mark_count,
             m.surface,
             m.size_mm,
-            m.radius_mm.map(|r| format!(", r {r:.1} mm")).unwrap_or_default(),
+            m.radius_mm
+                .map(|r| format!(", r {r:.1} mm"))
+                .unwrap_or_default(),
             m.translation_mm[0],
             m.translation_mm[1],
             m.translation_mm[2],
@@ -276,12 +295,29 @@ pub fn run_mark_read(args: MarkReadArgs) -> anyhow::Result<()> {
             m.qr_version,
             m.px_per_module
         );
-        println!("    R = {:?}", m.rotation.map(|r| r.map(|v| (v * 1e4).round() / 1e4)));
-        println!("    corners px (TL, TR, BR, BL) = {:?}", m.corners_px.map(|c| c.map(|v| (v * 100.0).round() / 100.0)));
-        println!("    container {}; choice: {}", if m.container.is_empty() { "-" } else { &m.container }, m.solution_choice);
+        println!(
+            "    R = {:?}",
+            m.rotation.map(|r| r.map(|v| (v * 1e4).round() / 1e4))
+        );
+        println!(
+            "    corners px (TL, TR, BR, BL) = {:?}",
+            m.corners_px.map(|c| c.map(|v| (v * 100.0).round() / 100.0))
+        );
+        println!(
+            "    container {}; choice: {}",
+            if m.container.is_empty() {
+                "-"
+            } else {
+                &m.container
+            },
+            m.solution_choice
+        );
     }
     for r in &out.rejected {
-        println!("rejected mark at ({:.0}, {:.0}) px: {}", r.centre_px[0], r.centre_px[1], r.reason);
+        println!(
+            "rejected mark at ({:.0}, {:.0}) px: {}",
+            r.centre_px[0], r.centre_px[1], r.reason
+        );
     }
     Ok(())
 }

@@ -171,7 +171,12 @@ fn invalid(field: impl Into<String>, why: impl Into<String>) -> DescriptionError
 }
 
 /// Names: 1..=max characters from [A-Za-z0-9_.-] (0 allowed where `allow_empty`).
-pub fn check_name(field: &str, s: &str, max: usize, allow_empty: bool) -> Result<(), DescriptionError> {
+pub fn check_name(
+    field: &str,
+    s: &str,
+    max: usize,
+    allow_empty: bool,
+) -> Result<(), DescriptionError> {
     if s.is_empty() && !allow_empty {
         return Err(invalid(field, "must not be empty"));
     }
@@ -225,7 +230,9 @@ impl ObjectDescription {
         let lim = MAX_COORD_M * 1e3;
         check_finite(
             "shape",
-            &[s.x_min_mm, s.x_max_mm, s.y_min_mm, s.y_max_mm, s.z_min_mm, s.z_max_mm],
+            &[
+                s.x_min_mm, s.x_max_mm, s.y_min_mm, s.y_max_mm, s.z_min_mm, s.z_max_mm,
+            ],
             lim,
         )?;
         for (axis, lo, hi) in [
@@ -245,10 +252,19 @@ impl ObjectDescription {
             max: [s.x_max_mm * 1e-3, s.y_max_mm * 1e-3, s.z_max_mm * 1e-3],
         };
         if f.marks.is_empty() || f.marks.len() > MAX_MARKS {
-            return Err(invalid("marks", format!("need 1..={MAX_MARKS} marks, got {}", f.marks.len())));
+            return Err(invalid(
+                "marks",
+                format!("need 1..={MAX_MARKS} marks, got {}", f.marks.len()),
+            ));
         }
         if f.grasps.len() > MAX_GRASPS {
-            return Err(invalid("grasps", format!("at most {MAX_GRASPS} grasp candidates, got {}", f.grasps.len())));
+            return Err(invalid(
+                "grasps",
+                format!(
+                    "at most {MAX_GRASPS} grasp candidates, got {}",
+                    f.grasps.len()
+                ),
+            ));
         }
         let mut marks = Vec::new();
         for (i, m) in f.marks.iter().enumerate() {
@@ -263,21 +279,31 @@ impl ObjectDescription {
             let surface = match (m.surface, m.radius_mm) {
                 (FileSurface::Plane, None) => Surface::Plane,
                 (FileSurface::Plane, Some(_)) => {
-                    return Err(invalid(field("radius_mm"), "only for surface = \"cylinder\""));
+                    return Err(invalid(
+                        field("radius_mm"),
+                        "only for surface = \"cylinder\"",
+                    ));
                 }
                 (FileSurface::Cylinder, None) => {
-                    return Err(invalid(field("radius_mm"), "required for surface = \"cylinder\""));
+                    return Err(invalid(
+                        field("radius_mm"),
+                        "required for surface = \"cylinder\"",
+                    ));
                 }
                 (FileSurface::Cylinder, Some(r)) => {
                     check_finite(&field("radius_mm"), &[r], 1e6)?;
                     let radius_m = r * 1e-3;
-                    if radius_m < MIN_CYLINDER_RADIUS_M || radius_m > 6.5 {
+                    if !(MIN_CYLINDER_RADIUS_M..=6.5).contains(&radius_m) {
                         return Err(invalid(field("radius_mm"), "must be 10..=6500 mm"));
                     }
                     if size_m / radius_m > MAX_WRAP_RAD {
                         return Err(invalid(
                             field("radius_mm"),
-                            format!("a {} mm mark would wrap more than {:.0} deg round it", m.size_mm, MAX_WRAP_RAD.to_degrees()),
+                            format!(
+                                "a {} mm mark would wrap more than {:.0} deg round it",
+                                m.size_mm,
+                                MAX_WRAP_RAD.to_degrees()
+                            ),
                         ));
                     }
                     Surface::Cylinder { radius_m }
@@ -291,7 +317,11 @@ impl ObjectDescription {
         }
         let mut grasps = Vec::new();
         for (i, g) in f.grasps.iter().enumerate() {
-            check_finite(&format!("grasps[{i}].translation_mm"), &g.translation_mm, 1000.0)?;
+            check_finite(
+                &format!("grasps[{i}].translation_mm"),
+                &g.translation_mm,
+                1000.0,
+            )?;
             check_finite(&format!("grasps[{i}].rpy_deg"), &g.rpy_deg, 720.0)?;
             grasps.push(pose_from_mm_rpy_deg(g.translation_mm, g.rpy_deg));
         }

@@ -158,7 +158,11 @@ impl MarkDesign {
                     }
                 }
                 let d = (ss * ss) as u32;
-                img.put_pixel(col, row, Rgb([(acc[0] / d) as u8, (acc[1] / d) as u8, (acc[2] / d) as u8]));
+                img.put_pixel(
+                    col,
+                    row,
+                    Rgb([(acc[0] / d) as u8, (acc[1] / d) as u8, (acc[2] / d) as u8]),
+                );
             }
         }
         (img, side_exact_m)
@@ -170,7 +174,10 @@ impl MarkDesign {
         let mut out = String::new();
         let p = |v: f64| v * s; // units of S -> mm
         let total = 2.0 * PRINT_HALF * s;
-        let _ = writeln!(out, r##"<rect x="{x0:.4}" y="{y0:.4}" width="{total:.4}" height="{total:.4}" fill="#ffffff"/>"##);
+        let _ = writeln!(
+            out,
+            r##"<rect x="{x0:.4}" y="{y0:.4}" width="{total:.4}" height="{total:.4}" fill="#ffffff"/>"##
+        );
         let cx = x0 + total / 2.0;
         let cy = y0 + total / 2.0;
         // Band with the orientation hole (even-odd fill). SVG y grows downwards: mark +y is up.
@@ -196,7 +203,13 @@ impl MarkDesign {
         for row in 0..self.modules {
             for col in 0..self.modules {
                 if self.dark[row * self.modules + col] {
-                    let _ = write!(d, "M{:.4},{:.4}h{m:.4}v{m:.4}h{:.4}z", qx + col as f64 * m, qy + row as f64 * m, -m);
+                    let _ = write!(
+                        d,
+                        "M{:.4},{:.4}h{m:.4}v{m:.4}h{:.4}z",
+                        qx + col as f64 * m,
+                        qy + row as f64 * m,
+                        -m
+                    );
                 }
             }
         }
@@ -244,7 +257,9 @@ pub fn render_sheet_svg(marks: &[(String, MarkDesign)]) -> String {
 }
 
 fn xml_escape(s: &str) -> String {
-    s.replace('&', "&amp;").replace('<', "&lt;").replace('>', "&gt;")
+    s.replace('&', "&amp;")
+        .replace('<', "&lt;")
+        .replace('>', "&gt;")
 }
 
 /// A point of the mark surface, in units of S, for mark coordinates (u, v) and curvature
@@ -281,10 +296,30 @@ pub fn edge_samples(per_side: usize) -> Vec<EdgeSample> {
         for i in 0..per_side {
             let t = lo + (hi - lo) * (i as f64 + 0.5) / per_side as f64;
             // right, left, top, bottom sides
-            out.push(EdgeSample { u: half, v: t, nu: outward, nv: 0.0 });
-            out.push(EdgeSample { u: -half, v: t, nu: -outward, nv: 0.0 });
-            out.push(EdgeSample { u: t, v: half, nu: 0.0, nv: outward });
-            out.push(EdgeSample { u: t, v: -half, nu: 0.0, nv: -outward });
+            out.push(EdgeSample {
+                u: half,
+                v: t,
+                nu: outward,
+                nv: 0.0,
+            });
+            out.push(EdgeSample {
+                u: -half,
+                v: t,
+                nu: -outward,
+                nv: 0.0,
+            });
+            out.push(EdgeSample {
+                u: t,
+                v: half,
+                nu: 0.0,
+                nv: outward,
+            });
+            out.push(EdgeSample {
+                u: t,
+                v: -half,
+                nu: 0.0,
+                nv: -outward,
+            });
         }
     }
     out

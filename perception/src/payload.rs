@@ -23,8 +23,8 @@
 //! trails; any failure names the field. It never panics on any input (property-tested).
 
 use crate::description::{
-    BoxShape, Kind, MAX_CONTAINER_LEN, MAX_GRASPS, MAX_MARKS, MAX_NAME_LEN, MAX_WRAP_RAD,
-    MarkSpec, ObjectDescription, Surface, check_name,
+    BoxShape, Kind, MAX_CONTAINER_LEN, MAX_GRASPS, MAX_MARKS, MAX_NAME_LEN, MAX_WRAP_RAD, MarkSpec,
+    ObjectDescription, Surface, check_name,
 };
 use crate::geometry::Pose;
 use nalgebra::{Quaternion, Translation3, UnitQuaternion, Vector3};
@@ -34,7 +34,8 @@ pub const MAGIC: u8 = 0x4D;
 /// Payload format version this build reads and writes.
 pub const FORMAT_VERSION: u8 = 1;
 /// Largest payload this format can produce.
-pub const MAX_PAYLOAD_LEN: usize = 5 + 1 + MAX_NAME_LEN + 1 + MAX_CONTAINER_LEN + 4 + 12 + 14 + 1 + 10 * MAX_GRASPS + 2;
+pub const MAX_PAYLOAD_LEN: usize =
+    5 + 1 + MAX_NAME_LEN + 1 + MAX_CONTAINER_LEN + 4 + 12 + 14 + 1 + 10 * MAX_GRASPS + 2;
 
 /// What a mark says (one mark of one object).
 #[derive(Debug, Clone, PartialEq)]
@@ -158,7 +159,10 @@ fn unpack_smallest_three(bits: u32) -> Result<UnitQuaternion<f64>, PayloadError>
     }
     let ss: f64 = others.iter().map(|v| v * v).sum();
     if ss > 1.0 + 1e-6 {
-        return Err(inval("grasps.rotation", format!("not a rotation (sum of squares {ss:.4} > 1)")));
+        return Err(inval(
+            "grasps.rotation",
+            format!("not a rotation (sum of squares {ss:.4} > 1)"),
+        ));
     }
     let largest = (1.0 - ss).max(0.0).sqrt();
     // A canonical code has its largest component really the largest.
@@ -206,13 +210,17 @@ impl MarkPayload {
             field,
             why: why.into(),
         };
-        check_name("name", &self.name, MAX_NAME_LEN, false).map_err(|e| enc("name", &e.to_string()))?;
+        check_name("name", &self.name, MAX_NAME_LEN, false)
+            .map_err(|e| enc("name", &e.to_string()))?;
         check_name("container", &self.container, MAX_CONTAINER_LEN, true)
             .map_err(|e| enc("container", &e.to_string()))?;
         if self.grasps.len() > MAX_GRASPS {
             return Err(enc("grasps", "too many"));
         }
-        if self.mark_count == 0 || self.mark_count as usize > MAX_MARKS || self.mark_index >= self.mark_count {
+        if self.mark_count == 0
+            || self.mark_count as usize > MAX_MARKS
+            || self.mark_index >= self.mark_count
+        {
             return Err(enc("mark_index", "index must be < count <= 16"));
         }
         let mut b = vec![MAGIC, FORMAT_VERSION];
@@ -244,7 +252,9 @@ impl MarkPayload {
             q = -q;
         }
         for v in [q.w, q.x, q.y, q.z] {
-            b.extend_from_slice(&q_i16("object_from_mark.rotation", v, 1.0 / Q_SCALE)?.to_le_bytes());
+            b.extend_from_slice(
+                &q_i16("object_from_mark.rotation", v, 1.0 / Q_SCALE)?.to_le_bytes(),
+            );
         }
         b.push(self.grasps.len() as u8);
         for g in &self.grasps {
@@ -293,7 +303,10 @@ impl MarkPayload {
             return Err(inval("mark_count", format!("{mark_count} not in 1..=16")));
         }
         if mark_index >= mark_count {
-            return Err(inval("mark_index", format!("{mark_index} >= mark_count {mark_count}")));
+            return Err(inval(
+                "mark_index",
+                format!("{mark_index} >= mark_count {mark_count}"),
+            ));
         }
         let name = r.string("name", MAX_NAME_LEN)?;
         check_name("name", &name, MAX_NAME_LEN, false).map_err(|e| inval("name", e.to_string()))?;
@@ -302,7 +315,10 @@ impl MarkPayload {
             .map_err(|e| inval("container", e.to_string()))?;
         let size_m = r.u16("size")? as f64 * T_STEP;
         if !(0.005..=0.5).contains(&size_m) {
-            return Err(inval("size", format!("{:.1} mm not in 5..=500 mm", size_m * 1e3)));
+            return Err(inval(
+                "size",
+                format!("{:.1} mm not in 5..=500 mm", size_m * 1e3),
+            ));
         }
         let radius_m = r.u16("radius")? as f64 * T_STEP;
         let surface = if radius_m == 0.0 {
@@ -381,8 +397,14 @@ struct Reader<'a> {
 
 impl Reader<'_> {
     fn take(&mut self, n: usize, field: &'static str) -> Result<&[u8], PayloadError> {
-        let end = self.pos.checked_add(n).ok_or(PayloadError::Truncated(field))?;
-        let s = self.b.get(self.pos..end).ok_or(PayloadError::Truncated(field))?;
+        let end = self
+            .pos
+            .checked_add(n)
+            .ok_or(PayloadError::Truncated(field))?;
+        let s = self
+            .b
+            .get(self.pos..end)
+            .ok_or(PayloadError::Truncated(field))?;
         self.pos = end;
         Ok(s)
     }

@@ -8,7 +8,9 @@
 use crate::camera::Camera;
 use crate::geometry::{Pose, rotation_between};
 use crate::mark::{EdgeSample, surface_point};
-use nalgebra::{Matrix3, Point2, Point3, Rotation3, SMatrix, SVector, Translation3, UnitQuaternion, Vector3};
+use nalgebra::{
+    Matrix3, Point2, Point3, Rotation3, SMatrix, SVector, Translation3, UnitQuaternion, Vector3,
+};
 
 /// A single image channel view over an interleaved RGB buffer.
 #[derive(Clone, Copy)]
@@ -28,7 +30,8 @@ impl Channel<'_> {
     /// Bilinear sample; `None` outside the image.
     #[inline]
     pub fn sample(&self, x: f64, y: f64) -> Option<f64> {
-        if !(x >= 0.0 && y >= 0.0 && x <= (self.width - 1) as f64 && y <= (self.height - 1) as f64) {
+        if !(x >= 0.0 && y >= 0.0 && x <= (self.width - 1) as f64 && y <= (self.height - 1) as f64)
+        {
             return None;
         }
         let x0 = (x as usize).min(self.width - 2);
@@ -60,8 +63,32 @@ pub fn homography(src: &[(f64, f64); 4], dst: &[(f64, f64); 4]) -> Option<Matrix
     for i in 0..4 {
         let (u, v) = src[i];
         let (x, y) = dst[i];
-        a.set_row(2 * i, &nalgebra::RowSVector::<f64, 8>::from_row_slice(&[u, v, 1.0, 0.0, 0.0, 0.0, -u * x, -v * x]));
-        a.set_row(2 * i + 1, &nalgebra::RowSVector::<f64, 8>::from_row_slice(&[0.0, 0.0, 0.0, u, v, 1.0, -u * y, -v * y]));
+        a.set_row(
+            2 * i,
+            &nalgebra::RowSVector::<f64, 8>::from_row_slice(&[
+                u,
+                v,
+                1.0,
+                0.0,
+                0.0,
+                0.0,
+                -u * x,
+                -v * x,
+            ]),
+        );
+        a.set_row(
+            2 * i + 1,
+            &nalgebra::RowSVector::<f64, 8>::from_row_slice(&[
+                0.0,
+                0.0,
+                0.0,
+                u,
+                v,
+                1.0,
+                -u * y,
+                -v * y,
+            ]),
+        );
         b[2 * i] = x;
         b[2 * i + 1] = y;
     }
@@ -69,7 +96,9 @@ pub fn homography(src: &[(f64, f64); 4], dst: &[(f64, f64); 4]) -> Option<Matrix
     if h.iter().any(|v| !v.is_finite()) {
         return None;
     }
-    Some(Matrix3::new(h[0], h[1], h[2], h[3], h[4], h[5], h[6], h[7], 1.0))
+    Some(Matrix3::new(
+        h[0], h[1], h[2], h[3], h[4], h[5], h[6], h[7], 1.0,
+    ))
 }
 
 /// Apply a homography.
@@ -109,12 +138,18 @@ pub fn poses_from_homography(h: &Matrix3<f64>) -> Option<[Pose; 2]> {
     if t.z <= 0.0 {
         return None;
     }
-    let a = Pose::from_parts(Translation3::from(t), UnitQuaternion::from_rotation_matrix(&rot_a));
+    let a = Pose::from_parts(
+        Translation3::from(t),
+        UnitQuaternion::from_rotation_matrix(&rot_a),
+    );
     let n = rot_a * Vector3::z();
     let v = t.normalize();
     let n_b = v * (2.0 * n.dot(&v)) - n;
     let rot_b = rotation_between(&n, &n_b) * rot_a;
-    let b = Pose::from_parts(Translation3::from(t), UnitQuaternion::from_rotation_matrix(&rot_b));
+    let b = Pose::from_parts(
+        Translation3::from(t),
+        UnitQuaternion::from_rotation_matrix(&rot_b),
+    );
     Some([a, b])
 }
 
@@ -205,7 +240,11 @@ fn search_edges(
             }
             let (a, b, c) = (der[i - 1], der[i], der[i + 1]);
             let denom = a - 2.0 * b + c;
-            let off = if denom.abs() > 1e-12 { (0.5 * (a - c) / denom).clamp(-0.5, 0.5) } else { 0.0 };
+            let off = if denom.abs() > 1e-12 {
+                (0.5 * (a - c) / denom).clamp(-0.5, 0.5)
+            } else {
+                0.0
+            };
             if i == 1 || i == vals.len() - 2 {
                 return None; // peak at the window border: not bracketed
             }
@@ -232,6 +271,7 @@ fn residuals(cam: &Camera, pose: &Pose, kappa: f64, obs: &[&EdgeObs], out: &mut 
 }
 
 /// Refine a pose (and optionally the curvature) against the band edges.
+#[allow(clippy::too_many_arguments)]
 pub fn refine(
     img: &Channel,
     cam: &Camera,
@@ -326,7 +366,11 @@ pub fn refine(
     } else {
         (inliers.iter().map(|v| v * v).sum::<f64>() / inliers.len() as f64).sqrt()
     };
-    let mean_contrast = if obs.is_empty() { 0.0 } else { obs.iter().map(|o| o.contrast).sum::<f64>() / obs.len() as f64 };
+    let mean_contrast = if obs.is_empty() {
+        0.0
+    } else {
+        obs.iter().map(|o| o.contrast).sum::<f64>() / obs.len() as f64
+    };
     Some(Fit {
         pose,
         kappa,

@@ -104,7 +104,12 @@ fn plane_fit(pts: &[(f64, f64, f64)]) -> Option<[f64; 3]> {
 
 /// Sample and decode the code of a mark at `pose` (units of S) with curvature `kappa`.
 pub fn read(img: Channel, cam: &Camera, pose: &Pose, kappa: f64) -> Result<QrRead, QrError> {
-    let s = Sampler { img, cam, pose, kappa };
+    let s = Sampler {
+        img,
+        cam,
+        pose,
+        kappa,
+    };
     // White level: the gap between code and band.
     let g = 0.5 * (QR_HALF + INNER);
     let mut white = Vec::new();
@@ -136,7 +141,10 @@ pub fn read(img: Channel, cam: &Camera, pose: &Pose, kappa: f64) -> Result<QrRea
             vals.push((k, b));
         }
         let mean = vals.iter().map(|v| v.1).sum::<f64>() / vals.len() as f64;
-        let ok = vals.iter().filter(|(k, x)| (k % 2 == 0) == (*x < mean)).count();
+        let ok = vals
+            .iter()
+            .filter(|(k, x)| (k % 2 == 0) == (*x < mean))
+            .count();
         let score = ok as f64 / vals.len() as f64;
         scores.push((score, n, version));
         if score > best.1 {
@@ -184,7 +192,6 @@ pub fn read(img: Channel, cam: &Camera, pose: &Pose, kappa: f64) -> Result<QrRea
                 thr[row * n + col] = 0.5 * (w + b);
             }
         }
-        let dbg = std::env::var_os("PERCEPTION_DEBUG").is_some();
         // Blur mixes neighbouring modules: an unsharp mask on the module grid (beta) undoes
         // part of it. Attempts are ordered by how often they succeed; a failed rqrr decode
         // costs about a millisecond.
@@ -222,9 +229,10 @@ pub fn read(img: Channel, cam: &Camera, pose: &Pose, kappa: f64) -> Result<QrRea
                     });
                 }
                 Err(e) => {
-                    if dbg {
-                        eprintln!("qr decode v{version} beta {beta}: {e:?} in {:?}", t0.elapsed());
-                    }
+                    tracing::debug!(
+                        "qr decode v{version} beta {beta}: {e:?} in {:?}",
+                        t0.elapsed()
+                    );
                     last_err = format!("{e:?} (version {version})")
                 }
             }

@@ -9,7 +9,9 @@ use crate::detect::{Candidate, find_candidates};
 use crate::geometry::Pose;
 use crate::mark::{EdgeSample, HOLE_CENTRE, edge_samples};
 use crate::payload::{MarkPayload, PayloadError};
-use crate::pose::{ANTI_MAGENTA, Channel, Fit, homography, poses_from_homography, project_mark, refine};
+use crate::pose::{
+    ANTI_MAGENTA, Channel, Fit, homography, poses_from_homography, project_mark, refine,
+};
 use crate::qr;
 use image::RgbImage;
 use nalgebra::Translation3;
@@ -80,7 +82,9 @@ pub enum RejectReason {
     OrientationUnclear([f64; 4]),
     #[error("no pose from the coarse corners")]
     NoInitialPose,
-    #[error("band edges not found all round (fraction {inlier_fraction:.2}, rms {rms_px:.2} px): occluded, out of view or blurred")]
+    #[error(
+        "band edges not found all round (fraction {inlier_fraction:.2}, rms {rms_px:.2} px): occluded, out of view or blurred"
+    )]
     EdgesNotFound { inlier_fraction: f64, rms_px: f64 },
     #[error("band edges fit poorly (rms {0:.2} px)")]
     PoorFit(f64),
@@ -128,13 +132,21 @@ fn better(a: &Fit, b: &Fit) -> bool {
 impl MarkReader {
     pub fn new(camera: Camera, config: ReaderConfig) -> Self {
         let samples = edge_samples(config.edge_samples_per_side);
-        MarkReader { camera, config, samples }
+        MarkReader {
+            camera,
+            config,
+            samples,
+        }
     }
 
     /// Read every mark in an image. The image must match the camera's size.
     pub fn read(&self, img: &RgbImage) -> FrameResult {
         let mut res = FrameResult::default();
-        if img.width() != self.camera.width_px || img.height() != self.camera.height_px || img.width() < 16 || img.height() < 16 {
+        if img.width() != self.camera.width_px
+            || img.height() != self.camera.height_px
+            || img.width() < 16
+            || img.height() < 16
+        {
             return res;
         }
         for cand in find_candidates(img, self.config.min_component_px) {
@@ -170,25 +182,39 @@ impl MarkReader {
         let g = 0.5 * (crate::mark::QR_HALF + crate::mark::INNER);
         let b = 0.5 * (crate::mark::OUTER + crate::mark::INNER);
         let unclear = |s| RejectReason::OrientationUnclear(s);
-        let white = avg(&[(0.0, g), (0.0, -g), (g, 0.0), (-g, 0.0)], 0.005).ok_or(unclear([f64::NAN; 4]))?;
-        let band = avg(&[(0.0, b), (0.0, -b), (b, 0.0), (-b, 0.0)], 0.01).ok_or(unclear([f64::NAN; 4]))?;
+        let white = avg(&[(0.0, g), (0.0, -g), (g, 0.0), (-g, 0.0)], 0.005)
+            .ok_or(unclear([f64::NAN; 4]))?;
+        let band =
+            avg(&[(0.0, b), (0.0, -b), (b, 0.0), (-b, 0.0)], 0.01).ok_or(unclear([f64::NAN; 4]))?;
         if white - band < 20.0 {
             return Err(unclear([f64::NAN; 4]));
         }
         let mut scores = [0.0; 4];
-        for (j, (su, sv)) in [(-1.0, 1.0), (1.0, 1.0), (1.0, -1.0), (-1.0, -1.0)].iter().enumerate() {
-            let v = avg(&[(su * HOLE_CENTRE, sv * HOLE_CENTRE)], 0.01).ok_or(unclear([f64::NAN; 4]))?;
+        for (j, (su, sv)) in [(-1.0, 1.0), (1.0, 1.0), (1.0, -1.0), (-1.0, -1.0)]
+            .iter()
+            .enumerate()
+        {
+            let v =
+                avg(&[(su * HOLE_CENTRE, sv * HOLE_CENTRE)], 0.01).ok_or(unclear([f64::NAN; 4]))?;
             scores[j] = (v - band) / (white - band);
         }
         let mut idx = [0usize, 1, 2, 3];
-        idx.sort_by(|a, b| scores[*b].partial_cmp(&scores[*a]).unwrap_or(std::cmp::Ordering::Equal));
+        idx.sort_by(|a, b| {
+            scores[*b]
+                .partial_cmp(&scores[*a])
+                .unwrap_or(std::cmp::Ordering::Equal)
+        });
         if scores[idx[0]] < 0.5 || scores[idx[1]] > 0.3 {
             return Err(unclear(scores));
         }
         Ok(idx[0])
     }
 
-    fn read_candidate(&self, img: &RgbImage, cand: &Candidate) -> Result<MarkObservation, RejectReason> {
+    fn read_candidate(
+        &self,
+        img: &RgbImage,
+        cand: &Candidate,
+    ) -> Result<MarkObservation, RejectReason> {
         if !(0.12..=0.75).contains(&cand.fill_ratio) {
             return Err(RejectReason::NotABand(cand.fill_ratio));
         }
@@ -198,7 +224,9 @@ impl MarkReader {
         let dst = quad.map(|p| cam.undistort_px(p.x, p.y));
         let h = homography(&src, &dst).ok_or(RejectReason::NoInitialPose)?;
         let [pa, pb] = poses_from_homography(&h).ok_or(RejectReason::NoInitialPose)?;
-        let side_px = (0..4).map(|i| (quad[i] - quad[(i + 1) % 4]).norm()).fold(f64::INFINITY, f64::min);
+        let side_px = (0..4)
+            .map(|i| (quad[i] - quad[(i + 1) % 4]).norm())
+            .fold(f64::INFINITY, f64::min);
         let range = (0.05 * side_px).clamp(2.0, 8.0);
         let g = Channel {
             data: img.as_raw(),
@@ -206,27 +234,69 @@ impl MarkReader {
             height: img.height() as usize,
             channel: 1,
         };
-        let e = Channel { channel: ANTI_MAGENTA, ..g };
+        let e = Channel {
+            channel: ANTI_MAGENTA,
+            ..g
+        };
         let c = &self.config;
-        let dbg = std::env::var_os("PERCEPTION_DEBUG").is_some();
         let t0 = std::time::Instant::now();
-        let fa = refine(&e, cam, &pa, 0.0, false, &self.samples, range, c.min_edge_contrast);
+        let fa = refine(
+            &e,
+            cam,
+            &pa,
+            0.0,
+            false,
+            &self.samples,
+            range,
+            c.min_edge_contrast,
+        );
         // Near a frontal view both homography solutions coincide: refine the second only
         // when it is a distinct start.
         let distinct = (pa.rotation.inverse() * pb.rotation).angle() > 1f64.to_radians();
-        let fb = if distinct { refine(&e, cam, &pb, 0.0, false, &self.samples, range, c.min_edge_contrast) } else { None };
+        let fb = if distinct {
+            refine(
+                &e,
+                cam,
+                &pb,
+                0.0,
+                false,
+                &self.samples,
+                range,
+                c.min_edge_contrast,
+            )
+        } else {
+            None
+        };
         let good = |f: &Fit| f.inlier_fraction >= c.min_inlier_fraction && f.rms_px <= c.max_rms_px;
         let mut fits: Vec<Fit> = [fa, fb].into_iter().flatten().collect();
         if fits.is_empty() {
             return Err(RejectReason::NoInitialPose);
         }
-        fits.sort_by(|a, b| if better(a, b) { std::cmp::Ordering::Less } else { std::cmp::Ordering::Greater });
-        if dbg {
-            eprintln!("planar refines {:?}", t0.elapsed());
-            for f in &fits {
-                eprintln!("planar fit: t {:?} rms {:.3} inl {:.2} contrast {:.1} view {:.1}", f.pose.translation.vector, f.rms_px, f.inlier_fraction, f.mean_contrast, crate::geometry::view_angle(&f.pose).to_degrees());
+        fits.sort_by(|a, b| {
+            if better(a, b) {
+                std::cmp::Ordering::Less
+            } else {
+                std::cmp::Ordering::Greater
             }
-            eprintln!("init A {:?} view {:.1}; B view {:.1}", pa.translation.vector, crate::geometry::view_angle(&pa).to_degrees(), crate::geometry::view_angle(&pb).to_degrees());
+        });
+        {
+            tracing::debug!("planar refines {:?}", t0.elapsed());
+            for f in &fits {
+                tracing::debug!(
+                    "planar fit: t {:?} rms {:.3} inl {:.2} contrast {:.1} view {:.1}",
+                    f.pose.translation.vector,
+                    f.rms_px,
+                    f.inlier_fraction,
+                    f.mean_contrast,
+                    crate::geometry::view_angle(&f.pose).to_degrees()
+                );
+            }
+            tracing::debug!(
+                "init A {:?} view {:.1}; B view {:.1}",
+                pa.translation.vector,
+                crate::geometry::view_angle(&pa).to_degrees(),
+                crate::geometry::view_angle(&pb).to_degrees()
+            );
         }
         // If no planar fit is tight, fit the cylinder-wrapped model (curvature free). The
         // cylinder axis is the mark's y axis, so try both in-plane axis assignments.
@@ -245,11 +315,24 @@ impl MarkReader {
                     let a = (k0 / 2.0).sin() / k0;
                     let z0 = -(1.0 - (k0 / 2.0).cos()) / k0;
                     let src_c = [(-a, 0.5), (a, 0.5), (a, -0.5), (-a, -0.5)];
-                    let Some(hc) = homography(&src_c, &q) else { continue };
-                    let Some(sols) = poses_from_homography(&hc) else { continue };
+                    let Some(hc) = homography(&src_c, &q) else {
+                        continue;
+                    };
+                    let Some(sols) = poses_from_homography(&hc) else {
+                        continue;
+                    };
                     for sol in sols {
                         let p0 = sol * Pose::translation(0.0, 0.0, -z0);
-                        if let Some(fc) = refine(&e, cam, &p0, k0, true, &self.samples, range, c.min_edge_contrast) {
+                        if let Some(fc) = refine(
+                            &e,
+                            cam,
+                            &p0,
+                            k0,
+                            true,
+                            &self.samples,
+                            range,
+                            c.min_edge_contrast,
+                        ) {
                             let done = good(&fc);
                             extra.push(fc);
                             if done && extra.iter().filter(|f| good(f)).count() >= 2 {
@@ -261,12 +344,20 @@ impl MarkReader {
             }
             fits.extend(extra);
         }
-        fits.sort_by(|a, b| if better(a, b) { std::cmp::Ordering::Less } else { std::cmp::Ordering::Greater });
+        fits.sort_by(|a, b| {
+            if better(a, b) {
+                std::cmp::Ordering::Less
+            } else {
+                std::cmp::Ordering::Greater
+            }
+        });
         // Turn the mark frame so the orientation hole is at the top-left corner (a wrapped
         // mark may only turn by 180 degrees: its y axis is the cylinder axis).
         let j = self.hole_corner(&e, &fits[0])?;
         if fits[0].kappa.abs() > 0.05 && j % 2 == 1 {
-            return Err(RejectReason::Geometry("orientation hole says the cylinder axis is the mark's x axis".into()));
+            return Err(RejectReason::Geometry(
+                "orientation hole says the cylinder axis is the mark's x axis".into(),
+            ));
         }
         let alpha = [0.0, 270.0, 180.0, 90.0][j] * std::f64::consts::PI / 180.0;
         let turn = Pose::rotation(nalgebra::Vector3::z() * alpha);
@@ -281,14 +372,19 @@ impl MarkReader {
             });
         }
         // The other planar-ambiguity solution: a distinct pose that fits nearly as well.
-        let other = fits[1..].iter().find(|f| (f.pose.rotation.inverse() * best.pose.rotation).angle() > 3f64.to_radians()).cloned();
+        let other = fits[1..]
+            .iter()
+            .find(|f| (f.pose.rotation.inverse() * best.pose.rotation).angle() > 3f64.to_radians())
+            .cloned();
         let mut reason = if distinct {
             "only one planar solution converged".to_string()
         } else {
             "near-frontal view: the two planar solutions coincide".to_string()
         };
         if let Some(o) = &other {
-            if o.inlier_fraction >= c.min_inlier_fraction && o.rms_px < c.ambiguity_ratio * best.rms_px {
+            if o.inlier_fraction >= c.min_inlier_fraction
+                && o.rms_px < c.ambiguity_ratio * best.rms_px
+            {
                 return Err(RejectReason::Ambiguous {
                     best: best.rms_px,
                     other: o.rms_px,
@@ -304,22 +400,29 @@ impl MarkReader {
         } else if fits.len() > 1 && distinct {
             reason = "both planar solutions converged to the same pose".to_string();
         }
-        if dbg {
-            eprintln!("before qr {:?} ({} fits)", t0.elapsed(), fits.len());
-        }
+        tracing::debug!("before qr {:?} ({} fits)", t0.elapsed(), fits.len());
         let read = qr::read(g, cam, &best.pose, best.kappa);
-        if dbg {
-            eprintln!("after qr {:?}", t0.elapsed());
-        }
+        tracing::debug!("after qr {:?}", t0.elapsed());
         let read = read?;
         let payload = MarkPayload::decode(&read.bytes)?;
         // The payload's surface fixes the curvature: refit with it and check the geometry.
         let kappa_p = payload.surface.curvature_per_side(payload.size_m);
         let mut fit = best.clone();
         if (kappa_p - best.kappa).abs() > 1e-9 {
-            fit = refine(&e, cam, &best.pose, kappa_p, false, &self.samples, 3.0, c.min_edge_contrast).ok_or(RejectReason::Geometry(
-                format!("no fit with the payload's curvature {kappa_p:.3} (image suggested {:.3})", best.kappa),
-            ))?;
+            fit = refine(
+                &e,
+                cam,
+                &best.pose,
+                kappa_p,
+                false,
+                &self.samples,
+                3.0,
+                c.min_edge_contrast,
+            )
+            .ok_or(RejectReason::Geometry(format!(
+                "no fit with the payload's curvature {kappa_p:.3} (image suggested {:.3})",
+                best.kappa
+            )))?;
         }
         if fit.inlier_fraction < c.min_inlier_fraction {
             return Err(RejectReason::EdgesNotFound {
@@ -329,14 +432,24 @@ impl MarkReader {
         }
         if fit.rms_px > c.max_rms_px {
             return Err(if (kappa_p - best.kappa).abs() > 0.3 {
-                RejectReason::Geometry(format!("payload curvature {kappa_p:.3} vs fitted {:.3} (rms {:.2} px)", best.kappa, fit.rms_px))
+                RejectReason::Geometry(format!(
+                    "payload curvature {kappa_p:.3} vs fitted {:.3} (rms {:.2} px)",
+                    best.kappa, fit.rms_px
+                ))
             } else {
                 RejectReason::PoorFit(fit.rms_px)
             });
         }
-        let scale = |p: &Pose| Pose::from_parts(Translation3::from(p.translation.vector * payload.size_m), p.rotation);
+        let scale = |p: &Pose| {
+            Pose::from_parts(
+                Translation3::from(p.translation.vector * payload.size_m),
+                p.rotation,
+            )
+        };
         let corners_px = [(-0.5, 0.5), (0.5, 0.5), (0.5, -0.5), (-0.5, -0.5)].map(|(u, v)| {
-            project_mark(cam, &fit.pose, u, v, fit.kappa).map(|p| [p.x, p.y]).unwrap_or([f64::NAN; 2])
+            project_mark(cam, &fit.pose, u, v, fit.kappa)
+                .map(|p| [p.x, p.y])
+                .unwrap_or([f64::NAN; 2])
         });
         Ok(MarkObservation {
             camera_from_mark: scale(&fit.pose),

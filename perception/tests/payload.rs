@@ -6,7 +6,10 @@ use perception::payload::{MarkPayload, PayloadError, crc16};
 use proptest::prelude::*;
 
 fn shipped() -> Vec<ObjectDescription> {
-    perception::objects::ALL.iter().map(|(_, t)| ObjectDescription::from_toml_str(t).expect("shipped description")).collect()
+    perception::objects::ALL
+        .iter()
+        .map(|(_, t)| ObjectDescription::from_toml_str(t).expect("shipped description"))
+        .collect()
 }
 
 fn with_crc(mut body: Vec<u8>) -> Vec<u8> {
@@ -42,25 +45,45 @@ fn shipped_payload_sizes_fit_a_low_qr_version() {
     for d in shipped() {
         let p = MarkPayload::from_description(&d, 0).unwrap();
         let design = perception::MarkDesign::new(&p).unwrap();
-        println!("{}: {} bytes, QR version {} ({} modules)", d.name, design.payload_len, design.qr_version, design.modules);
-        assert!(design.qr_version <= 6, "{} needs QR version {}", d.name, design.qr_version);
+        println!(
+            "{}: {} bytes, QR version {} ({} modules)",
+            d.name, design.payload_len, design.qr_version, design.modules
+        );
+        assert!(
+            design.qr_version <= 6,
+            "{} needs QR version {}",
+            d.name,
+            design.qr_version
+        );
     }
 }
 
 #[test]
 fn corrupted_byte_fails_crc() {
     let d = &shipped()[0];
-    let mut bytes = MarkPayload::from_description(d, 0).unwrap().encode().unwrap();
+    let mut bytes = MarkPayload::from_description(d, 0)
+        .unwrap()
+        .encode()
+        .unwrap();
     bytes[10] ^= 0x40;
-    assert!(matches!(MarkPayload::decode(&bytes), Err(PayloadError::Crc { .. })));
+    assert!(matches!(
+        MarkPayload::decode(&bytes),
+        Err(PayloadError::Crc { .. })
+    ));
 }
 
 #[test]
 fn truncated_and_empty_payloads_are_refused() {
     let d = &shipped()[0];
-    let bytes = MarkPayload::from_description(d, 0).unwrap().encode().unwrap();
+    let bytes = MarkPayload::from_description(d, 0)
+        .unwrap()
+        .encode()
+        .unwrap();
     for n in 0..bytes.len() {
-        assert!(MarkPayload::decode(&bytes[..n]).is_err(), "prefix of {n} bytes accepted");
+        assert!(
+            MarkPayload::decode(&bytes[..n]).is_err(),
+            "prefix of {n} bytes accepted"
+        );
         // Even with a valid CRC over the truncated body, parsing must fail cleanly.
         if n > 2 {
             assert!(MarkPayload::decode(&with_crc(bytes[..n - 2].to_vec())).is_err());
@@ -71,13 +94,22 @@ fn truncated_and_empty_payloads_are_refused() {
 #[test]
 fn wrong_magic_and_version_are_named() {
     let d = &shipped()[0];
-    let bytes = MarkPayload::from_description(d, 0).unwrap().encode().unwrap();
+    let bytes = MarkPayload::from_description(d, 0)
+        .unwrap()
+        .encode()
+        .unwrap();
     let mut body = bytes[..bytes.len() - 2].to_vec();
     body[0] = b'X';
-    assert_eq!(MarkPayload::decode(&with_crc(body.clone())), Err(PayloadError::Magic(b'X')));
+    assert_eq!(
+        MarkPayload::decode(&with_crc(body.clone())),
+        Err(PayloadError::Magic(b'X'))
+    );
     body[0] = perception::payload::MAGIC;
     body[1] = 9;
-    assert_eq!(MarkPayload::decode(&with_crc(body)), Err(PayloadError::Version(9)));
+    assert_eq!(
+        MarkPayload::decode(&with_crc(body)),
+        Err(PayloadError::Version(9))
+    );
 }
 
 #[test]
@@ -102,7 +134,10 @@ fn too_many_grasps_and_trailing_bytes_are_refused() {
     let bytes = p.encode().unwrap();
     let mut body = bytes[..bytes.len() - 2].to_vec();
     body.push(0);
-    assert_eq!(MarkPayload::decode(&with_crc(body)), Err(PayloadError::Trailing(1)));
+    assert_eq!(
+        MarkPayload::decode(&with_crc(body)),
+        Err(PayloadError::Trailing(1))
+    );
     let mut body = bytes[..bytes.len() - 2].to_vec();
     let g_at = body.len() - 10 * p.grasps.len() - 1;
     body[g_at] = 200;

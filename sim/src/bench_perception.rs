@@ -10,7 +10,9 @@
 //! `MarkReader::read` is timed (single thread, wall clock per frame).
 //! A wrong pose: translation error > 10 mm or rotation error > 5°.
 
-use crate::camera::{Effects, MarkTexture, Occluder, Scene, SceneMark, Shape, VirtualCamera, random_plain_colour};
+use crate::camera::{
+    Effects, MarkTexture, Occluder, Scene, SceneMark, Shape, VirtualCamera, random_plain_colour,
+};
 use nalgebra::{Point3, Rotation3, Translation3, Unit, UnitQuaternion, Vector3};
 use perception::camera::{Camera, Distortion};
 use perception::geometry::{Pose, pose_error};
@@ -54,7 +56,10 @@ pub fn bench_camera() -> Camera {
 }
 
 /// Texture of mark `index` of a shipped description.
-pub fn texture_of(toml_text: &str, index: usize) -> anyhow::Result<(Arc<MarkTexture>, MarkPayload)> {
+pub fn texture_of(
+    toml_text: &str,
+    index: usize,
+) -> anyhow::Result<(Arc<MarkTexture>, MarkPayload)> {
     let d = ObjectDescription::from_toml_str(toml_text)?;
     let p = MarkPayload::from_description(&d, index)?;
     let design = MarkDesign::new(&p)?;
@@ -63,19 +68,34 @@ pub fn texture_of(toml_text: &str, index: usize) -> anyhow::Result<(Arc<MarkText
 
 /// A random viewpoint: mark at `d_m` along a ray near the image centre, its normal tilted
 /// `view_rad` away from the camera, rotated `roll_rad` about its normal.
-pub fn view_pose(cam: &Camera, d_m: f64, view_rad: f64, tilt_dir_rad: f64, roll_rad: f64, offset_px: [f64; 2]) -> Pose {
-    let ray = cam.ray(cam.cx_px + offset_px[0], cam.cy_px + offset_px[1]).normalize();
+pub fn view_pose(
+    cam: &Camera,
+    d_m: f64,
+    view_rad: f64,
+    tilt_dir_rad: f64,
+    roll_rad: f64,
+    offset_px: [f64; 2],
+) -> Pose {
+    let ray = cam
+        .ray(cam.cx_px + offset_px[0], cam.cy_px + offset_px[1])
+        .normalize();
     let p = ray * d_m;
     let n0 = -ray;
     let e1 = ray.cross(&Vector3::y()).normalize();
     let e2 = ray.cross(&e1).normalize();
     let axis = Unit::new_normalize(e1 * tilt_dir_rad.cos() + e2 * tilt_dir_rad.sin());
     let n = Rotation3::from_axis_angle(&axis, view_rad) * n0;
-    let x0 = n.cross(&Vector3::y()).try_normalize(1e-9).unwrap_or_else(|| n.cross(&Vector3::x()).normalize());
+    let x0 = n
+        .cross(&Vector3::y())
+        .try_normalize(1e-9)
+        .unwrap_or_else(|| n.cross(&Vector3::x()).normalize());
     let x = Rotation3::from_axis_angle(&Unit::new_normalize(n), roll_rad) * x0;
     let y = n.cross(&x);
     let r = Rotation3::from_basis_unchecked(&[x, y, n]);
-    Pose::from_parts(Translation3::from(p), UnitQuaternion::from_rotation_matrix(&r))
+    Pose::from_parts(
+        Translation3::from(p),
+        UnitQuaternion::from_rotation_matrix(&r),
+    )
 }
 
 fn random_effects(rng: &mut StdRng) -> Effects {
@@ -84,7 +104,11 @@ fn random_effects(rng: &mut StdRng) -> Effects {
         noise_sigma: rng.random_range(0.0..8.0),
         light_gain: rng.random_range(0.5..1.3),
         light_gradient: [rng.random_range(-0.3..0.3), rng.random_range(-0.3..0.3)],
-        colour_gain: [rng.random_range(0.85..1.15), rng.random_range(0.85..1.15), rng.random_range(0.85..1.15)],
+        colour_gain: [
+            rng.random_range(0.85..1.15),
+            rng.random_range(0.85..1.15),
+            rng.random_range(0.85..1.15),
+        ],
     }
 }
 
@@ -98,10 +122,19 @@ pub struct Case {
 }
 
 fn fully_visible(cam: &Camera, pose: &Pose, shape: Shape, half: f64) -> bool {
-    for (u, v) in [(-half, -half), (half, -half), (half, half), (-half, half), (0.0, half), (0.0, -half)] {
+    for (u, v) in [
+        (-half, -half),
+        (half, -half),
+        (half, half),
+        (-half, half),
+        (0.0, half),
+        (0.0, -half),
+    ] {
         let p = match shape {
             Shape::Plane => Vector3::new(u, v, 0.0),
-            Shape::Cylinder { radius_m: r } => Vector3::new(r * (u / r).sin(), v, -r * (1.0 - (u / r).cos())),
+            Shape::Cylinder { radius_m: r } => {
+                Vector3::new(r * (u / r).sin(), v, -r * (1.0 - (u / r).cos()))
+            }
         };
         let pc = pose * Point3::from(p);
         match cam.project(&pc.coords) {
@@ -221,7 +254,10 @@ pub fn cylinder_case(cam: &Camera, tex: &Arc<MarkTexture>, radius_m: f64, seed: 
 /// CPU time consumed by the calling thread, seconds (immune to other processes on a
 /// shared machine, unlike the wall clock).
 pub fn thread_cpu_s() -> f64 {
-    let mut ts = libc::timespec { tv_sec: 0, tv_nsec: 0 };
+    let mut ts = libc::timespec {
+        tv_sec: 0,
+        tv_nsec: 0,
+    };
     // SAFETY: clock_gettime writes into the timespec we own; CLOCK_THREAD_CPUTIME_ID is
     // supported on Linux.
     let rc = unsafe { libc::clock_gettime(libc::CLOCK_THREAD_CPUTIME_ID, &mut ts) };
@@ -279,7 +315,11 @@ pub fn run_case(vc: &VirtualCamera, reader: &MarkReader, case: &Case) -> FrameOu
         err_deg,
         ms,
         wall_ms,
-        reject: if obs.is_none() { res.rejected.first().map(|r| r.reason.to_string()) } else { None },
+        reject: if obs.is_none() {
+            res.rejected.first().map(|r| r.reason.to_string())
+        } else {
+            None
+        },
     }
 }
 
@@ -338,7 +378,10 @@ pub fn summarise(o: &[FrameOutcome]) -> Summary {
     let near: Vec<&&FrameOutcome> = planar.iter().filter(|f| f.distance_mm <= 300.0).collect();
     let mut n_mm: Vec<f64> = near.iter().filter_map(|f| f.err_mm).collect();
     let mut n_deg: Vec<f64> = near.iter().filter_map(|f| f.err_deg).collect();
-    let target: Vec<&&FrameOutcome> = planar.iter().filter(|f| !f.occluded && f.px_per_module >= 4.0 && f.view_angle_deg <= 60.0).collect();
+    let target: Vec<&&FrameOutcome> = planar
+        .iter()
+        .filter(|f| !f.occluded && f.px_per_module >= 4.0 && f.view_angle_deg <= 60.0)
+        .collect();
     let occ: Vec<&&FrameOutcome> = planar.iter().filter(|f| f.occluded).collect();
     let mut c_mm: Vec<f64> = cyl.iter().filter_map(|f| f.err_mm).collect();
     let mut c_deg: Vec<f64> = cyl.iter().filter_map(|f| f.err_deg).collect();
@@ -349,7 +392,13 @@ pub fn summarise(o: &[FrameOutcome]) -> Summary {
         median_ms: median(&mut ms),
         p99_ms: percentile(&mut ms, 0.99),
         median_wall_ms: median(&mut wall),
-        median_ms_decoded: median(&mut planar.iter().filter(|f| f.decoded).map(|f| f.ms).collect::<Vec<_>>()),
+        median_ms_decoded: median(
+            &mut planar
+                .iter()
+                .filter(|f| f.decoded)
+                .map(|f| f.ms)
+                .collect::<Vec<_>>(),
+        ),
         median_err_mm: median(&mut e_mm),
         median_err_deg: median(&mut e_deg),
         cylinder_frames: cyl.len(),
@@ -370,7 +419,10 @@ pub fn summarise(o: &[FrameOutcome]) -> Summary {
 pub fn table(o: &[FrameOutcome]) -> String {
     use std::fmt::Write as _;
     let mut s = String::new();
-    let _ = writeln!(s, "planar frames (not occluded): decoded/frames, median error mm / deg");
+    let _ = writeln!(
+        s,
+        "planar frames (not occluded): decoded/frames, median error mm / deg"
+    );
     let _ = write!(s, "{:>12}", "d \\ angle");
     let angles = [(0.0, 20.0), (20.0, 40.0), (40.0, 60.0), (60.0, 80.0)];
     for (a, b) in angles {
@@ -382,7 +434,14 @@ pub fn table(o: &[FrameOutcome]) -> String {
         for (a, b) in angles {
             let cell: Vec<&FrameOutcome> = o
                 .iter()
-                .filter(|f| !f.cylinder && !f.occluded && f.distance_mm >= d0 && f.distance_mm < d0 + 50.0 && f.view_angle_deg >= a && f.view_angle_deg < b)
+                .filter(|f| {
+                    !f.cylinder
+                        && !f.occluded
+                        && f.distance_mm >= d0
+                        && f.distance_mm < d0 + 50.0
+                        && f.view_angle_deg >= a
+                        && f.view_angle_deg < b
+                })
                 .collect();
             let dec = cell.iter().filter(|f| f.decoded).count();
             let mut mm: Vec<f64> = cell.iter().filter_map(|f| f.err_mm).collect();
@@ -390,7 +449,12 @@ pub fn table(o: &[FrameOutcome]) -> String {
             let txt = if mm.is_empty() {
                 format!("{dec}/{}", cell.len())
             } else {
-                format!("{dec}/{} {:.2}/{:.2}", cell.len(), median(&mut mm), median(&mut dg))
+                format!(
+                    "{dec}/{} {:.2}/{:.2}",
+                    cell.len(),
+                    median(&mut mm),
+                    median(&mut dg)
+                )
             };
             let _ = write!(s, " | {txt:>22}");
         }
@@ -408,17 +472,33 @@ pub fn run_bench_perception(args: BenchPerceptionArgs) -> anyhow::Result<()> {
     let (bottle, bp) = texture_of(perception::objects::BOTTLE_500ML, 0)?;
     let radius = match bp.surface {
         perception::description::Surface::Cylinder { radius_m } => radius_m,
-        perception::description::Surface::Plane => anyhow::bail!("bottle mark is not on a cylinder"),
+        perception::description::Surface::Plane => {
+            anyhow::bail!("bottle mark is not on a cylinder")
+        }
     };
     let mut outcomes = Vec::new();
-    let bar = if args.json { indicatif::ProgressBar::hidden() } else { indicatif::ProgressBar::new((args.frames + args.cylinder_frames) as u64) };
+    let bar = if args.json {
+        indicatif::ProgressBar::hidden()
+    } else {
+        indicatif::ProgressBar::new((args.frames + args.cylinder_frames) as u64)
+    };
     for i in 0..args.frames {
-        let case = planar_case(&cam, &juice, args.seed.wrapping_mul(1_000_003).wrapping_add(i as u64), true);
+        let case = planar_case(
+            &cam,
+            &juice,
+            args.seed.wrapping_mul(1_000_003).wrapping_add(i as u64),
+            true,
+        );
         outcomes.push(run_case(&vc, &reader, &case));
         bar.inc(1);
     }
     for i in 0..args.cylinder_frames {
-        let case = cylinder_case(&cam, &bottle, radius, args.seed.wrapping_mul(7_000_003).wrapping_add(i as u64));
+        let case = cylinder_case(
+            &cam,
+            &bottle,
+            radius,
+            args.seed.wrapping_mul(7_000_003).wrapping_add(i as u64),
+        );
         outcomes.push(run_case(&vc, &reader, &case));
         bar.inc(1);
     }

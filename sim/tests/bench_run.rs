@@ -4,8 +4,14 @@
 #[test]
 #[ignore]
 fn bench_perception_run() {
-    let frames = std::env::var("BENCH_FRAMES").ok().and_then(|v| v.parse().ok()).unwrap_or(60);
-    let cyl = std::env::var("BENCH_CYL").ok().and_then(|v| v.parse().ok()).unwrap_or(20);
+    let frames = std::env::var("BENCH_FRAMES")
+        .ok()
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(60);
+    let cyl = std::env::var("BENCH_CYL")
+        .ok()
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(20);
     sim::bench_perception::run_bench_perception(sim::bench_perception::BenchPerceptionArgs {
         json: false,
         frames,

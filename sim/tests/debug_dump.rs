@@ -10,16 +10,32 @@ fn dump_cases() {
     let reader = perception::MarkReader::new(cam, perception::ReaderConfig::default());
     let (juice, _) = texture_of(perception::objects::JUICE_250ML, 0).unwrap();
     let (bottle, _) = texture_of(perception::objects::BOTTLE_500ML, 0).unwrap();
-    let which: Vec<u64> = std::env::var("CASES").unwrap_or("0,1,2".into()).split(',').filter_map(|s| s.parse().ok()).collect();
+    let which: Vec<u64> = std::env::var("CASES")
+        .unwrap_or("0,1,2".into())
+        .split(',')
+        .filter_map(|s| s.parse().ok())
+        .collect();
     let cyl = std::env::var("CYL").is_ok();
     for i in which {
         let case = if cyl {
-            cylinder_case(&cam, &bottle, 0.033, 2003u64.wrapping_mul(7_000_003).wrapping_add(i))
+            cylinder_case(
+                &cam,
+                &bottle,
+                0.033,
+                2003u64.wrapping_mul(7_000_003).wrapping_add(i),
+            )
         } else {
-            planar_case(&cam, &juice, 2003u64.wrapping_mul(1_000_003).wrapping_add(i), true)
+            planar_case(
+                &cam,
+                &juice,
+                2003u64.wrapping_mul(1_000_003).wrapping_add(i),
+                true,
+            )
         };
         let f = vc.render(&case.scene);
-        f.image.save(format!("/tmp/case_{}{i}.png", if cyl { "c" } else { "p" })).unwrap();
+        f.image
+            .save(format!("/tmp/case_{}{i}.png", if cyl { "c" } else { "p" }))
+            .unwrap();
         let c0 = thread_cpu_s();
         let mut cands = Vec::new();
         for _ in 0..20 {
@@ -31,13 +47,33 @@ fn dump_cases() {
             r = reader.read(&f.image);
         }
         let c2 = thread_cpu_s();
-        println!("cpu: find_candidates {:.3} ms ({} cands), read total {:.3} ms", (c1 - c0) * 50.0, cands.len(), (c2 - c1) * 50.0);
-        println!("case {i}: truth {:?} ppm {:.2} view {:.1}", perception::geometry::translation_mm(&f.truth[0].camera_from_mark), f.truth[0].px_per_module, f.truth[0].view_angle_rad.to_degrees());
+        println!(
+            "cpu: find_candidates {:.3} ms ({} cands), read total {:.3} ms",
+            (c1 - c0) * 50.0,
+            cands.len(),
+            (c2 - c1) * 50.0
+        );
+        println!(
+            "case {i}: truth {:?} ppm {:.2} view {:.1}",
+            perception::geometry::translation_mm(&f.truth[0].camera_from_mark),
+            f.truth[0].px_per_module,
+            f.truth[0].view_angle_rad.to_degrees()
+        );
         for m in &r.marks {
-            println!("  mark {} t {:?} rms {:.3} inl {:.2} kappa {:.3}", m.payload.name, perception::geometry::translation_mm(&m.camera_from_mark), m.reprojection_rms_px, m.edge_inlier_fraction, m.kappa);
+            println!(
+                "  mark {} t {:?} rms {:.3} inl {:.2} kappa {:.3}",
+                m.payload.name,
+                perception::geometry::translation_mm(&m.camera_from_mark),
+                m.reprojection_rms_px,
+                m.edge_inlier_fraction,
+                m.kappa
+            );
         }
         for j in &r.rejected {
-            println!("  rejected at {:?}: {} corners {:?}", j.centre_px, j.reason, j.corners_px);
+            println!(
+                "  rejected at {:?}: {} corners {:?}",
+                j.centre_px, j.reason, j.corners_px
+            );
         }
     }
 }

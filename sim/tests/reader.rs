@@ -35,14 +35,27 @@ fn planar_mark_reads_with_correct_pose_at_every_in_plane_rotation() {
     let reader = MarkReader::new(cam, ReaderConfig::default());
     let (tex, payload) = texture_of(perception::objects::JUICE_250ML, 0).unwrap();
     for (k, roll_deg) in [10.0f64, 100.0, 190.0, 280.0].iter().enumerate() {
-        let pose = view_pose(&cam, 0.22, 30f64.to_radians(), 1.0, roll_deg.to_radians(), [10.0, -5.0]);
+        let pose = view_pose(
+            &cam,
+            0.22,
+            30f64.to_radians(),
+            1.0,
+            roll_deg.to_radians(),
+            [10.0, -5.0],
+        );
         let f = vc.render(&scene(vec![placed(&tex, pose, Shape::Plane)], k as u64));
         let r = reader.read(&f.image);
         assert_eq!(r.marks.len(), 1, "roll {roll_deg}: {:?}", r.rejected);
         let m = &r.marks[0];
-        assert_eq!(m.payload, perception::MarkPayload::decode(&payload.encode().unwrap()).unwrap());
+        assert_eq!(
+            m.payload,
+            perception::MarkPayload::decode(&payload.encode().unwrap()).unwrap()
+        );
         let (dt, dr) = pose_error(&m.camera_from_mark, &f.truth[0].camera_from_mark);
-        assert!(dt < 1e-3 && dr < 0.5f64.to_radians(), "roll {roll_deg}: {dt} m {dr} rad");
+        assert!(
+            dt < 1e-3 && dr < 0.5f64.to_radians(),
+            "roll {roll_deg}: {dt} m {dr} rad"
+        );
         assert!(m.reprojection_rms_px < 0.5);
     }
 }
@@ -54,7 +67,10 @@ fn mark_wrapped_on_the_bottle_reads_with_the_cylinder_model() {
     let reader = MarkReader::new(cam, ReaderConfig::default());
     let (tex, payload) = texture_of(perception::objects::BOTTLE_500ML, 0).unwrap();
     let pose = view_pose(&cam, 0.19, 15f64.to_radians(), 0.3, 0.4, [0.0, 0.0]);
-    let f = vc.render(&scene(vec![placed(&tex, pose, Shape::Cylinder { radius_m: 0.033 })], 7));
+    let f = vc.render(&scene(
+        vec![placed(&tex, pose, Shape::Cylinder { radius_m: 0.033 })],
+        7,
+    ));
     let r = reader.read(&f.image);
     assert_eq!(r.marks.len(), 1, "{:?}", r.rejected);
     let m = &r.marks[0];
@@ -72,18 +88,32 @@ fn half_hidden_mark_gives_no_pose_and_a_reason() {
     let (tex, _) = texture_of(perception::objects::JUICE_250ML, 0).unwrap();
     let mut rng = sim::camera::rng(5);
     for seed in 0..6u64 {
-        let pose = view_pose(&cam, 0.25, 20f64.to_radians(), seed as f64, seed as f64 * 0.7, [0.0, 0.0]);
+        let pose = view_pose(
+            &cam,
+            0.25,
+            20f64.to_radians(),
+            seed as f64,
+            seed as f64 * 0.7,
+            [0.0, 0.0],
+        );
         let mut s = scene(vec![placed(&tex, pose, Shape::Plane)], seed);
-        s.occluders.push(occluder_over(&cam, &pose, tex.size_m, &mut rng));
+        s.occluders
+            .push(occluder_over(&cam, &pose, tex.size_m, &mut rng));
         let f = vc.render(&s);
         let r = reader.read(&f.image);
         for m in &r.marks {
             // If anything is accepted it must be right.
             let (dt, dr) = pose_error(&m.camera_from_mark, &f.truth[0].camera_from_mark);
-            assert!(dt < 0.01 && dr < 5f64.to_radians(), "wrong pose accepted: {dt} {dr}");
+            assert!(
+                dt < 0.01 && dr < 5f64.to_radians(),
+                "wrong pose accepted: {dt} {dr}"
+            );
         }
         if r.marks.is_empty() {
-            assert!(!r.rejected.is_empty(), "seed {seed}: hidden mark not reported");
+            assert!(
+                !r.rejected.is_empty(),
+                "seed {seed}: hidden mark not reported"
+            );
         }
     }
 }
@@ -112,7 +142,11 @@ fn hostile_payloads_are_rejected_with_the_reason() {
         let r = reader.read(&f.image);
         assert!(r.marks.is_empty());
         assert_eq!(r.rejected.len(), 1);
-        assert!(matches!(r.rejected[0].reason, RejectReason::Payload(_)), "{}", r.rejected[0].reason);
+        assert!(
+            matches!(r.rejected[0].reason, RejectReason::Payload(_)),
+            "{}",
+            r.rejected[0].reason
+        );
     }
 }
 
@@ -125,12 +159,25 @@ fn two_marks_in_one_frame_are_both_read() {
     let (table, _) = texture_of(perception::objects::TABLE, 2).unwrap();
     let a = view_pose(&cam, 0.30, 20f64.to_radians(), 0.5, 0.3, [-140.0, 0.0]);
     let b = view_pose(&cam, 0.30, 25f64.to_radians(), 2.5, 2.0, [140.0, 0.0]);
-    let f = vc.render(&scene(vec![placed(&juice, a, Shape::Plane), placed(&table, b, Shape::Plane)], 11));
+    let f = vc.render(&scene(
+        vec![
+            placed(&juice, a, Shape::Plane),
+            placed(&table, b, Shape::Plane),
+        ],
+        11,
+    ));
     let r = reader.read(&f.image);
     assert_eq!(r.marks.len(), 2, "{:?}", r.rejected);
-    let mut names: Vec<_> = r.marks.iter().map(|m| (m.payload.name.clone(), m.payload.mark_index)).collect();
+    let mut names: Vec<_> = r
+        .marks
+        .iter()
+        .map(|m| (m.payload.name.clone(), m.payload.mark_index))
+        .collect();
     names.sort();
-    assert_eq!(names, vec![("juice_250ml".to_string(), 1), ("table".to_string(), 2)]);
+    assert_eq!(
+        names,
+        vec![("juice_250ml".to_string(), 1), ("table".to_string(), 2)]
+    );
 }
 
 #[test]

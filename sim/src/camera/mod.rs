@@ -69,7 +69,9 @@ impl MarkTexture {
 pub enum Shape {
     Plane,
     /// Axis parallel to the mark's y axis, printed face outwards.
-    Cylinder { radius_m: f64 },
+    Cylinder {
+        radius_m: f64,
+    },
 }
 
 /// A mark placed in front of the camera, with the object body around it.
@@ -286,7 +288,8 @@ impl VirtualCamera {
             .iter()
             .map(|&(u, v)| {
                 let (p, _) = Self::surface_point_m(m, u, v);
-                self.camera.project(&(m.camera_from_mark * nalgebra::Point3::from(p)).coords)
+                self.camera
+                    .project(&(m.camera_from_mark * nalgebra::Point3::from(p)).coords)
             })
             .collect();
         let mut min_side = f64::INFINITY;
@@ -298,7 +301,11 @@ impl VirtualCamera {
         }
         MarkTruth {
             camera_from_mark: m.camera_from_mark,
-            visible_fraction: if total == 0 { 0.0 } else { seen as f64 / total as f64 },
+            visible_fraction: if total == 0 {
+                0.0
+            } else {
+                seen as f64 / total as f64
+            },
             px_per_module: min_side / m.texture.modules as f64,
             view_angle_rad: perception::geometry::view_angle(&m.camera_from_mark),
         }
@@ -307,7 +314,12 @@ impl VirtualCamera {
     /// Project a mark's print outline to a pixel bounding box (x0, y0, x1, y1), clamped.
     fn bbox(&self, m: &SceneMark) -> Option<(usize, usize, usize, usize)> {
         let half = m.texture.printed_side_m / 2.0;
-        let (mut x0, mut y0, mut x1, mut y1) = (f64::INFINITY, f64::INFINITY, f64::NEG_INFINITY, f64::NEG_INFINITY);
+        let (mut x0, mut y0, mut x1, mut y1) = (
+            f64::INFINITY,
+            f64::INFINITY,
+            f64::NEG_INFINITY,
+            f64::NEG_INFINITY,
+        );
         let n = 12;
         let mut any = false;
         for i in 0..=n {
@@ -338,7 +350,10 @@ impl VirtualCamera {
 
     /// Render a scene.
     pub fn render(&self, scene: &Scene) -> Frame {
-        let (w, h) = (self.camera.width_px as usize, self.camera.height_px as usize);
+        let (w, h) = (
+            self.camera.width_px as usize,
+            self.camera.height_px as usize,
+        );
         let mut rng = StdRng::seed_from_u64(scene.seed);
         let mut img = background(w, h, &mut rng);
         let boxes: Vec<_> = scene.marks.iter().map(|m| self.bbox(m)).collect();
@@ -354,7 +369,11 @@ impl VirtualCamera {
                     continue;
                 }
                 let mut acc = [0f32; 3];
-                let bg = [img[3 * (y * w + x)], img[3 * (y * w + x) + 1], img[3 * (y * w + x) + 2]];
+                let bg = [
+                    img[3 * (y * w + x)],
+                    img[3 * (y * w + x) + 1],
+                    img[3 * (y * w + x) + 2],
+                ];
                 for sy in 0..2 {
                     for sx in 0..2 {
                         let r = self.rays[(2 * y + sy) * 2 * w + 2 * x + sx];
@@ -386,7 +405,8 @@ impl VirtualCamera {
         for y in 0..h {
             for x in 0..w {
                 let g = e.light_gain
-                    * (1.0 + e.light_gradient[0] * (2.0 * x as f64 / w as f64 - 1.0)
+                    * (1.0
+                        + e.light_gradient[0] * (2.0 * x as f64 / w as f64 - 1.0)
                         + e.light_gradient[1] * (2.0 * y as f64 / h as f64 - 1.0));
                 for k in 0..3 {
                     img[3 * (y * w + x) + k] *= (g * e.colour_gain[k]).max(0.0) as f32;
@@ -409,7 +429,11 @@ impl VirtualCamera {
             }
             *px = Rgb(c);
         }
-        let truth = scene.marks.iter().map(|m| self.truth(m, &scene.occluders)).collect();
+        let truth = scene
+            .marks
+            .iter()
+            .map(|m| self.truth(m, &scene.occluders))
+            .collect();
         Frame { image: out, truth }
     }
 }
@@ -417,7 +441,11 @@ impl VirtualCamera {
 /// Colour that is not magenta-like (so the background does not hold marks).
 pub fn random_plain_colour(rng: &mut StdRng) -> [u8; 3] {
     loop {
-        let c = [rng.random_range(20..=235u8), rng.random_range(20..=235u8), rng.random_range(20..=235u8)];
+        let c = [
+            rng.random_range(20..=235u8),
+            rng.random_range(20..=235u8),
+            rng.random_range(20..=235u8),
+        ];
         let mx = c[0].max(c[1]).max(c[2]) as f64;
         let score = (c[0].min(c[2]) as f64 - c[1] as f64) / mx;
         if score < 0.12 {
@@ -472,10 +500,28 @@ fn fill_convex(img: &mut [f32], w: usize, h: usize, poly: &[[f64; 2]], colour: [
     if poly.len() < 3 {
         return;
     }
-    let y0 = poly.iter().map(|p| p[1]).fold(f64::INFINITY, f64::min).max(0.0) as usize;
-    let y1 = (poly.iter().map(|p| p[1]).fold(f64::NEG_INFINITY, f64::max).min(h as f64 - 1.0)).max(0.0) as usize;
-    let x0 = poly.iter().map(|p| p[0]).fold(f64::INFINITY, f64::min).max(0.0) as usize;
-    let x1 = (poly.iter().map(|p| p[0]).fold(f64::NEG_INFINITY, f64::max).min(w as f64 - 1.0)).max(0.0) as usize;
+    let y0 = poly
+        .iter()
+        .map(|p| p[1])
+        .fold(f64::INFINITY, f64::min)
+        .max(0.0) as usize;
+    let y1 = (poly
+        .iter()
+        .map(|p| p[1])
+        .fold(f64::NEG_INFINITY, f64::max)
+        .min(h as f64 - 1.0))
+    .max(0.0) as usize;
+    let x0 = poly
+        .iter()
+        .map(|p| p[0])
+        .fold(f64::INFINITY, f64::min)
+        .max(0.0) as usize;
+    let x1 = (poly
+        .iter()
+        .map(|p| p[0])
+        .fold(f64::NEG_INFINITY, f64::max)
+        .min(w as f64 - 1.0))
+    .max(0.0) as usize;
     for y in y0..=y1.min(h - 1) {
         for x in x0..=x1.min(w - 1) {
             if inside_convex(poly, Point2::new(x as f64, y as f64)) {
@@ -489,7 +535,9 @@ fn fill_convex(img: &mut [f32], w: usize, h: usize, poly: &[[f64; 2]], colour: [
 
 fn gaussian_blur(img: &mut [f32], w: usize, h: usize, sigma: f64) {
     let r = (3.0 * sigma).ceil() as isize;
-    let mut k: Vec<f32> = (-r..=r).map(|i| (-(i * i) as f64 / (2.0 * sigma * sigma)).exp() as f32).collect();
+    let mut k: Vec<f32> = (-r..=r)
+        .map(|i| (-(i * i) as f64 / (2.0 * sigma * sigma)).exp() as f32)
+        .collect();
     let s: f32 = k.iter().sum();
     for v in k.iter_mut() {
         *v /= s;
