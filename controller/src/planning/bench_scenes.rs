@@ -1,7 +1,8 @@
 //! Seeded random scenes for the planning benchmarks (`cell bench plan`, `benches/plan.rs`)
 //! and the property tests: boxes on a jittered grid on a 0.8 m x 1.2 m table in front of
-//! the robot, each with top and side grasp candidates, some too wide for the hand, some
-//! blocked by neighbours or the table.
+//! the robot, each with top and side grasp candidates (jaw across a face, 12–45 mm of
+//! slack), some too wide for the hand, some blocked by neighbours, the table or the target's
+//! own uncertainty.
 
 use std::f64::consts::{FRAC_PI_2, PI};
 
@@ -35,13 +36,13 @@ pub fn random_scene(seed: u64, objects: usize, candidates: usize) -> Scene {
     let rows = ((objects as f64 * depth / width).sqrt().ceil() as usize).max(1);
     let cols = objects.div_ceil(rows).max(1);
     let cell = [depth / rows as f64, width / cols as f64];
-    let max_footprint = (cell[0].min(cell[1]) * 0.7).min(0.10);
+    let max_footprint = (cell[0].min(cell[1]) * 0.6).min(0.08);
 
     let mut list = Vec::with_capacity(objects);
     for i in 0..objects {
         let (r, c) = (i / cols, i % cols);
-        let hx = rng.random_range(0.4..1.0) * max_footprint / 2.0;
-        let hy = rng.random_range(0.4..1.0) * max_footprint / 2.0;
+        let hx = rng.random_range(0.35..1.0) * max_footprint / 2.0;
+        let hy = rng.random_range(0.35..1.0) * max_footprint / 2.0;
         let hz = rng.random_range(0.025..0.125);
         let slack = [
             (cell[0] - 2.0 * hx.max(hy) * std::f64::consts::SQRT_2).max(0.0) / 2.0,
@@ -87,7 +88,8 @@ pub fn random_scene(seed: u64, objects: usize, candidates: usize) -> Scene {
 
 fn top_candidate(rng: &mut StdRng, k: usize, shape: &BoxShape) -> GraspCandidate {
     let h = shape.half_extents_m;
-    let yaw = (rng.random_range(0..12) as f64) * PI / 12.0;
+    // Jaw across a face, give or take 10°.
+    let yaw = (rng.random_range(0..4) as f64) * FRAC_PI_2 + rng.random_range(-0.17..0.17);
     let across = 2.0 * (h.x * yaw.sin().abs() + h.y * yaw.cos().abs());
     let depth = rng.random_range(0.015..(2.0 * h.z - 0.005).clamp(0.02, 0.07));
     let top = shape.center_m.z + h.z;
@@ -97,7 +99,7 @@ fn top_candidate(rng: &mut StdRng, k: usize, shape: &BoxShape) -> GraspCandidate
             [shape.center_m.x, shape.center_m.y, top - depth],
             [PI, 0.0, yaw],
         ),
-        jaw_opening_m: across + rng.random_range(0.012..0.045),
+        jaw_opening_m: across + rng.random_range(0.012..0.040),
     }
 }
 

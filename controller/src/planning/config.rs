@@ -74,8 +74,12 @@ impl Workspace {
 /// Planner tunables.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct PlannerConfig {
-    /// Pose-uncertainty inflation in standard deviations (e.g. 3 for 3σ).
+    /// Pose-uncertainty inflation of the other objects, in standard deviations (3 = 3σ).
     pub sigma_multiplier: f64,
+    /// Inflation of the object being grasped, in standard deviations. Smaller than for
+    /// neighbours: a larger error of the target puts its top in front of the fingertips,
+    /// where the sensors see it and abort the approach.
+    pub target_sigma_multiplier: f64,
     /// Distance of the pre-grasp standoff behind the grasp pose, along the approach (m).
     pub standoff_m: f64,
     /// Approach speed when the sensors cover the approach (m/s).
@@ -104,6 +108,7 @@ impl Default for PlannerConfig {
     fn default() -> Self {
         Self {
             sigma_multiplier: 3.0,
+            target_sigma_multiplier: 1.0,
             standoff_m: 0.100,
             approach_speed_m_s: 0.100,
             slow_speed_m_s: 0.030,

@@ -243,14 +243,21 @@ fn check_pair(
     motion: parry3d::math::Vector,
     obstacle: &Obstacle,
 ) -> Option<RefusalReason> {
-    if !hand.swept.intersects(&obstacle.aabb) {
+    let is_target = obstacle.kind == ObstacleKind::Object(object);
+    let (aabb, cuboid, inflation_m) = if is_target {
+        let t = &obstacle.as_target;
+        (&t.aabb, &t.inflated, &t.inflation_m)
+    } else {
+        (&obstacle.aabb, &obstacle.inflated, &obstacle.inflation_m)
+    };
+    if !hand.swept.intersects(aabb) {
         return None;
     }
     if obstacle.kind == ObstacleKind::Table && hand.lowest_above_table_m >= world.table_margin_m {
         return None;
     }
-    let fraction = narrow_phase(hand, motion, &obstacle.pose, &obstacle.inflated)?;
-    let inflated = obstacle.inflation_m.iter().any(|&m| m > 0.0);
+    let fraction = narrow_phase(hand, motion, &obstacle.pose, cuboid)?;
+    let inflated = inflation_m.iter().any(|&m| m > 0.0);
     let only_with_uncertainty = inflated
         && (!hand.swept.intersects(&obstacle.nominal_aabb)
             || narrow_phase(hand, motion, &obstacle.pose, &obstacle.nominal).is_none());
@@ -262,10 +269,6 @@ fn check_pair(
         at,
         hand_origin_m: [origin.x, origin.y, origin.z],
         only_with_uncertainty,
-        inflation_m: [
-            obstacle.inflation_m.x,
-            obstacle.inflation_m.y,
-            obstacle.inflation_m.z,
-        ],
+        inflation_m: [inflation_m.x, inflation_m.y, inflation_m.z],
     })
 }

@@ -99,35 +99,60 @@ impl Default for HandModel {
 }
 
 impl HandModel {
-    /// A hand like the paper's: a parallel-jaw gripper opening 0–100 mm, with two proximity
-    /// sensors on each fingertip (one looking ahead, tilted 10° outwards, one on the outer
-    /// edge tilted 35° outwards, both with a 30° half angle and 100 mm range).
+    /// A hand like the paper's: a parallel-jaw gripper opening 0–100 mm, with three
+    /// proximity sensors on each fingertip: two looking ahead (tilted 10° outwards) at the
+    /// fingertip's front and back edge, one on the outer edge tilted 35° outwards; each with
+    /// a 30° half angle and a 100 mm range.
     pub fn paper_like() -> Self {
         let finger = Vector3::new(0.030, 0.015, 0.090);
-        let sensor = |name: &str, mount, y_offset: f64, tilt_deg: f64| {
+        let sensor = |name: &str, mount, offset: Vector3<f64>, tilt_deg: f64| {
             let tilt = tilt_deg.to_radians();
             ProximitySensor {
                 name: name.to_string(),
                 mount,
-                offset_m: Vector3::new(0.0, y_offset, 0.0),
+                offset_m: offset,
                 direction: Unit::new_normalize(Vector3::new(0.0, tilt.sin(), tilt.cos())),
                 half_angle_rad: 30f64.to_radians(),
                 range_m: 0.100,
             }
         };
+        let (edge, side) = (0.008, finger.y / 2.0);
+        use SensorMount::{LeftFinger, RightFinger};
         Self {
             palm_size_m: Vector3::new(0.030, 0.130, 0.060),
             finger_size_m: finger,
             max_opening_m: 0.100,
             clearance_m: 0.005,
             sensors: vec![
-                sensor("left tip", SensorMount::LeftFinger, 0.0, 10.0),
-                sensor("right tip", SensorMount::RightFinger, 0.0, -10.0),
-                sensor("left outer", SensorMount::LeftFinger, finger.y / 2.0, 35.0),
+                sensor(
+                    "left tip front",
+                    LeftFinger,
+                    Vector3::new(edge, 0.0, 0.0),
+                    10.0,
+                ),
+                sensor(
+                    "left tip back",
+                    LeftFinger,
+                    Vector3::new(-edge, 0.0, 0.0),
+                    10.0,
+                ),
+                sensor(
+                    "right tip front",
+                    RightFinger,
+                    Vector3::new(edge, 0.0, 0.0),
+                    -10.0,
+                ),
+                sensor(
+                    "right tip back",
+                    RightFinger,
+                    Vector3::new(-edge, 0.0, 0.0),
+                    -10.0,
+                ),
+                sensor("left outer", LeftFinger, Vector3::new(0.0, side, 0.0), 35.0),
                 sensor(
                     "right outer",
-                    SensorMount::RightFinger,
-                    -finger.y / 2.0,
+                    RightFinger,
+                    Vector3::new(0.0, -side, 0.0),
                     -35.0,
                 ),
             ],

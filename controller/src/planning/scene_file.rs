@@ -98,6 +98,7 @@ struct WorkspaceFile {
 #[serde(deny_unknown_fields)]
 struct PlannerFile {
     sigma_multiplier: Option<f64>,
+    target_sigma_multiplier: Option<f64>,
     standoff_mm: Option<f64>,
     approach_speed_mm_s: Option<f64>,
     slow_speed_mm_s: Option<f64>,
@@ -362,6 +363,16 @@ fn planner(file: Option<PlannerFile>) -> Result<PlannerConfig, SceneError> {
     if let Some(k) = p.sigma_multiplier {
         check_range(|| "planner.sigma_multiplier".into(), k, 0.0, 10.0, "")?;
         c.sigma_multiplier = k;
+    }
+    if let Some(k) = p.target_sigma_multiplier {
+        check_range(
+            || "planner.target_sigma_multiplier".into(),
+            k,
+            0.0,
+            10.0,
+            "",
+        )?;
+        c.target_sigma_multiplier = k;
     }
     c.standoff_m = opt_mm(
         "planner.standoff_mm",

@@ -31,6 +31,16 @@ pub(crate) struct Obstacle {
     pub aabb: Aabb,
     /// Bounds of the nominal box.
     pub nominal_aabb: Aabb,
+    /// The box as inflated when it is the object being grasped.
+    pub as_target: TargetBox,
+}
+
+/// An object box inflated with the target multiplier.
+#[derive(Debug, Clone)]
+pub(crate) struct TargetBox {
+    pub inflated: Cuboid,
+    pub inflation_m: Vector3<f64>,
+    pub aabb: Aabb,
 }
 
 /// All obstacles: index 0 is the table, 1..=n the objects, then the unseen regions.
@@ -50,11 +60,13 @@ fn posed_box(
     robot_from_owner: &Transform,
     shape: &BoxShape,
     inflation_m: Vector3<f64>,
+    target_inflation_m: Vector3<f64>,
 ) -> Obstacle {
     let robot_from_box = robot_from_owner * Translation3::from(shape.center_m);
     let rotation: Matrix3<f64> = robot_from_box.rotation.to_rotation_matrix().into_inner();
     let center = robot_from_box.translation.vector;
     let inflated_half = shape.half_extents_m + inflation_m;
+    let target_half = shape.half_extents_m + target_inflation_m;
     Obstacle {
         kind,
         pose: to_parry_pose(&robot_from_box),
@@ -63,6 +75,11 @@ fn posed_box(
         inflation_m,
         aabb: Aabb::of_oriented_box(&center, &rotation, &inflated_half),
         nominal_aabb: Aabb::of_oriented_box(&center, &rotation, &shape.half_extents_m),
+        as_target: TargetBox {
+            inflated: parry_cuboid(&target_half),
+            inflation_m: target_inflation_m,
+            aabb: Aabb::of_oriented_box(&center, &rotation, &target_half),
+        },
     }
 }
 
@@ -76,15 +93,18 @@ impl World {
             &scene.table.robot_from_table,
             &scene.table.shape(),
             Vector3::repeat(table_margin_m),
+            Vector3::repeat(table_margin_m),
         ));
         for (i, o) in scene.objects.iter().enumerate() {
-            let inflation =
-                box_inflation(&o.robot_from_object.rotation, &o.shape, &o.covariance, k);
+            // Margins are linear in the multiplier: compute once for k = 1.
+            let one_sigma =
+                box_inflation(&o.robot_from_object.rotation, &o.shape, &o.covariance, 1.0);
             obstacles.push(posed_box(
                 ObstacleKind::Object(i),
                 &o.robot_from_object,
                 &o.shape,
-                inflation,
+                one_sigma * k,
+                one_sigma * scene.config.target_sigma_multiplier,
             ));
         }
         for (i, u) in scene.unseen.iter().enumerate() {
@@ -92,6 +112,7 @@ impl World {
                 ObstacleKind::Unseen(i),
                 &u.robot_from_region,
                 &u.shape,
+                Vector3::zeros(),
                 Vector3::zeros(),
             ));
         }
