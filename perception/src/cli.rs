@@ -63,7 +63,7 @@ pub fn make_marks(desc: &ObjectDescription, out: &Path, dpi: f64) -> anyhow::Res
         let stem = format!("{}_mark{}", desc.name, i);
         let (png, side_m) = design.render_png(dpi);
         let png_path = out.join(format!("{stem}.png"));
-        png.save(&png_path)
+        std::fs::write(&png_path, crate::mark::png_with_dpi(&png, dpi)?)
             .with_context(|| format!("cannot write {}", png_path.display()))?;
         let svg_path = out.join(format!("{stem}.svg"));
         std::fs::write(&svg_path, design.render_svg())
@@ -88,7 +88,10 @@ pub fn make_marks(desc: &ObjectDescription, out: &Path, dpi: f64) -> anyhow::Res
     let sheet_svg = out.join(format!("{}_sheet.svg", desc.name));
     std::fs::write(&sheet_svg, render_sheet_svg(&sheet))?;
     let sheet_png = out.join(format!("{}_sheet.png", desc.name));
-    render_sheet_png(&sheet, dpi).save(&sheet_png)?;
+    std::fs::write(
+        &sheet_png,
+        crate::mark::png_with_dpi(&render_sheet_png(&sheet, dpi), dpi)?,
+    )?;
     lines.push(format!(
         "{}: A4 sheet with {} marks ({} and {})",
         desc.name,

@@ -227,6 +227,46 @@ impl MarkDesign {
     }
 }
 
+/// Encode an RGB image as PNG with a pHYs chunk, so print tools use the stated DPI.
+pub fn png_with_dpi(img: &RgbImage, dpi: f64) -> Result<Vec<u8>, MarkError> {
+    let mut raw = Vec::new();
+    img.write_to(&mut std::io::Cursor::new(&mut raw), image::ImageFormat::Png)?;
+    // Signature (8) + IHDR chunk (4 + 4 + 13 + 4): insert pHYs right after IHDR.
+    let at = 8 + 25;
+    if raw.len() < at || &raw[12..16] != b"IHDR" {
+        return Ok(raw);
+    }
+    let ppm = (dpi / 0.0254).round() as u32;
+    let mut chunk = Vec::with_capacity(21);
+    chunk.extend_from_slice(&9u32.to_be_bytes());
+    chunk.extend_from_slice(b"pHYs");
+    chunk.extend_from_slice(&ppm.to_be_bytes());
+    chunk.extend_from_slice(&ppm.to_be_bytes());
+    chunk.push(1); // unit: metre
+    let crc = crc32(&chunk[4..]);
+    chunk.extend_from_slice(&crc.to_be_bytes());
+    let mut out = raw[..at].to_vec();
+    out.extend_from_slice(&chunk);
+    out.extend_from_slice(&raw[at..]);
+    Ok(out)
+}
+
+/// CRC-32 (IEEE), as PNG chunks use.
+fn crc32(data: &[u8]) -> u32 {
+    let mut c = 0xFFFF_FFFFu32;
+    for &b in data {
+        c ^= b as u32;
+        for _ in 0..8 {
+            c = if c & 1 != 0 {
+                (c >> 1) ^ 0xEDB8_8320
+            } else {
+                c >> 1
+            };
+        }
+    }
+    !c
+}
+
 /// An A4 sheet (SVG, millimetres) with all the given marks and a caption under each.
 pub fn render_sheet_svg(marks: &[(String, MarkDesign)]) -> String {
     let (w, h) = (210.0, 297.0);

@@ -166,6 +166,10 @@ fn mark_make_writes_png_svg_and_sheet() {
     ] {
         assert!(dir.join(f).exists(), "{f} missing");
     }
+    let png = std::fs::read(dir.join("juice_250ml_mark0.png")).unwrap();
+    assert!(png.windows(4).any(|w| w == b"pHYs"), "PNG carries no DPI");
+    let back = image::open(dir.join("juice_250ml_mark0.png")).unwrap();
+    assert_eq!(back.width(), (66.0f64 / 25.4 * 150.0).round() as u32);
     let svg = std::fs::read_to_string(dir.join("juice_250ml_mark0.svg")).unwrap();
     // 60 mm mark + 2 x 3 mm margin = 66 mm print.
     assert!(svg.contains("width=\"66.000mm\""), "{}", &svg[..200]);

@@ -218,3 +218,43 @@ fn blank_and_solid_magenta_frames_give_no_pose() {
     assert!(r.marks.is_empty());
     assert!(matches!(r.rejected[0].reason, RejectReason::NotABand(_)));
 }
+
+#[test]
+fn cell_mark_read_reads_a_rendered_png_with_the_shipped_camera_file() {
+    let cam_path = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("../perception/cameras/hand_camera.toml");
+    let cam = perception::Camera::load(&cam_path).unwrap();
+    assert_eq!(cam, bench_camera());
+    let vc = VirtualCamera::new(cam);
+    let (tex, _) = texture_of(perception::objects::FLASHLIGHT, 0).unwrap();
+    let pose = view_pose(&cam, 0.18, 10f64.to_radians(), 0.0, 1.0, [0.0, 0.0]);
+    let f = vc.render(&scene(
+        vec![placed(&tex, pose, Shape::Cylinder { radius_m: 0.030 })],
+        1,
+    ));
+    let dir = std::env::temp_dir().join(format!("sim-read-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let img = dir.join("frame.png");
+    f.image.save(&img).unwrap();
+    let res = perception::cli::read_image_file(&img, &cam_path).unwrap();
+    let json = serde_json::to_value(perception::cli::ReadJson::from(&res)).unwrap();
+    let marks = json["marks"].as_array().unwrap();
+    assert_eq!(marks.len(), 1, "{json}");
+    assert_eq!(marks[0]["object"], "flashlight");
+    assert_eq!(marks[0]["surface"], "cylinder");
+    let t = marks[0]["translation_mm"].as_array().unwrap();
+    let truth = perception::geometry::translation_mm(&f.truth[0].camera_from_mark);
+    for k in 0..3 {
+        assert!(
+            (t[k].as_f64().unwrap() - truth[k]).abs() < 1.0,
+            "{t:?} vs {truth:?}"
+        );
+    }
+    assert!(json["rejected"].as_array().unwrap().is_empty());
+    // JPEG input too.
+    let jpg = dir.join("frame.jpg");
+    f.image.save(&jpg).unwrap();
+    let res = perception::cli::read_image_file(&jpg, &cam_path).unwrap();
+    assert_eq!(res.marks.len() + res.rejected.len(), 1);
+    std::fs::remove_dir_all(&dir).ok();
+}
