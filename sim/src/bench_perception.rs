@@ -275,6 +275,7 @@ pub struct FrameOutcome {
     pub distance_mm: f64,
     pub view_angle_deg: f64,
     pub px_per_module: f64,
+    pub px_per_module_area: f64,
     pub decoded: bool,
     pub wrong: bool,
     pub err_mm: Option<f64>,
@@ -309,6 +310,7 @@ pub fn run_case(vc: &VirtualCamera, reader: &MarkReader, case: &Case) -> FrameOu
         distance_mm: case.distance_m * 1e3,
         view_angle_deg: truth.view_angle_rad.to_degrees(),
         px_per_module: truth.px_per_module,
+        px_per_module_area: truth.px_per_module_area,
         decoded: obs.is_some(),
         wrong,
         err_mm,
@@ -359,6 +361,10 @@ pub struct Summary {
     /// Frames with ≥ 4 px/module and view angle ≤ 60°, not occluded.
     pub target_frames: usize,
     pub target_decoded: usize,
+    pub target_wrong_poses: usize,
+    /// Same with the mean measure (sqrt of the code's projected area / modules ≥ 4).
+    pub target_frames_area: usize,
+    pub target_decoded_area: usize,
     pub occluded_frames: usize,
     pub occluded_decoded: usize,
     pub median_err_mm_d_le_300: f64,
@@ -381,6 +387,10 @@ pub fn summarise(o: &[FrameOutcome]) -> Summary {
     let target: Vec<&&FrameOutcome> = planar
         .iter()
         .filter(|f| !f.occluded && f.px_per_module >= 4.0 && f.view_angle_deg <= 60.0)
+        .collect();
+    let target_area: Vec<&&FrameOutcome> = planar
+        .iter()
+        .filter(|f| !f.occluded && f.px_per_module_area >= 4.0 && f.view_angle_deg <= 60.0)
         .collect();
     let occ: Vec<&&FrameOutcome> = planar.iter().filter(|f| f.occluded).collect();
     let mut c_mm: Vec<f64> = cyl.iter().filter_map(|f| f.err_mm).collect();
@@ -406,6 +416,9 @@ pub fn summarise(o: &[FrameOutcome]) -> Summary {
         cylinder_wrong_poses: cyl.iter().filter(|f| f.wrong).count(),
         target_frames: target.len(),
         target_decoded: target.iter().filter(|f| f.decoded).count(),
+        target_wrong_poses: target.iter().filter(|f| f.wrong).count(),
+        target_frames_area: target_area.len(),
+        target_decoded_area: target_area.iter().filter(|f| f.decoded).count(),
         occluded_frames: occ.len(),
         occluded_decoded: occ.iter().filter(|f| f.decoded).count(),
         median_err_mm_d_le_300: median(&mut n_mm),

@@ -136,8 +136,11 @@ pub struct MarkTruth {
     pub camera_from_mark: Pose,
     /// Fraction of the band visible (in the image, facing the camera, not occluded).
     pub visible_fraction: f64,
-    /// Smaller side of the projected QR code divided by its modules (px per module).
+    /// Smaller side of the projected QR code divided by its modules (px per module; the
+    /// strict measure: the foreshortened direction).
     pub px_per_module: f64,
+    /// Square root of the projected QR code's area divided by its modules (the mean measure).
+    pub px_per_module_area: f64,
     /// Angle between the mark normal and the direction to the camera, rad.
     pub view_angle_rad: f64,
 }
@@ -292,6 +295,17 @@ impl VirtualCamera {
                     .project(&(m.camera_from_mark * nalgebra::Point3::from(p)).coords)
             })
             .collect();
+        let mut area = 0.0;
+        if pts.iter().all(|p| p.is_some()) {
+            for k in 0..4 {
+                let (a, b) = (
+                    pts[k].unwrap_or_default(),
+                    pts[(k + 1) % 4].unwrap_or_default(),
+                );
+                area += a.x * b.y - b.x * a.y;
+            }
+        }
+        let area = (area / 2.0).abs();
         let mut min_side = f64::INFINITY;
         for k in 0..4 {
             match (pts[k], pts[(k + 1) % 4]) {
@@ -307,6 +321,7 @@ impl VirtualCamera {
                 seen as f64 / total as f64
             },
             px_per_module: min_side / m.texture.modules as f64,
+            px_per_module_area: area.sqrt() / m.texture.modules as f64,
             view_angle_rad: perception::geometry::view_angle(&m.camera_from_mark),
         }
     }
