@@ -59,6 +59,14 @@ pub struct LoopSection {
     /// SCHED_FIFO priority (1–99); 0 leaves the default scheduler.
     pub realtime_priority: i32,
     pub lock_memory: bool,
+    /// With `wait = "spin-poll"`: the fraction of the waiting time spent busy-polling. The
+    /// wait alternates spin slices with naps of `nap_us`, so that a SCHED_FIFO loop stays
+    /// under the kernel's real-time throttling limit (`kernel.sched_rt_runtime_us`, 95% by
+    /// default), which would otherwise freeze it for 50 ms every second. A trip that lands
+    /// in a nap waits at most one nap. 1.0 where throttling is disabled.
+    pub spin_fraction: f64,
+    /// Length of one nap between spin slices.
+    pub nap_us: f64,
 }
 
 impl Default for LoopSection {
@@ -69,6 +77,8 @@ impl Default for LoopSection {
             cpu: None,
             realtime_priority: 80,
             lock_memory: true,
+            spin_fraction: 0.9,
+            nap_us: 10.0,
         }
     }
 }
@@ -201,6 +211,10 @@ pub struct Resolved {
     pub cpu: Option<usize>,
     pub realtime_priority: i32,
     pub lock_memory: bool,
+    /// Spin-poll wait: busy-poll slices of `spin_slice_ns` separated by naps of `nap_ns`
+    /// (`nap_ns = 0`: spin only).
+    pub spin_slice_ns: u64,
+    pub nap_ns: u64,
     pub instance: String,
     pub sensor_bus: String,
     pub arm_bus: String,
@@ -266,6 +280,21 @@ impl ControllerConfig {
                 "below 10 Hz the sensor-abort path is too slow",
             ));
         }
+        let spin_fraction = self.loop_.spin_fraction;
+        if !(0.0..=1.0).contains(&spin_fraction) {
+            return Err(invalid(
+                "loop.spin_fraction",
+                format!("{spin_fraction} is not in [0, 1]"),
+            ));
+        }
+        let nap_us = self.loop_.nap_us;
+        if !nap_us.is_finite() || !(1.0..=1000.0).contains(&nap_us) {
+            return Err(invalid(
+                "loop.nap_us",
+                format!("{nap_us} is not in [1, 1000] µs"),
+            ));
+        }
+        let nap_ns = (nap_us * 1e3).round() as u64;
         if !(0..=99).contains(&self.loop_.realtime_priority) {
             return Err(invalid("loop.realtime_priority", "must be 0 (off) or 1–99"));
         }
@@ -344,6 +373,12 @@ impl ControllerConfig {
             cpu: self.loop_.cpu,
             realtime_priority: self.loop_.realtime_priority,
             lock_memory: self.loop_.lock_memory,
+            nap_ns: if spin_fraction >= 1.0 { 0 } else { nap_ns },
+            spin_slice_ns: if spin_fraction >= 1.0 {
+                u64::MAX
+            } else {
+                (nap_ns as f64 * spin_fraction / (1.0 - spin_fraction).max(1e-9)).round() as u64
+            },
             instance: self.bus.instance.clone(),
             sensor_bus: self.bus.sensor_bus.clone(),
             arm_bus: self.bus.arm_bus.clone(),

@@ -67,7 +67,6 @@ struct SensorSlot {
 #[derive(Debug, Clone)]
 pub struct ControllerCore {
     cfg: Resolved,
-    started_ns: u64,
     mode: ControllerMode,
     motion: Option<Motion>,
     sensors: [SensorSlot; MAX_SENSORS],
@@ -94,10 +93,9 @@ fn refusal(text: core::fmt::Arguments<'_>) -> Reason {
 
 impl ControllerCore {
     /// A controller that comes up stopped: mode `Holding`, a halt queued for the arm.
-    pub fn new(cfg: Resolved, now_ns: u64) -> Self {
+    pub fn new(cfg: Resolved, _now_ns: u64) -> Self {
         Self {
             cfg,
-            started_ns: now_ns,
             mode: ControllerMode::Holding,
             motion: None,
             sensors: [SensorSlot::default(); MAX_SENSORS],
@@ -427,12 +425,13 @@ impl ControllerCore {
     }
 
     fn check_watchdogs(&mut self, now_ns: u64) {
-        // Supervisor heartbeat: grace after start-up is the timeout itself.
-        let heartbeat_ok = match self.heartbeat_ns {
-            Some(_) => self.heartbeat_alive(now_ns),
-            None => now_ns.saturating_sub(self.started_ns) <= self.cfg.heartbeat_timeout_ns,
-        };
-        if !heartbeat_ok && self.mode != ControllerMode::SupervisorLost {
+        // Supervisor heartbeat. Before the first one the controller holds and refuses motion
+        // (nothing can move); once one was seen, losing it stops any motion and latches
+        // `SupervisorLost` until a Reset.
+        if self.heartbeat_ns.is_some()
+            && !self.heartbeat_alive(now_ns)
+            && self.mode != ControllerMode::SupervisorLost
+        {
             if self.is_moving() {
                 self.abort(AbortCause::SupervisorLost, NO_SENSOR, f64::NAN, now_ns);
             }
@@ -523,5 +522,6 @@ impl ControllerCore {
             };
         }
         state.aborts = self.aborts;
+        state.supervisor_heartbeat_ns = self.heartbeat_ns.unwrap_or(0);
     }
 }

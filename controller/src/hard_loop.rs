@@ -426,6 +426,7 @@ impl<B: CanBus, S: SerialLink> HardLoop<B, S> {
             sensors: Default::default(),
             sensor_count: 0,
             aborts: 0,
+            supervisor_heartbeat_ns: 0,
             stats: self.stats.snapshot(),
         };
         self.core.fill_state(&mut state);
@@ -479,10 +480,9 @@ impl<B: CanBus, S: SerialLink> HardLoop<B, S> {
             }
             match wait {
                 WaitStrategy::SpinPoll => {
-                    while clock.now_ns() < deadline {
-                        self.poll_sensors(clock);
-                        core::hint::spin_loop();
-                    }
+                    let (slice, nap) =
+                        (self.core.config().spin_slice_ns, self.core.config().nap_ns);
+                    spin_nap_until(clock, deadline, slice, nap, || self.poll_sensors(clock));
                 }
                 WaitStrategy::Sleep => clock.sleep_until(deadline),
             }
@@ -497,5 +497,30 @@ impl<B: CanBus, S: SerialLink> HardLoop<B, S> {
         self.send_quick_stop(clock);
         let now = clock.now_ns();
         self.publish_state(now);
+    }
+}
+
+/// Busy-polls `poll` until `deadline_ns`, napping `nap_ns` after every `slice_ns` of spinning
+/// (so the duty cycle is `slice / (slice + nap)`). Never naps past the deadline: the last
+/// stretch is spun, so the caller starts its next iteration on time.
+pub fn spin_nap_until(
+    clock: &impl Clock,
+    deadline_ns: u64,
+    slice_ns: u64,
+    nap_ns: u64,
+    mut poll: impl FnMut(),
+) {
+    let mut slice_end = clock.now_ns().saturating_add(slice_ns);
+    loop {
+        let now = clock.now_ns();
+        if now >= deadline_ns {
+            return;
+        }
+        if nap_ns > 0 && now >= slice_end && now + 2 * nap_ns < deadline_ns {
+            clock.sleep_until(now + nap_ns);
+            slice_end = clock.now_ns().saturating_add(slice_ns);
+        }
+        poll();
+        core::hint::spin_loop();
     }
 }

@@ -6,12 +6,14 @@
     deny(clippy::unwrap_used, clippy::expect_used, clippy::panic)
 )]
 
+pub mod bench;
 pub mod clock;
 pub mod config;
 pub mod core;
 pub mod geometry;
 pub mod hard_loop;
 pub mod motion;
+pub mod planning;
 pub mod rt;
 pub mod rt_alloc;
 pub mod stats;

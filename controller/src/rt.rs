@@ -71,3 +71,15 @@ pub fn apply(priority: i32, lock_memory: bool, cpu: Option<usize>) -> RealtimeRe
         affinity,
     }
 }
+
+/// The kernel's real-time throttling share (`sched_rt_runtime_us / sched_rt_period_us`), or
+/// `None` when throttling is off or unreadable.
+pub fn rt_throttling_share() -> Option<f64> {
+    let read = |p: &str| -> Option<f64> { std::fs::read_to_string(p).ok()?.trim().parse().ok() };
+    let runtime = read("/proc/sys/kernel/sched_rt_runtime_us")?;
+    let period = read("/proc/sys/kernel/sched_rt_period_us")?;
+    if runtime < 0.0 || period <= 0.0 {
+        return None;
+    }
+    Some(runtime / period)
+}

@@ -117,6 +117,7 @@ impl Rig {
             sensors: Default::default(),
             sensor_count: 0,
             aborts: 0,
+            supervisor_heartbeat_ns: 0,
             stats: Default::default(),
         };
         self.core.fill_state(&mut s);

@@ -10,7 +10,10 @@
 //! call it. Every decoder treats its input as hostile: it validates, never panics, and
 //! reports what was wrong.
 
-#![cfg_attr(not(test), deny(clippy::unwrap_used, clippy::expect_used, clippy::panic))]
+#![cfg_attr(
+    not(test),
+    deny(clippy::unwrap_used, clippy::expect_used, clippy::panic)
+)]
 
 pub mod can;
 pub mod emulator;

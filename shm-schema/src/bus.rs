@@ -29,9 +29,7 @@ fn valid_instance(name: &str) -> bool {
 /// What can go wrong talking to the bus. Each variant names the service or node involved.
 #[derive(Debug, thiserror::Error)]
 pub enum BusError {
-    #[error(
-        "instance name {0:?} is invalid: use 1-48 characters from [A-Za-z0-9_-]"
-    )]
+    #[error("instance name {0:?} is invalid: use 1-48 characters from [A-Za-z0-9_-]")]
     InvalidInstance(String),
     #[error("cannot create iceoryx2 node {node:?}: {detail}")]
     Node { node: String, detail: String },
@@ -82,6 +80,8 @@ impl CellBus {
         if !valid_instance(instance) {
             return Err(BusError::InvalidInstance(instance.to_owned()));
         }
+        // iceoryx2 logs every recoverable event to stderr; the cell reports errors itself.
+        set_log_level(LogLevel::Error);
         let config = Config::default();
         let stale_nodes_removed = remove_stale_nodes(&config);
         let node_err = |detail: String| BusError::Node {
@@ -240,8 +240,13 @@ impl CellBus {
     fn event(
         &self,
         spec: &EventSpec,
-    ) -> Result<(String, iceoryx2::service::port_factory::event::PortFactory<ipc::Service>), BusError>
-    {
+    ) -> Result<
+        (
+            String,
+            iceoryx2::service::port_factory::event::PortFactory<ipc::Service>,
+        ),
+        BusError,
+    > {
         let full = self.service_name(spec.name, None);
         let service_err = |detail: String| BusError::Service {
             service: full.clone(),

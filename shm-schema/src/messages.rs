@@ -358,6 +358,8 @@ pub struct ControllerState {
     pub sensors: [SensorReading; MAX_SENSORS],
     pub sensor_count: u32,
     pub aborts: u64,
+    /// Time of the last supervisor heartbeat the controller accepted; 0 = none yet.
+    pub supervisor_heartbeat_ns: u64,
     pub stats: LoopStats,
 }
 

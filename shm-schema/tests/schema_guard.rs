@@ -6,7 +6,12 @@ use shm_schema::bus::FINGERPRINT_KEY;
 use shm_schema::{BusError, CellBus, Heartbeat, catalogue};
 
 fn unique_instance(tag: &str) -> String {
-    format!("t{}-{}-{}", std::process::id(), tag, shm_schema::time::monotonic_ns() % 1_000_000)
+    format!(
+        "t{}-{}-{}",
+        std::process::id(),
+        tag,
+        shm_schema::time::monotonic_ns() % 1_000_000
+    )
 }
 
 #[test]
@@ -14,11 +19,18 @@ fn same_sources_connect_and_exchange_a_message() {
     let instance = unique_instance("ok");
     let a = CellBus::open(&instance, "a").unwrap();
     let b = CellBus::open(&instance, "b").unwrap();
-    let publisher = a.publisher::<Heartbeat>(&catalogue::SUPERVISOR_HEARTBEAT).unwrap();
-    let subscriber = b.subscriber::<Heartbeat>(&catalogue::SUPERVISOR_HEARTBEAT).unwrap();
-    let mut hb = Heartbeat::default();
-    hb.pid = 42;
-    publisher.send_copy(hb).unwrap();
+    let publisher = a
+        .publisher::<Heartbeat>(&catalogue::SUPERVISOR_HEARTBEAT)
+        .unwrap();
+    let subscriber = b
+        .subscriber::<Heartbeat>(&catalogue::SUPERVISOR_HEARTBEAT)
+        .unwrap();
+    publisher
+        .send_copy(Heartbeat {
+            pid: 42,
+            ..Heartbeat::default()
+        })
+        .unwrap();
     let got = subscriber.receive().unwrap().expect("a sample");
     assert_eq!(got.pid, 42);
 }
@@ -30,7 +42,10 @@ fn a_service_with_another_fingerprint_is_refused_by_name() {
         .signal_handling_mode(SignalHandlingMode::Disabled)
         .create::<ipc::Service>()
         .unwrap();
-    let full = format!("markcell/{instance}/{}", catalogue::SUPERVISOR_HEARTBEAT.name);
+    let full = format!(
+        "markcell/{instance}/{}",
+        catalogue::SUPERVISOR_HEARTBEAT.name
+    );
     let attrs = AttributeSpecifier::new()
         .define(
             &AttributeKey::new(FINGERPRINT_KEY.as_bytes()).unwrap(),
@@ -62,7 +77,9 @@ fn a_service_with_another_fingerprint_is_refused_by_name() {
 fn a_service_with_another_payload_type_is_refused() {
     let instance = unique_instance("ty");
     let bus = CellBus::open(&instance, "x").unwrap();
-    let _p = bus.publisher::<Heartbeat>(&catalogue::CONTROLLER_HEARTBEAT).unwrap();
+    let _p = bus
+        .publisher::<Heartbeat>(&catalogue::CONTROLLER_HEARTBEAT)
+        .unwrap();
     let err = bus
         .subscriber::<shm_schema::Stamp>(&catalogue::CONTROLLER_HEARTBEAT)
         .unwrap_err();
@@ -75,5 +92,8 @@ fn invalid_instance_names_are_rejected() {
         CellBus::open("../etc", "n"),
         Err(BusError::InvalidInstance(_))
     ));
-    assert!(matches!(CellBus::open("", "n"), Err(BusError::InvalidInstance(_))));
+    assert!(matches!(
+        CellBus::open("", "n"),
+        Err(BusError::InvalidInstance(_))
+    ));
 }

@@ -151,6 +151,21 @@ fn main() -> anyhow::Result<()> {
             "NOT real-time: {e}. Loop timing will suffer from other load (run as root or grant CAP_SYS_NICE / rtprio)."
         ),
     }
+    if rt.fifo.is_ok()
+        && cfg.wait == WaitStrategy::SpinPoll
+        && let Some(share) = controller::rt::rt_throttling_share()
+    {
+        let spin = if cfg.nap_ns == 0 {
+            1.0
+        } else {
+            cfg.spin_slice_ns as f64 / (cfg.spin_slice_ns + cfg.nap_ns) as f64
+        };
+        if spin >= share {
+            tracing::warn!(
+                "spin fraction {spin:.2} ≥ the kernel's RT share {share:.2}: the kernel will                  throttle the loop (lower loop.spin_fraction or set kernel.sched_rt_runtime_us=-1)"
+            );
+        }
+    }
     if let Err(e) = &rt.memory_locked {
         tracing::warn!(
             "memory NOT locked: {e}. Page faults may delay the loop (grant CAP_IPC_LOCK / memlock)."

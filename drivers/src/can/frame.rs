@@ -131,8 +131,14 @@ mod tests {
         for id in [CanId::Standard(0x123), CanId::Extended(0x1ABC_DEF0)] {
             assert_eq!(CanId::from_socketcan(id.to_socketcan()), Ok(id));
         }
-        assert_eq!(CanId::from_socketcan(0x4000_0123), Err(FrameError::RemoteFrame));
-        assert_eq!(CanId::from_socketcan(0x2000_0004), Err(FrameError::ErrorFrame));
+        assert_eq!(
+            CanId::from_socketcan(0x4000_0123),
+            Err(FrameError::RemoteFrame)
+        );
+        assert_eq!(
+            CanId::from_socketcan(0x2000_0004),
+            Err(FrameError::ErrorFrame)
+        );
         assert!(CanId::from_socketcan(0x0000_0800).is_err());
     }
 

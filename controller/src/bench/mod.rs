@@ -1,0 +1,4 @@
+//! Benchmarks run by `cell bench ...`. They measure; they never assert.
+
+pub mod abort;
+pub mod percentiles;
