@@ -116,19 +116,19 @@ pub(crate) fn column_interval(x: f64, y: f64, view: &SensorView) -> Option<(f64,
         let tol = 1e-12 * (1.0 + r2 + t * t);
         f >= -1e-12 && f * f - c2 * (r2 + t * t) >= -tol
     };
-    let mut points = [0.0f64; 10];
-    let mut n = 0;
-    let mut add = |t: f64, n: &mut usize| {
-        if t.is_finite()
-            && (-s..=s).contains(&t)
-            && let Some(slot) = points.get_mut(*n)
-        {
-            *slot = t;
-            *n += 1;
+    // The feasible set is one interval (a convex set cut by a line), and its ends are
+    // among the critical points: the ball's limits, the roots of the cone's quadratic and
+    // the apex plane. The smallest and largest critical points that test inside bound it.
+    let mut lo = f64::INFINITY;
+    let mut hi = f64::NEG_INFINITY;
+    let mut consider = |t: f64| {
+        if t.is_finite() && (-s..=s).contains(&t) && inside(t) {
+            lo = lo.min(t);
+            hi = hi.max(t);
         }
     };
-    add(-s, &mut n);
-    add(s, &mut n);
+    consider(-s);
+    consider(s);
     let a = az * az - c2;
     let b = 2.0 * k * az;
     let cc = k * k - c2 * r2;
@@ -136,43 +136,28 @@ pub(crate) fn column_interval(x: f64, y: f64, view: &SensorView) -> Option<(f64,
         let disc = b * b - 4.0 * a * cc;
         if disc >= 0.0 {
             let sq = disc.sqrt();
-            add((-b - sq) / (2.0 * a), &mut n);
-            add((-b + sq) / (2.0 * a), &mut n);
+            consider((-b - sq) / (2.0 * a));
+            consider((-b + sq) / (2.0 * a));
         }
     } else if b.abs() > 1e-12 {
-        add(-cc / b, &mut n);
+        consider(-cc / b);
     }
     if az.abs() > 1e-12 {
-        add(-k / az, &mut n);
-    }
-    let pts = points.get_mut(..n)?;
-    pts.sort_unstable_by(f64::total_cmp);
-    let mut lo = f64::INFINITY;
-    let mut hi = f64::NEG_INFINITY;
-    let mut consider = |t: f64| {
-        if inside(t) {
-            lo = lo.min(t);
-            hi = hi.max(t);
-        }
-    };
-    for i in 0..pts.len() {
-        consider(pts[i]);
-        if let Some(next) = pts.get(i + 1) {
-            consider((pts[i] + next) / 2.0);
-        }
+        consider(-k / az);
     }
     (lo <= hi).then_some((lo + view.apex.z, hi + view.apex.z))
 }
 
-/// Coverage of an approach of length `length_m` by `views`, with stopping distance `d_stop_m`.
-pub(crate) fn coverage(
+/// Coverage of an approach of length `length_m` by `views`, for each stopping distance in
+/// `d_stops_m` (one per candidate speed; the cone intervals are computed once).
+pub(crate) fn coverage<const N: usize>(
     hand: &HandModel,
     opening_m: f64,
     views: &[SensorView],
-    d_stop_m: f64,
+    d_stops_m: [f64; N],
     length_m: f64,
     max_blind_depth_m: f64,
-) -> Coverage {
+) -> [Coverage; N] {
     let mut cols = [Column {
         x: 0.0,
         y: 0.0,
@@ -183,44 +168,49 @@ pub(crate) fn coverage(
     let views = views
         .get(..views.len().min(MAX_HAND_SENSORS))
         .unwrap_or(&[]);
-    let mut seen_total = 0.0;
-    let mut worst = (f64::NEG_INFINITY, cols[0]);
-    let mut uncovered = 0;
+    let mut seen_total = [0.0; N];
+    let mut worst = [(f64::NEG_INFINITY, cols[0]); N];
+    let mut uncovered = [0usize; N];
     for col in cols.iter().take(n) {
-        let start = col.z_face + d_stop_m;
-        let mut blind = length_m;
+        let mut blind = [length_m; N];
         for view in views {
             if let Some((lo, hi)) = column_interval(col.x, col.y, view) {
-                let e = lo.max(start);
-                if e <= hi {
-                    blind = blind.min(e.max(0.0));
+                for (b, d_stop) in blind.iter_mut().zip(d_stops_m) {
+                    let e = lo.max(col.z_face + d_stop);
+                    if e <= hi {
+                        *b = b.min(e.max(0.0));
+                    }
                 }
             }
         }
-        let blind = blind.clamp(0.0, length_m);
-        seen_total += length_m - blind;
-        if blind > max_blind_depth_m {
-            uncovered += 1;
-        }
-        if blind > worst.0 {
-            worst = (blind, *col);
+        for k in 0..N {
+            let b = blind[k].clamp(0.0, length_m);
+            seen_total[k] += length_m - b;
+            if b > max_blind_depth_m {
+                uncovered[k] += 1;
+            }
+            if b > worst[k].0 {
+                worst[k] = (b, *col);
+            }
         }
     }
-    let fraction = if n == 0 || length_m <= 0.0 {
-        0.0
-    } else {
-        seen_total / (n as f64 * length_m)
-    };
-    let (depth, col) = worst;
-    Coverage {
-        fully_covered: uncovered == 0 && n > 0,
-        covered_fraction: fraction,
-        worst_blind_depth_m: depth.max(0.0),
-        worst_point_hand_m: [col.x, col.y, col.z_face],
-        worst_part: col.part,
-        samples: n,
-        uncovered_samples: uncovered,
-    }
+    std::array::from_fn(|k| {
+        let fraction = if n == 0 || length_m <= 0.0 {
+            0.0
+        } else {
+            seen_total[k] / (n as f64 * length_m)
+        };
+        let (depth, col) = worst[k];
+        Coverage {
+            fully_covered: uncovered[k] == 0 && n > 0,
+            covered_fraction: fraction,
+            worst_blind_depth_m: depth.max(0.0),
+            worst_point_hand_m: [col.x, col.y, col.z_face],
+            worst_part: col.part,
+            samples: n,
+            uncovered_samples: uncovered[k],
+        }
+    })
 }
 
 #[cfg(test)]
@@ -274,7 +264,7 @@ mod tests {
     #[test]
     fn no_sensor_means_no_coverage() {
         let hand = HandModel::paper_like();
-        let c = coverage(&hand, 0.06, &[], 0.005, 0.1, 0.04);
+        let [c] = coverage(&hand, 0.06, &[], [0.005], 0.1, 0.04);
         assert!(!c.fully_covered);
         assert_eq!(c.covered_fraction, 0.0);
         assert_eq!(c.uncovered_samples, c.samples);

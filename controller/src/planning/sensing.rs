@@ -80,6 +80,7 @@ fn sees_known(
     for obstacle in &world.obstacles {
         if !matches!(obstacle.kind, ObstacleKind::Object(_))
             || !swept.intersects(&obstacle.nominal_aabb)
+            || separated_on_box_axes(s, reach, radius, &geom.motion_m, obstacle)
         {
             continue;
         }
@@ -114,6 +115,36 @@ fn sees_known(
     None
 }
 
+/// True when a face axis of the obstacle's nominal box separates it from the swept,
+/// plane-truncated cone (the convex hull of the apex and base disc at both ends of the
+/// approach). A cheap exact reject before the parry cast.
+fn separated_on_box_axes(
+    s: &SensorPose,
+    reach: f64,
+    radius: f64,
+    motion: &Vector3<f64>,
+    obstacle: &super::world::Obstacle,
+) -> bool {
+    let base = s.apex_standoff + s.axis_robot * reach;
+    for j in 0..3 {
+        let u = obstacle.axes.column(j);
+        let apex = s.apex_standoff.dot(&u);
+        let a_u = s.axis_robot.dot(&u);
+        let spread = radius * (1.0 - a_u * a_u).max(0.0).sqrt();
+        let base_c = base.dot(&u);
+        let m = motion.dot(&u);
+        let lo = apex.min(base_c - spread) + m.min(0.0);
+        let hi = apex.max(base_c + spread) + m.max(0.0);
+        let c = obstacle.center_m.dot(&u);
+        let h = obstacle.half_extents_m[j];
+        if hi < c - h || lo > c + h {
+            return true;
+        }
+    }
+    false
+}
+
+#[derive(Debug, Clone, Copy)]
 struct Choice {
     level: usize,
     trip_m: f64,
@@ -125,21 +156,24 @@ fn better(a: &Coverage, a_trip: f64, b: &Coverage, b_trip: f64) -> bool {
     (a.fully_covered, a.covered_fraction, a_trip) > (b.fully_covered, b.covered_fraction, b_trip)
 }
 
-/// Picks the trip-distance level and watch mask giving the best coverage at `speed`.
+/// For each of `speeds`, the trip-distance level and watch mask giving the best coverage.
 fn choose(
     scene: &Scene,
     opening_m: f64,
     sensors: &[SensorPose],
     sees: &[[Option<ObstacleKind>; MAX_HAND_SENSORS]; LEVELS.len()],
-    speed_m_s: f64,
-) -> Choice {
+    speeds_m_s: [f64; 2],
+) -> [Choice; 2] {
     let cfg = &scene.config;
-    let d_stop = cfg.stopping_distance_m(speed_m_s);
-    let t_min = cfg.min_trip_distance_m.max(d_stop + cfg.sensor_margin_m);
-    let mut best: Option<Choice> = None;
+    let d_stops = speeds_m_s.map(|v| cfg.stopping_distance_m(v));
+    let t_mins = d_stops.map(|d| cfg.min_trip_distance_m.max(d + cfg.sensor_margin_m));
+    let mut best: [Option<Choice>; 2] = [None; 2];
+    let mut previous_mask = None;
     for (level, factor) in LEVELS.iter().enumerate() {
         let trip = cfg.trip_distance_m * factor;
-        if trip < t_min && level > 0 {
+        // The first level always counts; later ones only if at least one speed can use them.
+        let usable: [bool; 2] = std::array::from_fn(|k| level == 0 || trip >= t_mins[k]);
+        if !usable.iter().any(|&u| u) {
             break;
         }
         let mut views = [SensorView {
@@ -166,43 +200,58 @@ fn choose(
                 mask |= 1 << i;
             }
         }
-        let cov = coverage(
+        // Same sensors at a shorter trip distance can only cover less.
+        if previous_mask == Some(mask) {
+            continue;
+        }
+        previous_mask = Some(mask);
+        let covs = coverage(
             &scene.hand,
             opening_m,
             views.get(..n).unwrap_or(&[]),
-            d_stop,
+            d_stops,
             cfg.standoff_m,
             cfg.max_blind_depth_m,
         );
-        let replace = match &best {
-            None => true,
-            Some(b) => better(&cov, trip, &b.coverage, b.trip_m),
-        };
-        if replace {
-            best = Some(Choice {
-                level,
-                trip_m: trip,
-                mask,
-                coverage: cov,
-            });
+        for k in 0..2 {
+            if !usable[k] {
+                continue;
+            }
+            let replace = match &best[k] {
+                None => true,
+                Some(b) => better(&covs[k], trip, &b.coverage, b.trip_m),
+            };
+            if replace {
+                best[k] = Some(Choice {
+                    level,
+                    trip_m: trip,
+                    mask,
+                    coverage: covs[k],
+                });
+            }
         }
         // Nothing left out: a shorter trip distance only loses coverage.
         if mask.count_ones() as usize == sensors.len() {
             break;
         }
     }
-    best.unwrap_or(Choice {
-        level: 0,
-        trip_m: cfg.trip_distance_m,
-        mask: 0,
-        coverage: coverage(
-            &scene.hand,
-            opening_m,
-            &[],
-            d_stop,
-            cfg.standoff_m,
-            cfg.max_blind_depth_m,
-        ),
+    std::array::from_fn(|k| {
+        best[k].unwrap_or_else(|| {
+            let [cov] = coverage(
+                &scene.hand,
+                opening_m,
+                &[],
+                [d_stops[k]],
+                cfg.standoff_m,
+                cfg.max_blind_depth_m,
+            );
+            Choice {
+                level: 0,
+                trip_m: cfg.trip_distance_m,
+                mask: 0,
+                coverage: cov,
+            }
+        })
     })
 }
 
@@ -257,7 +306,13 @@ pub(crate) fn plan_approach(
     }
 
     let cfg = &scene.config;
-    let normal = choose(scene, opening, sensors, &sees, cfg.approach_speed_m_s);
+    let [normal, slow] = choose(
+        scene,
+        opening,
+        sensors,
+        &sees,
+        [cfg.approach_speed_m_s, cfg.slow_speed_m_s],
+    );
     let (choice, speed, slowed, class) = if normal.coverage.fully_covered {
         (
             normal,
@@ -266,7 +321,6 @@ pub(crate) fn plan_approach(
             CoverageClass::Covered,
         )
     } else {
-        let slow = choose(scene, opening, sensors, &sees, cfg.slow_speed_m_s);
         let class = if slow.coverage.fully_covered {
             CoverageClass::CoveredWhenSlow
         } else {
@@ -308,5 +362,94 @@ pub(crate) fn plan_approach(
         unwatched,
         coverage: choice.coverage,
         coverage_class: class,
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::planning::frames::transform_from_translation_rpy;
+    use crate::planning::scene::BoxShape;
+    use rand::rngs::StdRng;
+    use rand::{Rng, SeedableRng};
+
+    /// The cheap separating-axis reject never rejects a pair the parry cast finds touching.
+    #[test]
+    fn box_axis_reject_agrees_with_the_cast() {
+        let mut rng = StdRng::seed_from_u64(11);
+        let mut rejected = 0;
+        for _ in 0..2000 {
+            let dir = Vector3::new(
+                rng.random_range(-1.0..1.0),
+                rng.random_range(-1.0..1.0),
+                rng.random_range(-1.0..1.0),
+            );
+            if dir.norm() < 1e-3 {
+                continue;
+            }
+            let axis = dir.normalize();
+            let half = 25f64.to_radians();
+            let s = SensorPose {
+                apex_hand: Vector3::zeros(),
+                axis_hand: Vector3::z(),
+                apex_standoff: Vector3::new(
+                    rng.random_range(-0.1..0.1),
+                    rng.random_range(-0.1..0.1),
+                    rng.random_range(-0.1..0.1),
+                ),
+                axis_robot: axis,
+                tan_half: half.tan(),
+                cos_half: half.cos(),
+                range_m: 0.1,
+            };
+            let motion = Vector3::new(0.0, 0.0, rng.random_range(-0.1..0.1));
+            let robot_from_box = transform_from_translation_rpy(
+                [
+                    rng.random_range(-0.1..0.1),
+                    rng.random_range(-0.1..0.1),
+                    0.0,
+                ],
+                [0.0, 0.0, rng.random_range(-3.0..3.0)],
+            );
+            let shape = BoxShape {
+                center_m: Vector3::zeros(),
+                half_extents_m: Vector3::new(0.02, 0.03, 0.04),
+            };
+            let mut scene = crate::planning::bench_scenes::random_scene(1, 0, 0);
+            scene.objects.push(crate::planning::scene::KnownObject {
+                name: "box".into(),
+                storage: "bin".into(),
+                shape,
+                robot_from_object: robot_from_box,
+                covariance: nalgebra::Matrix6::zeros(),
+                candidates: Vec::new(),
+            });
+            let world = World::build(&scene);
+            let obstacle = &world.obstacles[1];
+            let reach = 0.04;
+            let radius = reach * s.tan_half;
+            if separated_on_box_axes(&s, reach, radius, &motion, obstacle) {
+                rejected += 1;
+                let rotation = UnitQuaternion::rotation_between(&(-Vector3::y()), &axis)
+                    .unwrap_or_else(|| {
+                        UnitQuaternion::from_euler_angles(std::f64::consts::PI, 0.0, 0.0)
+                    });
+                let center = s.apex_standoff + axis * (reach / 2.0);
+                let pose =
+                    to_parry_pose(&Transform::from_parts(Translation3::from(center), rotation));
+                let hit = cast_shapes(
+                    &pose,
+                    to_parry_vector(&motion),
+                    &Cone::new((reach / 2.0) as f32, radius as f32),
+                    &obstacle.pose,
+                    parry3d::math::Vector::ZERO,
+                    &obstacle.nominal,
+                    ShapeCastOptions::with_max_time_of_impact(1.0),
+                )
+                .unwrap();
+                assert!(hit.is_none(), "rejected a touching pair: {hit:?}");
+            }
+        }
+        assert!(rejected > 100, "the reject should fire often: {rejected}");
     }
 }

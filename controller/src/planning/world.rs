@@ -33,6 +33,12 @@ pub(crate) struct Obstacle {
     pub nominal_aabb: Aabb,
     /// The box as inflated when it is the object being grasped.
     pub as_target: TargetBox,
+    /// Centre, robot frame (m).
+    pub center_m: Vector3<f64>,
+    /// Box axes in robot axes (columns).
+    pub axes: Matrix3<f64>,
+    /// Nominal half extents (m).
+    pub half_extents_m: Vector3<f64>,
 }
 
 /// An object box inflated with the target multiplier.
@@ -80,6 +86,9 @@ fn posed_box(
             inflation_m: target_inflation_m,
             aabb: Aabb::of_oriented_box(&center, &rotation, &target_half),
         },
+        center_m: center,
+        axes: rotation,
+        half_extents_m: shape.half_extents_m,
     }
 }
 
