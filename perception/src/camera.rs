@@ -56,15 +56,12 @@ pub struct Camera {
 /// Why a camera description was refused.
 #[derive(Debug, thiserror::Error)]
 pub enum CameraError {
-    #[error("camera file {path}: cannot read: {source}")]
-    Io {
-        path: String,
-        source: std::io::Error,
-    },
-    #[error("camera file {path}: {source}")]
+    #[error("camera file {path}: cannot read: {error}")]
+    Io { path: String, error: std::io::Error },
+    #[error("camera file {path}: {error}")]
     Toml {
         path: String,
-        source: Box<toml::de::Error>,
+        error: Box<toml::de::Error>,
     },
     #[error("camera: field `{field}` = {value}: {why}")]
     Invalid {
@@ -91,12 +88,12 @@ impl Camera {
     /// Load and validate a camera TOML file.
     pub fn load(path: &Path) -> Result<Self, CameraError> {
         let p = path.display().to_string();
-        let text = std::fs::read_to_string(path).map_err(|source| CameraError::Io {
+        let text = std::fs::read_to_string(path).map_err(|error| CameraError::Io {
             path: p.clone(),
-            source,
+            error,
         })?;
         Self::from_toml_str(&text).map_err(|e| match e {
-            CameraError::Toml { source, .. } => CameraError::Toml { path: p, source },
+            CameraError::Toml { error, .. } => CameraError::Toml { path: p, error },
             other => other,
         })
     }
@@ -105,7 +102,7 @@ impl Camera {
     pub fn from_toml_str(text: &str) -> Result<Self, CameraError> {
         let cam: Camera = toml::from_str(text).map_err(|e| CameraError::Toml {
             path: "<text>".into(),
-            source: Box::new(e),
+            error: Box::new(e),
         })?;
         cam.validate()?;
         Ok(cam)

@@ -149,15 +149,12 @@ struct FileDescription {
 /// Why a description was refused.
 #[derive(Debug, thiserror::Error)]
 pub enum DescriptionError {
-    #[error("object file {path}: cannot read: {source}")]
-    Io {
-        path: String,
-        source: std::io::Error,
-    },
-    #[error("object file {path}: {source}")]
+    #[error("object file {path}: cannot read: {error}")]
+    Io { path: String, error: std::io::Error },
+    #[error("object file {path}: {error}")]
     Toml {
         path: String,
-        source: Box<toml::de::Error>,
+        error: Box<toml::de::Error>,
     },
     #[error("object description: `{field}`: {why}")]
     Invalid { field: String, why: String },
@@ -208,12 +205,12 @@ impl ObjectDescription {
     /// Load and validate an object TOML file.
     pub fn load(path: &Path) -> Result<Self, DescriptionError> {
         let p = path.display().to_string();
-        let text = std::fs::read_to_string(path).map_err(|source| DescriptionError::Io {
+        let text = std::fs::read_to_string(path).map_err(|error| DescriptionError::Io {
             path: p.clone(),
-            source,
+            error,
         })?;
         Self::from_toml_str(&text).map_err(|e| match e {
-            DescriptionError::Toml { source, .. } => DescriptionError::Toml { path: p, source },
+            DescriptionError::Toml { error, .. } => DescriptionError::Toml { path: p, error },
             other => other,
         })
     }
@@ -222,7 +219,7 @@ impl ObjectDescription {
     pub fn from_toml_str(text: &str) -> Result<Self, DescriptionError> {
         let f: FileDescription = toml::from_str(text).map_err(|e| DescriptionError::Toml {
             path: "<text>".into(),
-            source: Box::new(e),
+            error: Box::new(e),
         })?;
         check_name("name", &f.name, MAX_NAME_LEN, false)?;
         check_name("container", &f.container, MAX_CONTAINER_LEN, true)?;

@@ -77,3 +77,57 @@ fn dump_cases() {
         }
     }
 }
+
+#[test]
+#[ignore]
+fn stage_times() {
+    let cam = bench_camera();
+    let vc = VirtualCamera::new(cam);
+    let reader = perception::MarkReader::new(cam, perception::ReaderConfig::default());
+    let (juice, _) = texture_of(perception::objects::JUICE_250ML, 0).unwrap();
+    let mut tot = [0.0f64; 3];
+    let mut n = 0.0;
+    for i in 0..40u64 {
+        let case = planar_case(
+            &cam,
+            &juice,
+            2003u64.wrapping_mul(1_000_003).wrapping_add(i),
+            false,
+        );
+        let f = vc.render(&case.scene);
+        let r = reader.read(&f.image);
+        let Some(m) = r.marks.first() else { continue };
+        // Pose in units of S for qr::read.
+        let mut pose_s = m.camera_from_mark;
+        pose_s.translation.vector /= m.payload.size_m;
+        let g = perception::pose::Channel {
+            data: f.image.as_raw(),
+            width: 640,
+            height: 480,
+            channel: 1,
+        };
+        let c0 = thread_cpu_s();
+        for _ in 0..10 {
+            let _ = perception::detect::find_candidates(&f.image, 40);
+        }
+        let c1 = thread_cpu_s();
+        for _ in 0..10 {
+            let _ = perception::qr::read(g, &cam, &pose_s, m.kappa);
+        }
+        let c2 = thread_cpu_s();
+        for _ in 0..10 {
+            let _ = reader.read(&f.image);
+        }
+        let c3 = thread_cpu_s();
+        tot[0] += (c1 - c0) * 100.0;
+        tot[1] += (c2 - c1) * 100.0;
+        tot[2] += (c3 - c2) * 100.0;
+        n += 1.0;
+    }
+    println!(
+        "mean ms over {n} decoded frames: find {:.3}, qr {:.3}, whole read {:.3}",
+        tot[0] / n,
+        tot[1] / n,
+        tot[2] / n
+    );
+}

@@ -258,3 +258,43 @@ fn cell_mark_read_reads_a_rendered_png_with_the_shipped_camera_file() {
     assert_eq!(res.marks.len() + res.rejected.len(), 1);
     std::fs::remove_dir_all(&dir).ok();
 }
+
+#[test]
+fn cell_mark_render_then_read_round_trip() {
+    let dir = std::env::temp_dir().join(format!("sim-render-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let objects = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../perception/objects");
+    let out = dir.join("bottle.png");
+    sim::camera::cli::run_mark_render(sim::camera::cli::MarkRenderArgs {
+        object: objects.join("bottle_500ml.toml"),
+        out: out.clone(),
+        mark: 2,
+        camera: None,
+        distance_mm: 200.0,
+        view_deg: 15.0,
+        roll_deg: 30.0,
+        blur_px: 0.7,
+        noise: 3.0,
+        seed: 1,
+    })
+    .unwrap();
+    let cam = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("../perception/cameras/hand_camera.toml");
+    let res = perception::cli::read_image_file(&out, &cam).unwrap();
+    assert_eq!(res.marks.len(), 1, "{:?}", res.rejected);
+    assert_eq!(res.marks[0].payload.mark_index, 2);
+    let bad = sim::camera::cli::run_mark_render(sim::camera::cli::MarkRenderArgs {
+        object: objects.join("bottle_500ml.toml"),
+        out: dir.join("x.png"),
+        mark: 9,
+        camera: None,
+        distance_mm: 200.0,
+        view_deg: 15.0,
+        roll_deg: 0.0,
+        blur_px: 0.7,
+        noise: 3.0,
+        seed: 1,
+    });
+    assert!(bad.unwrap_err().to_string().contains("--mark 9"));
+    std::fs::remove_dir_all(&dir).ok();
+}

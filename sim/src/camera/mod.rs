@@ -3,6 +3,8 @@
 //! zoom, with optical blur, sensor noise, uneven light, colour shift and occluders, and
 //! returns the exact ground truth. Seeded: the same scene renders the same image.
 
+pub mod cli;
+
 use image::{Rgb, RgbImage};
 use nalgebra::{Point2, Vector3};
 use perception::camera::Camera;
