@@ -156,9 +156,14 @@ impl ControllerCore {
             ArmReport::Feedback { pose } => self.measured = Some(to_isometry(&pose)),
             ArmReport::Status { state, .. } => {
                 self.arm_state = Some(state);
-                if state == ArmState::Fault && self.is_moving() {
-                    self.abort(AbortCause::ArmFault, NO_SENSOR, f64::NAN, now_ns);
-                    self.mode = ControllerMode::Fault;
+                if state == ArmState::Fault {
+                    if self.is_moving() {
+                        self.abort(AbortCause::ArmFault, NO_SENSOR, f64::NAN, now_ns);
+                    }
+                    if self.arm_streaming_requested || self.mode != ControllerMode::Holding {
+                        self.mode = ControllerMode::Fault;
+                    }
+                    self.arm_streaming_requested = false;
                 }
             }
         }
@@ -406,6 +411,11 @@ impl ControllerCore {
     pub fn tick(&mut self, now_ns: u64, dt_s: f64) {
         self.check_watchdogs(now_ns);
         let Some(mut m) = self.motion else {
+            // Holding while the arm streams: keep sending the held pose, as external-control
+            // interfaces expect a setpoint every cycle (their watchdog faults otherwise).
+            if self.arm_streaming_requested && self.mode == ControllerMode::Holding {
+                self.outbox.setpoint = Some(from_isometry(&self.commanded));
+            }
             return;
         };
         let status = m.segment.step(dt_s);
@@ -418,8 +428,6 @@ impl ControllerCore {
                 self.mode = ControllerMode::Holding;
                 self.completed_request_id = m.request_id;
                 self.outbox.request_done = true;
-                self.outbox.control = Some(ControlCommand::Halt);
-                self.arm_streaming_requested = false;
             }
         }
     }
@@ -434,6 +442,10 @@ impl ControllerCore {
         {
             if self.is_moving() {
                 self.abort(AbortCause::SupervisorLost, NO_SENSOR, f64::NAN, now_ns);
+            } else if self.arm_streaming_requested {
+                // Holding with nobody watching: leave streaming mode.
+                self.outbox.control = Some(ControlCommand::Halt);
+                self.arm_streaming_requested = false;
             }
             if self.mode != ControllerMode::Fault {
                 self.mode = ControllerMode::SupervisorLost;

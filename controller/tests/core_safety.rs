@@ -395,7 +395,7 @@ fn an_approach_is_refused_when_a_watched_sensor_is_already_close_or_silent() {
 }
 
 #[test]
-fn a_move_reaches_its_target_and_then_halts_streaming() {
+fn a_move_reaches_its_target_and_then_streams_the_held_pose() {
     let mut rig = Rig::new();
     let target = pose(0.4, 0.05, 0.3);
     rig.core
@@ -404,7 +404,7 @@ fn a_move_reaches_its_target_and_then_halts_streaming() {
     for _ in 0..2000 {
         rig.feed_world(0.5);
         let out = rig.tick();
-        if out.control == Some(ControlCommand::Halt) {
+        if out.request_done {
             done = true;
             break;
         }
@@ -414,6 +414,21 @@ fn a_move_reaches_its_target_and_then_halts_streaming() {
     assert_eq!(state.completed_request_id, 11);
     assert_eq!(rig.core.mode(), ControllerMode::Holding);
     assert!((state.commanded_tcp.translation_m[1] - 0.05).abs() < 1e-9);
+    // The arm keeps streaming: the held pose goes out every cycle, unchanged.
+    for _ in 0..10 {
+        rig.feed_world(0.5);
+        let out = rig.tick();
+        let held = out.setpoint.expect("a hold setpoint every cycle");
+        assert!((held.translation_m[1] - 0.05).abs() < 1e-9);
+        assert!(out.control.is_none());
+    }
+    // A second move starts at once from the held pose, without re-enabling streaming.
+    rig.core.on_request(
+        &request(12, MotionKind::MoveTo, pose(0.4, 0.0, 0.3)),
+        rig.now,
+    );
+    assert_eq!(rig.core.mode(), ControllerMode::Moving);
+    assert!(rig.tick().control.is_none());
 }
 
 #[test]

@@ -1,4 +1,6 @@
 //! Benchmarks run by `cell bench ...`. They measure; they never assert.
 
 pub mod abort;
+pub mod loop_rate;
 pub mod percentiles;
+pub mod rig;

@@ -2,6 +2,7 @@
 
 use clap::{Parser, Subcommand};
 use controller::bench::abort::{self, AbortBenchArgs, EchoPeerArgs};
+use controller::bench::loop_rate::{self, LoopBenchArgs};
 
 #[derive(Parser, Debug)]
 #[command(
@@ -25,6 +26,8 @@ enum Command {
 enum Bench {
     /// Latency of the sensor-abort path across processes (trip frame → QUICK_STOP frame).
     Abort(AbortBenchArgs),
+    /// Timing of the hard loop over a long run with motion (overruns, jitter).
+    Loop(LoopBenchArgs),
     /// The far end of the abort benchmark's transport floor (started by `bench abort`).
     #[command(hide = true)]
     EchoPeer(EchoPeerArgs),
@@ -35,5 +38,6 @@ fn main() -> anyhow::Result<()> {
     match cli.command {
         Command::Bench(Bench::Abort(args)) => abort::run(&args),
         Command::Bench(Bench::EchoPeer(args)) => abort::echo_peer(&args),
+        Command::Bench(Bench::Loop(args)) => loop_rate::run(&args),
     }
 }
