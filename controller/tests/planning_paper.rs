@@ -77,3 +77,24 @@ fn fig8_explanation_names_order_rule_and_refusals() {
     assert!(text.contains("Search the table again"), "{text}");
     assert!(text.contains("Next pick: 'bottle'"), "{text}");
 }
+
+#[test]
+fn fig8_plan_serialises_for_cell_plan_json() {
+    let plan = plan(&scene("paper-fig8.toml")).unwrap();
+    let v = serde_json::to_value(&plan).unwrap();
+    assert_eq!(v["objects"][0]["name"], "bottle");
+    assert_eq!(v["objects"][0]["order_rule"]["rule"], "higher_top");
+    assert_eq!(v["pick_sequence"], serde_json::json!([0, 1]));
+    let juice = &v["objects"][1];
+    let refused: Vec<&str> = juice["refused"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|r| r["reason"]["kind"].as_str().unwrap())
+        .collect();
+    assert!(refused.contains(&"collision") && refused.contains(&"jaw_opening"));
+    let chosen = &v["objects"][0]["chosen"];
+    assert!(chosen["robot_from_hand_grasp"]["rotation_xyzw"].is_array());
+    assert!(chosen["watched_sensors"].is_u64());
+    assert!(chosen["trip_distance_m"].is_f64());
+}

@@ -203,3 +203,32 @@ proptest! {
         }
     }
 }
+
+#[test]
+fn estimate_pose_feeds_a_known_object() {
+    use controller::planning::scene::pose_from_estimate;
+    use shm_schema::{MAX_MARKS_PER_OBJECT, Name, ObjectEstimate, RejectedMark, Stamp};
+    let t = transform_from_translation_rpy([0.5, 0.1, 0.0], [0.0, 0.0, 0.3]);
+    let mut covariance = [0.0; 36];
+    covariance[0] = 4e-6;
+    covariance[35] = 1e-4;
+    let mut estimate = ObjectEstimate {
+        stamp: Stamp::default(),
+        object_name: Name::truncated("bottle"),
+        robot_from_object: shm_pose_from_transform(&t),
+        covariance,
+        marks_used_len: 0,
+        marks_used: [0; MAX_MARKS_PER_OBJECT],
+        marks_rejected_len: 0,
+        marks_rejected: [RejectedMark::default(); MAX_MARKS_PER_OBJECT],
+    };
+    let (pose, cov) = pose_from_estimate(&estimate).unwrap();
+    assert!((pose.to_homogeneous() - t.to_homogeneous()).norm() < 1e-12);
+    assert_eq!(cov[(0, 0)], 4e-6);
+    assert_eq!(cov[(5, 5)], 1e-4);
+    estimate.covariance[7] = f64::NAN;
+    assert!(pose_from_estimate(&estimate).is_none());
+    estimate.covariance[7] = 0.0;
+    estimate.robot_from_object.rotation_xyzw = [0.0, 0.0, 0.0, 0.5];
+    assert!(pose_from_estimate(&estimate).is_none());
+}

@@ -197,6 +197,18 @@ fn check_covariance(field: &str, c: &Matrix6<f64>) -> Result<(), SceneError> {
     Ok(())
 }
 
+/// The fused pose and covariance of a perception estimate, for a [`KnownObject`]; `None`
+/// when the pose is not a finite unit transform or the covariance is not finite.
+pub fn pose_from_estimate(
+    estimate: &shm_schema::ObjectEstimate,
+) -> Option<(Transform, Matrix6<f64>)> {
+    let pose = super::frames::transform_from_shm_pose(&estimate.robot_from_object)?;
+    if !estimate.covariance.iter().all(|v| v.is_finite()) {
+        return None;
+    }
+    Some((pose, Matrix6::from_row_slice(&estimate.covariance)))
+}
+
 impl Scene {
     /// Checks counts, ranges, finiteness and name uniqueness; SI field names.
     pub fn validate(&self) -> Result<(), SceneError> {

@@ -333,18 +333,17 @@ pub(crate) fn plan_approach(
         .iter()
         .enumerate()
         .filter(|(i, _)| choice.mask & (1 << i) == 0)
-        .map(|(i, _)| UnwatchedSensor {
-            sensor: i,
-            name: hand
-                .sensors
-                .get(i)
-                .map(|s| s.name.clone())
-                .unwrap_or_default(),
-            sees: sees
-                .get(choice.level)
-                .and_then(|row| row.get(i).copied().flatten())
-                .map(|kind| World::describe(scene, kind, object))
-                .unwrap_or(super::types::ObstacleRef::Table),
+        .filter_map(|(i, _)| {
+            let kind = sees.get(choice.level)?.get(i).copied().flatten()?;
+            Some(UnwatchedSensor {
+                sensor: i,
+                name: hand
+                    .sensors
+                    .get(i)
+                    .map(|s| s.name.clone())
+                    .unwrap_or_default(),
+                sees: World::describe(scene, kind, object),
+            })
         })
         .collect();
 
