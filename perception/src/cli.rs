@@ -176,6 +176,10 @@ pub struct MarkJson {
     pub corners_px: [[f64; 2]; 4],
     pub reprojection_rms_px: f64,
     pub edge_inlier_fraction: f64,
+    /// 1-σ of the translation (camera frame), from the edge fit's covariance.
+    pub sigma_translation_mm: [f64; 3],
+    /// 1-σ of the rotation (small angles about the camera axes), from the same.
+    pub sigma_rotation_deg: [f64; 3],
     pub qr_version: u8,
     pub px_per_module: f64,
     pub solution_choice: String,
@@ -228,6 +232,10 @@ impl From<&FrameResult> for ReadJson {
                     corners_px: m.corners_px,
                     reprojection_rms_px: m.reprojection_rms_px,
                     edge_inlier_fraction: m.edge_inlier_fraction,
+                    sigma_translation_mm: [3, 4, 5]
+                        .map(|i| m.covariance[(i, i)].max(0.0).sqrt() * 1e3),
+                    sigma_rotation_deg: [0, 1, 2]
+                        .map(|i| m.covariance[(i, i)].max(0.0).sqrt().to_degrees()),
                     qr_version: m.qr_version,
                     px_per_module: m.px_per_module,
                     solution_choice: m.choice.reason.clone(),

@@ -37,18 +37,20 @@ pub fn find_candidates(img: &RgbImage, min_pixels: usize) -> Vec<Candidate> {
     let fw = img.width() as usize;
     let mut mask = vec![false; w * h];
     for y in 0..h {
-        for x in 0..w {
-            let mut s = [0u32; 3];
-            for (dy, dx) in [(0, 0), (0, 1), (1, 0), (1, 1)] {
-                let i = 3 * ((2 * y + dy) * fw + 2 * x + dx);
-                s[0] += raw[i] as u32;
-                s[1] += raw[i + 1] as u32;
-                s[2] += raw[i + 2] as u32;
-            }
+        let top = &raw[(2 * y) * fw * 3..(2 * y) * fw * 3 + 6 * w];
+        let bot = &raw[(2 * y + 1) * fw * 3..(2 * y + 1) * fw * 3 + 6 * w];
+        let row = &mut mask[y * w..(y + 1) * w];
+        for ((m, a), b) in row
+            .iter_mut()
+            .zip(top.chunks_exact(6))
+            .zip(bot.chunks_exact(6))
+        {
+            let r = a[0] as i32 + a[3] as i32 + b[0] as i32 + b[3] as i32;
+            let g = a[1] as i32 + a[4] as i32 + b[1] as i32 + b[4] as i32;
+            let bl = a[2] as i32 + a[5] as i32 + b[2] as i32 + b[5] as i32;
             // Integer form of magenta_score > 0.3 (MAGENTA_THRESHOLD) on the 2x2 sums.
-            let (r, g, b) = (s[0] as i32, s[1] as i32, s[2] as i32);
-            let mx = r.max(g).max(b);
-            mask[y * w + x] = r.max(b) > 4 * 30 && 10 * (r.min(b) - g) > 3 * mx;
+            let mx = r.max(g).max(bl);
+            *m = r.max(bl) > 4 * 30 && 10 * (r.min(bl) - g) > 3 * mx;
         }
     }
     let mut label = vec![u32::MAX; w * h];

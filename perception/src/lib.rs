@@ -15,6 +15,7 @@ pub mod payload;
 pub mod pose;
 pub mod qr;
 pub mod reader;
+pub mod reliability;
 
 pub use camera::Camera;
 pub use description::ObjectDescription;

@@ -173,6 +173,10 @@ pub struct Fit {
     pub inlier_fraction: f64,
     /// Mean edge contrast found (grey levels per pixel).
     pub mean_contrast: f64,
+    /// First-order covariance of the 6 pose parameters from the inlier edge residuals:
+    /// order (ω_x, ω_y, ω_z, t_x, t_y, t_z), a left perturbation in the camera frame
+    /// (R = exp(ω)·R̂, t = t̂ + τ), rotation in rad², translation in (units of S)².
+    pub covariance: nalgebra::Matrix6<f64>,
 }
 
 fn perturb(pose: &Pose, d: &[f64]) -> Pose {
@@ -371,11 +375,49 @@ pub fn refine(
     } else {
         obs.iter().map(|o| o.contrast).sum::<f64>() / obs.len() as f64
     };
+    // Covariance: rms² (JᵀJ)⁻¹ over the inliers (curvature held fixed).
+    let inlier_obs: Vec<&EdgeObs> = obs
+        .iter()
+        .zip(r.iter())
+        .filter(|(_, v)| v.abs() < 1.0)
+        .map(|(o, _)| *o)
+        .collect();
+    let mut jtj = nalgebra::Matrix6::<f64>::zeros();
+    let mut r0 = Vec::new();
+    if residuals(cam, &pose, kappa, &inlier_obs, &mut r0) {
+        let h = 1e-6;
+        let mut cols = Vec::with_capacity(6);
+        for k in 0..6 {
+            let mut d = [0.0; 6];
+            d[k] = h;
+            if !residuals(cam, &perturb(&pose, &d), kappa, &inlier_obs, &mut r2) {
+                break;
+            }
+            cols.push(
+                r2.iter()
+                    .zip(&r0)
+                    .map(|(a, b)| (a - b) / h)
+                    .collect::<Vec<f64>>(),
+            );
+        }
+        if cols.len() == 6 {
+            for a in 0..6 {
+                for b in 0..6 {
+                    jtj[(a, b)] = cols[a].iter().zip(&cols[b]).map(|(x, y)| x * y).sum();
+                }
+            }
+        }
+    }
+    let covariance = jtj
+        .try_inverse()
+        .map(|m| m * rms.min(1.0).powi(2).max(1e-4))
+        .unwrap_or(nalgebra::Matrix6::from_diagonal_element(f64::INFINITY));
     Some(Fit {
         pose,
         kappa,
         rms_px: rms,
         inlier_fraction: inliers.len() as f64 / samples.len() as f64,
         mean_contrast,
+        covariance,
     })
 }

@@ -66,6 +66,11 @@ pub struct MarkObservation {
     /// RMS edge reprojection error, pixels.
     pub reprojection_rms_px: f64,
     pub edge_inlier_fraction: f64,
+    /// First-order 6x6 covariance of `camera_from_mark` from the edge fit: order
+    /// (ω_x, ω_y, ω_z, t_x, t_y, t_z), left perturbation in the camera frame
+    /// (R = exp(ω)·R̂, t = t̂ + τ), rad² and m². Optimistic (it knows only the edge noise);
+    /// the StdDev maps are the calibrated measure.
+    pub covariance: nalgebra::Matrix6<f64>,
     /// Curvature used (S / radius; 0 = flat).
     pub kappa: f64,
     pub qr_version: u8,
@@ -456,6 +461,18 @@ impl MarkReader {
             corners_px,
             reprojection_rms_px: fit.rms_px,
             edge_inlier_fraction: fit.inlier_fraction,
+            covariance: {
+                let mut c = fit.covariance;
+                let s = payload.size_m;
+                for a in 0..6 {
+                    for b in 0..6 {
+                        let fa = if a >= 3 { s } else { 1.0 };
+                        let fb = if b >= 3 { s } else { 1.0 };
+                        c[(a, b)] *= fa * fb;
+                    }
+                }
+                c
+            },
             kappa: fit.kappa,
             qr_version: read.version,
             px_per_module: read.px_per_module,

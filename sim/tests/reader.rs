@@ -298,3 +298,42 @@ fn cell_mark_render_then_read_round_trip() {
     assert!(bad.unwrap_err().to_string().contains("--mark 9"));
     std::fs::remove_dir_all(&dir).ok();
 }
+
+#[test]
+fn edge_fit_covariance_is_the_right_order_of_magnitude() {
+    let cam = bench_camera();
+    let vc = VirtualCamera::new(cam);
+    let reader = MarkReader::new(cam, ReaderConfig::default());
+    let (tex, _) = texture_of(perception::objects::JUICE_250ML, 0).unwrap();
+    let mut ratios = Vec::new();
+    for seed in 0..12u64 {
+        let pose = view_pose(
+            &cam,
+            0.2 + 0.01 * seed as f64,
+            (10.0 + 3.0 * seed as f64).to_radians(),
+            seed as f64,
+            0.5 * seed as f64,
+            [0.0, 0.0],
+        );
+        let mut s = scene(vec![placed(&tex, pose, Shape::Plane)], seed);
+        s.effects.noise_sigma = 6.0;
+        s.effects.blur_sigma_px = 1.0;
+        let f = vc.render(&s);
+        let r = reader.read(&f.image);
+        let Some(m) = r.marks.first() else { continue };
+        let e =
+            m.camera_from_mark.translation.vector - f.truth[0].camera_from_mark.translation.vector;
+        let cov_t = m.covariance.fixed_view::<3, 3>(3, 3).into_owned();
+        let sigma = cov_t.trace().sqrt();
+        assert!(sigma.is_finite() && sigma > 0.0);
+        ratios.push(e.norm() / sigma);
+    }
+    assert!(ratios.len() >= 10);
+    ratios.sort_by(|a, b| a.partial_cmp(b).unwrap());
+    let med = ratios[ratios.len() / 2];
+    println!("median |error| / sigma = {med:.2} ({ratios:?})");
+    assert!(
+        (0.05..20.0).contains(&med),
+        "covariance off by more than an order of magnitude: {med}"
+    );
+}
