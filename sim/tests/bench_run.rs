@@ -16,7 +16,10 @@ fn bench_perception_run() {
         json: false,
         frames,
         cylinder_frames: cyl,
-        seed: 2003,
+        seed: std::env::var("BENCH_SEED")
+            .ok()
+            .and_then(|v| v.parse().ok())
+            .unwrap_or(2003),
     })
     .expect("bench");
 }

@@ -337,3 +337,32 @@ fn edge_fit_covariance_is_the_right_order_of_magnitude() {
         "covariance off by more than an order of magnitude: {med}"
     );
 }
+
+#[test]
+fn a_mark_cut_by_the_image_border_gives_no_wrong_pose() {
+    let cam = bench_camera();
+    let vc = VirtualCamera::new(cam);
+    let reader = MarkReader::new(cam, ReaderConfig::default());
+    let (tex, _) = texture_of(perception::objects::JUICE_250ML, 0).unwrap();
+    let mut rejected = 0;
+    for (k, off) in [[300.0, 0.0], [-290.0, 30.0], [0.0, 215.0], [20.0, -225.0]]
+        .iter()
+        .enumerate()
+    {
+        let pose = view_pose(&cam, 0.22, 0.2, k as f64, 0.3 * k as f64, *off);
+        let f = vc.render(&scene(vec![placed(&tex, pose, Shape::Plane)], k as u64));
+        let r = reader.read(&f.image);
+        for m in &r.marks {
+            let (dt, dr) = pose_error(&m.camera_from_mark, &f.truth[0].camera_from_mark);
+            assert!(
+                dt < 0.01 && dr < 5f64.to_radians(),
+                "offset {off:?}: wrong pose {dt} {dr}"
+            );
+        }
+        rejected += r.rejected.len();
+    }
+    assert!(
+        rejected >= 2,
+        "half-visible marks should be reported as rejected"
+    );
+}
