@@ -217,7 +217,11 @@ pub fn wrap_angle(a: f64) -> f64 {
 /// `r_i = poses[i] ⊟ X`. `weights` are the information matrices (inverse covariances).
 /// Returns the mean and `(Σ W_i)⁻¹`; `None` if the information does not invert or the
 /// iteration does not converge.
-pub fn manifold_mean(poses: &[Pose], weights: &[Cov6], max_iterations: u32) -> Option<(Pose, Cov6)> {
+pub fn manifold_mean(
+    poses: &[Pose],
+    weights: &[Cov6],
+    max_iterations: u32,
+) -> Option<(Pose, Cov6)> {
     if poses.is_empty() || poses.len() != weights.len() {
         return None;
     }
@@ -310,7 +314,14 @@ pub fn fuse_wls(observations: &[ObjectObservation]) -> Result<FusedObject, Fusio
         let t = o.robot_from_object.translation.vector;
         let a = rpy(&o.robot_from_object.rotation);
         q.push([t.x, t.y, t.z, a.x, a.y, a.z]);
-        var.push([c[(0, 0)], c[(1, 1)], c[(2, 2)], c[(3, 3)], c[(4, 4)], c[(5, 5)]]);
+        var.push([
+            c[(0, 0)],
+            c[(1, 1)],
+            c[(2, 2)],
+            c[(3, 3)],
+            c[(4, 4)],
+            c[(5, 5)],
+        ]);
     }
     let mut est = [0.0; 6];
     let mut est_var = [0.0; 6];
@@ -376,7 +387,10 @@ pub fn fuse_se3(
         .map(|o| o.covariance.cholesky().map(|c| symmetrize(&c.inverse())))
         .collect();
     let mean_of = |set: &[usize]| -> Option<(Pose, Cov6)> {
-        let poses: Vec<Pose> = set.iter().map(|&k| observations[k].robot_from_object).collect();
+        let poses: Vec<Pose> = set
+            .iter()
+            .map(|&k| observations[k].robot_from_object)
+            .collect();
         let w: Option<Vec<Cov6>> = set.iter().map(|&k| info[k]).collect();
         manifold_mean(&poses, &w?, max_iterations)
     };
@@ -470,7 +484,10 @@ pub fn best_single(observations: &[ObjectObservation]) -> Option<usize> {
     (0..observations.len()).min_by(|&a, &b| {
         let key = |k: usize| {
             let c = &observations[k].covariance;
-            (c[(0, 0)] + c[(1, 1)] + c[(2, 2)], c[(3, 3)] + c[(4, 4)] + c[(5, 5)])
+            (
+                c[(0, 0)] + c[(1, 1)] + c[(2, 2)],
+                c[(3, 3)] + c[(4, 4)] + c[(5, 5)],
+            )
         };
         let (ka, kb) = (key(a), key(b));
         ka.0.total_cmp(&kb.0).then(ka.1.total_cmp(&kb.1))

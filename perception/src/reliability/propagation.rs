@@ -228,7 +228,11 @@ mod tests {
             d[3 + k] = -h;
             let b = rpy(&perturb(&p, &d).rotation);
             let col = (a - b) / (2.0 * h);
-            assert!((col - j.column(k)).norm() < 1e-6, "column {k}: {col} vs {}", j.column(k));
+            assert!(
+                (col - j.column(k)).norm() < 1e-6,
+                "column {k}: {col} vs {}",
+                j.column(k)
+            );
         }
     }
 }

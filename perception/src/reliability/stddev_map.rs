@@ -170,7 +170,13 @@ impl StdDevMap {
         angles_rad: Vec<f64>,
         sigma: Vec<f64>,
     ) -> Result<Self, MapError> {
-        check_axis("distances_m", &distances_m, 0.0, MAX_DISTANCE_MM * 1e-3, false)?;
+        check_axis(
+            "distances_m",
+            &distances_m,
+            0.0,
+            MAX_DISTANCE_MM * 1e-3,
+            false,
+        )?;
         check_axis("angles_rad", &angles_rad, 0.0, std::f64::consts::PI, true)?;
         if sigma.len() != distances_m.len() * angles_rad.len() {
             return Err(field_err(
