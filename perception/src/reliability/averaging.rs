@@ -6,6 +6,9 @@ use super::fusion::manifold_mean;
 use super::propagation::{Cov6, difference, symmetrize};
 use crate::geometry::Pose;
 
+/// Largest rotation of one reading from the mean, radians (30°).
+pub const MAX_SPREAD_RAD: f64 = std::f64::consts::PI / 6.0;
+
 /// Most readings accepted in one average.
 pub const MAX_SAMPLES: usize = 1024;
 
@@ -38,9 +41,9 @@ pub enum AverageError {
     /// A reading has a non-finite number in it.
     #[error("reading {0} is not a finite pose")]
     NotFinite(usize),
-    /// The readings are too far apart for a mean to mean anything (rotations more than 90°
-    /// apart).
-    #[error("readings disagree by more than 90 degrees of rotation")]
+    /// The readings are too far apart for a mean to mean anything: a rotation more than
+    /// [`MAX_SPREAD_RAD`] from the mean (e.g. the two planar solutions mixed up).
+    #[error("readings disagree by more than 30 degrees of rotation")]
     Spread,
 }
 
@@ -62,7 +65,7 @@ pub fn average_poses(readings: &[Pose]) -> Result<AveragedPose, AverageError> {
     let weights = vec![Cov6::identity(); readings.len()];
     let (mean, _) = manifold_mean(readings, &weights, 30).ok_or(AverageError::Spread)?;
     for p in readings {
-        if (p.rotation * mean.rotation.inverse()).angle() > std::f64::consts::FRAC_PI_2 {
+        if (p.rotation * mean.rotation.inverse()).angle() > MAX_SPREAD_RAD {
             return Err(AverageError::Spread);
         }
     }
