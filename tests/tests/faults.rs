@@ -1,0 +1,928 @@
+//! Fault injection across real processes on the shared-memory virtual CAN bus.
+//!
+//! Each test starts `cell-controller` (from the same target dir: run `cargo build --bins`
+//! first) in its own cell instance, and plays the supervisor, the proximity sensors and the
+//! arm in this process ([`markcell_tests::Rig`]); the supervisor of the first test is a
+//! separate process so that it can be SIGKILLed. Each test has a watchdog, every wait a
+//! deadline, and no assertion is about time: the tests check what the controller does (and
+//! its own clock's account of it), never how fast.
+
+use drivers::can::{CanBus, CanFrame, CanId, VirtualCanBus};
+use drivers::emulator::{ProximityCanNode, ProximitySerialConfig, ProximitySerialNode};
+use drivers::protocol::arm_can::{
+    self, ArmCanLayout, ArmCommand, ArmState, ControlCommand, StopReason,
+};
+use drivers::protocol::crc::{crc8_j1850, crc16_ccitt};
+use drivers::protocol::proximity::{ProximityReading, SensorStatus};
+use drivers::protocol::proximity_can::ProximityCanLayout;
+use drivers::protocol::proximity_serial;
+use drivers::serial::{PtyLink, PtyPair};
+use markcell_tests::*;
+use rand::{Rng, SeedableRng};
+use shm_schema::time::monotonic_ns;
+use shm_schema::{
+    AbortCause, CanWireFrame, ControllerMode, ControllerState, MotionKind, MotionRequest, catalogue,
+};
+use std::process::{Command, Stdio};
+use std::time::Duration;
+
+type VirtualRig = Rig<ProximityCanNode<VirtualCanBus>, VirtualCanBus>;
+
+/// A rig with `sensors` CAN sensors on the virtual bus `sensors` and the arm on `arm` of a
+/// fresh instance `faults<pid><tag>`, and the controller's options for it.
+fn virtual_rig(tag: &str, sensors: u8, heartbeat: bool) -> (VirtualRig, ControllerOptions) {
+    let instance = instance_name("faults", tag);
+    let cell = open_cell(&instance, "faults-rig");
+    let nodes = can_sensor_nodes(sensors, || {
+        VirtualCanBus::open(&cell, "sensors").expect("sensor endpoint")
+    });
+    let arm = VirtualCanBus::open(&cell, "arm").expect("arm endpoint");
+    let opts = ControllerOptions::virtual_buses(&instance, sensors);
+    (Rig::new(cell, nodes, arm, heartbeat), opts)
+}
+
+/// Asserts the controller's account of an abort: it sent the quick-stop in the same call
+/// that noticed the cause (stop_sent_ns is only set then), and the arm got that quick-stop.
+fn assert_stop_in_same_iteration(a: &shm_schema::AbortEvent) {
+    assert!(
+        a.stop_sent_ns != 0 && a.stop_sent_ns >= a.detected_ns,
+        "the quick-stop was not handed to the arm bus in the iteration that noticed the abort: {a:?}"
+    );
+}
+
+/// After a quick-stop: lets `n` iterations go by and asserts that no setpoint reached the arm
+/// after the quick-stop frame, and that the arm ignored none (it was sent none).
+fn assert_no_setpoint_after_stop<S: SensorEmulator>(rig: &mut Rig<S, VirtualCanBus>, since: u64) {
+    let ignored_before = rig.arm.counters().setpoints_ignored;
+    rig.wait_iterations(30);
+    let log = rig.arm_log_since(since);
+    let (stop_at, _) = first_quick_stop(log).expect("a quick-stop in the arm's log");
+    let after = setpoints_in(&log[stop_at..]);
+    assert_eq!(
+        after,
+        0,
+        "{after} setpoints reached the arm after the quick-stop\n{}",
+        rig.describe()
+    );
+    assert_eq!(
+        rig.arm.counters().setpoints_ignored,
+        ignored_before,
+        "the arm received setpoints while stopped"
+    );
+}
+
+// ---- (a) supervisor killed mid-approach ------------------------------------------------------
+
+/// Set in the environment of the re-executed test binary: the cell instance the supervisor
+/// child serves.
+const SUPERVISOR_CHILD_ENV: &str = "MARKCELL_FAULTS_SUPERVISOR_CHILD";
+/// The test that turns into the supervisor child when [`SUPERVISOR_CHILD_ENV`] is set.
+const SUPERVISOR_CHILD_TEST: &str = "supervisor_child_process";
+/// Request id of the child's approach (the rig's own ids count up from 1).
+const CHILD_APPROACH_ID: u64 = 1000;
+
+/// Not a test on its own: with `MARKCELL_FAULTS_SUPERVISOR_CHILD=<instance>` in the
+/// environment, this test binary (re-executed by
+/// `killing_the_supervisor_mid_approach_stops_the_arm`) becomes a supervisor process: it
+/// publishes heartbeats, starts one approach once the controller is ready, and heartbeats on
+/// until it is killed. Without the variable it returns at once.
+#[test]
+fn supervisor_child_process() {
+    let Ok(instance) = std::env::var(SUPERVISOR_CHILD_ENV) else {
+        return;
+    };
+    let cell = open_cell(&instance, "faults-supervisor");
+    let heartbeats = cell
+        .publisher::<shm_schema::Heartbeat>(&catalogue::SUPERVISOR_HEARTBEAT)
+        .expect("child: heartbeat publisher");
+    let requests = cell
+        .publisher::<MotionRequest>(&catalogue::MOTION_REQUESTS)
+        .expect("child: request publisher");
+    let states = cell
+        .subscriber::<ControllerState>(&catalogue::CONTROLLER_STATE)
+        .expect("child: state subscriber");
+    let mut seq = 0;
+    let mut sent = false;
+    // Bounded even if nobody kills it (the parent's death kills it too: PR_SET_PDEATHSIG).
+    let end = monotonic_ns() + 300_000_000_000;
+    while monotonic_ns() < end {
+        seq += 1;
+        heartbeats
+            .send_copy(supervisor_heartbeat(seq))
+            .expect("child: heartbeat");
+        while let Some(s) = states.receive().expect("child: state") {
+            let s = *s.payload();
+            if !sent && controller_ready(&s, 1, true) {
+                let target = offset_z(s.measured_tcp, -0.1);
+                requests
+                    .send_copy(approach_request(CHILD_APPROACH_ID, target, 1))
+                    .expect("child: approach request");
+                sent = true;
+            }
+        }
+        std::thread::sleep(Duration::from_nanos(HEARTBEAT_PERIOD_NS));
+    }
+    std::process::exit(3);
+}
+
+#[test]
+fn killing_the_supervisor_mid_approach_stops_the_arm() {
+    let _wd = Watchdog::arm(
+        "killing_the_supervisor_mid_approach_stops_the_arm",
+        TEST_LIMIT,
+    );
+    // This process is sensor and arm only: the heartbeat comes from the child.
+    let (mut rig, opts) = virtual_rig("sup", 1, false);
+    rig.controller = Some(ControllerProcess::spawn(&opts));
+
+    let exe = std::env::current_exe().expect("test binary path");
+    let mut cmd = Command::new(exe);
+    cmd.args([
+        SUPERVISOR_CHILD_TEST,
+        "--exact",
+        "--nocapture",
+        "--test-threads=1",
+    ])
+    .env(SUPERVISOR_CHILD_ENV, &opts.instance)
+    .stdin(Stdio::null())
+    .stdout(Stdio::null())
+    .stderr(Stdio::inherit());
+    die_with_parent(&mut cmd);
+    let mut child = cmd.spawn().expect("start the supervisor child");
+    let child_pid = child.id();
+
+    // The child's approach runs and the arm follows it.
+    rig.wait_until("the child's approach to run with the arm following", |r| {
+        r.latest.is_some_and(|s| {
+            s.active_request_id == CHILD_APPROACH_ID && s.mode == ControllerMode::Approaching as u32
+        }) && r.arm.counters().setpoints_applied >= 10
+    });
+    let before_kill = rig.latest.expect("state");
+    assert_ne!(before_kill.supervisor_heartbeat_ns, 0);
+    assert!(
+        rig.arm.first_quick_stop().is_none(),
+        "quick-stop before the kill"
+    );
+
+    // SIGKILL: no goodbye, the heartbeat just stops.
+    let killed_ns = monotonic_ns();
+    child.kill().expect("SIGKILL the supervisor");
+    let status = child.wait().expect("reap the supervisor");
+    assert!(
+        !status.success(),
+        "supervisor child exited by itself: {status}"
+    );
+
+    let abort = rig.wait_abort("an abort after the supervisor died", |a| {
+        a.request_id == CHILD_APPROACH_ID
+    });
+    assert_eq!(
+        AbortCause::from_raw(abort.cause),
+        Some(AbortCause::SupervisorLost),
+        "abort cause: {abort:?}\n{}",
+        rig.describe()
+    );
+    assert_eq!(abort.sensor, u32::MAX, "no sensor involved: {abort:?}");
+    assert_stop_in_same_iteration(&abort);
+
+    // The arm got a quick-stop saying why, and came to rest.
+    rig.wait_until("the arm to receive the quick-stop", |r| {
+        first_quick_stop(r.arm_log_since(killed_ns)).is_some()
+    });
+    let (_, reason) = first_quick_stop(rig.arm_log_since(killed_ns)).expect("quick-stop");
+    assert_eq!(reason, StopReason::SupervisorLost as u8);
+    rig.wait_until("the arm to stop", |r| r.arm.state() == ArmState::Stopped);
+    assert_no_setpoint_after_stop(&mut rig, killed_ns);
+
+    // The controller's own clock: it waited the full heartbeat timeout after the last
+    // heartbeat it accepted, then stopped. (That time is when the controller read the
+    // heartbeat, so it may lie just after the kill: the last one was still in flight.)
+    let s = rig.latest.expect("state");
+    assert_eq!(
+        s.mode,
+        ControllerMode::SupervisorLost as u32,
+        "{}",
+        rig.describe()
+    );
+    let last_hb = s.supervisor_heartbeat_ns;
+    let timeout_ns = (opts.timeouts.heartbeat_ms * 1e6) as u64;
+    assert!(
+        abort.detected_ns > last_hb + timeout_ns,
+        "aborted before the heartbeat timeout ran out: last heartbeat {last_hb}, abort {abort:?}"
+    );
+    println!(
+        "supervisor killed (pid {child_pid}); heartbeat age at abort {:.1} ms (timeout {:.0} ms), \
+         quick-stop sent {:.1} µs after detection",
+        (abort.detected_ns - last_hb) as f64 / 1e6,
+        opts.timeouts.heartbeat_ms,
+        (abort.stop_sent_ns - abort.detected_ns) as f64 / 1e3
+    );
+
+    // Motion stays refused while the supervisor is gone.
+    let id = rig.next_id();
+    let from = s.measured_tcp;
+    let reason = rig.send_refused(request(id, MotionKind::Reset, from));
+    assert!(
+        reason.contains("heartbeat"),
+        "reset refused for: {reason:?}"
+    );
+}
+
+// ---- (b) restart -----------------------------------------------------------------------------
+
+#[test]
+fn a_restarted_controller_comes_up_stopped() {
+    let _wd = Watchdog::arm("a_restarted_controller_comes_up_stopped", TEST_LIMIT);
+    let (mut rig, opts) = virtual_rig("restart", 1, true);
+    rig.controller = Some(ControllerProcess::spawn(&opts));
+    let ready = rig.wait_ready(1);
+    let start_pose = ready.measured_tcp;
+
+    // A slow move, killed half-way.
+    let id = rig.next_id();
+    let mut target = start_pose;
+    target.translation_m[0] += 0.1;
+    target.translation_m[2] -= 0.05;
+    rig.send_accepted(MotionRequest {
+        speed_m_s: 0.02,
+        ..request(id, MotionKind::MoveTo, target)
+    });
+    rig.wait_until("the move to run with the arm following", |r| {
+        r.latest
+            .is_some_and(|s| s.active_request_id == id && s.mode == ControllerMode::Moving as u32)
+            && r.arm.counters().setpoints_applied >= 10
+    });
+    let mut first = rig.controller.take().expect("controller");
+    let first_pid = first.pid();
+    first.kill_hard();
+    // Drain what the dead controller left on the bus.
+    for _ in 0..20 {
+        rig.pump();
+        std::thread::sleep(Duration::from_millis(1));
+    }
+    assert!(
+        setpoints_in(rig.arm.bus().log()) > 0,
+        "the first controller streamed"
+    );
+    let stale_before = iceoryx2_node_of(first_pid);
+    drop(first);
+
+    // The replacement, same instance.
+    let second = ControllerProcess::spawn(&opts);
+    let restart_ns = second.started_ns;
+    rig.controller = Some(second);
+    let mut modes = Vec::new();
+    rig.wait_until("the new controller to come up", |r| {
+        let Some(s) = r.latest else { return false };
+        if s.stamp.tov_ns <= restart_ns {
+            return false;
+        }
+        if !modes.contains(&s.mode) {
+            modes.push(s.mode);
+        }
+        controller_ready(&s, 1, true)
+    });
+    // It stays put for a while, asked nothing.
+    rig.wait_until("the new controller to idle for 50 iterations", |r| {
+        let Some(s) = r.latest else { return false };
+        if !modes.contains(&s.mode) {
+            modes.push(s.mode);
+        }
+        s.stamp.seq >= 50
+    });
+    assert_eq!(
+        modes,
+        vec![ControllerMode::Holding as u32],
+        "modes of the restarted controller before any request\n{}",
+        rig.describe()
+    );
+    let log: Vec<ArmCommand> = rig
+        .arm_log_since(restart_ns)
+        .iter()
+        .map(|(_, c)| *c)
+        .collect();
+    assert!(
+        matches!(
+            log.first(),
+            Some(ArmCommand::Control {
+                command: ControlCommand::Halt,
+                ..
+            })
+        ),
+        "the restarted controller's first command to the arm must be CONTROL halt, it sent {log:?}"
+    );
+    assert!(
+        log.iter().all(|c| !matches!(
+            c,
+            ArmCommand::Setpoint { .. }
+                | ArmCommand::Control {
+                    command: ControlCommand::EnableStreaming,
+                    ..
+                }
+        )),
+        "the restarted controller streamed without a request: {log:?}"
+    );
+
+    // The killed controller's node was left behind as stale shared memory (or already cleaned
+    // by another process's start-up); after the new controller opened the instance it is gone.
+    println!(
+        "killed controller's iceoryx2 node before the restart: {stale_before:?} (Some(true) = dead, None = already cleaned)"
+    );
+    assert_ne!(
+        stale_before,
+        Some(false),
+        "the SIGKILLed controller's node is listed as alive"
+    );
+    assert_eq!(
+        iceoryx2_node_of(first_pid),
+        None,
+        "the killed controller's stale node was not cleaned up"
+    );
+    let log_text = rig.controller.as_ref().expect("controller").stderr();
+    if log_text.contains("removed shared memory left by crashed processes") {
+        println!("the new controller reported removing stale shared memory");
+    }
+
+    // Only a new request moves the arm: acknowledge (reset), then move back.
+    rig.wait_arm_still();
+    let t = monotonic_ns();
+    rig.wait_state_after(t);
+    let reset = rig.next_id();
+    rig.send_accepted(request(reset, MotionKind::Reset, start_pose));
+    rig.wait_until("the arm to leave its fault", |r| {
+        matches!(r.arm.state(), ArmState::Idle | ArmState::Stopped)
+    });
+    let t = monotonic_ns();
+    rig.wait_state_after(t);
+    assert_eq!(
+        setpoints_in(rig.arm_log_since(restart_ns)),
+        0,
+        "setpoints before the new request"
+    );
+    let back = rig.next_id();
+    let asked_ns = monotonic_ns();
+    rig.send_accepted(MotionRequest {
+        speed_m_s: 0.05,
+        ..request(back, MotionKind::MoveTo, start_pose)
+    });
+    rig.wait_state("the new move to complete", |s| {
+        s.completed_request_id == back && s.mode == ControllerMode::Holding as u32
+    });
+    assert!(
+        setpoints_in(rig.arm_log_since(asked_ns)) > 0,
+        "the new request moved nothing"
+    );
+}
+
+// ---- (c) garbage and malformed frames -------------------------------------------------------
+
+/// Random bytes without the serial sync byte, so every one of them is skipped as garbage.
+fn garbage(seed: u64, n: usize) -> Vec<u8> {
+    let mut rng = rand::rngs::StdRng::seed_from_u64(seed);
+    (0..n)
+        .map(|_| {
+            loop {
+                let b: u8 = rng.random();
+                if b != proximity_serial::SYNC[0] {
+                    break b;
+                }
+            }
+        })
+        .collect()
+}
+
+/// A serial frame with a valid CRC but an unknown status byte.
+fn serial_frame_with_status(status: u8) -> [u8; proximity_serial::FRAME_LEN] {
+    let mut f = proximity_serial::encode(&ProximityReading {
+        sensor: 0,
+        distance_m: FAR_M,
+        status: SensorStatus::Ok,
+        seq: 0,
+    });
+    f[5] = status;
+    let crc = crc16_ccitt(&f[2..8]);
+    f[8..10].copy_from_slice(&crc.to_le_bytes());
+    f
+}
+
+#[test]
+fn garbage_on_the_serial_sensor_line_is_counted_and_survived() {
+    let _wd = Watchdog::arm(
+        "garbage_on_the_serial_sensor_line_is_counted_and_survived",
+        TEST_LIMIT,
+    );
+    let instance = instance_name("faults", "serial");
+    let cell = open_cell(&instance, "faults-rig");
+    let pty = PtyPair::open().expect("pseudo-terminal");
+    let slave = pty.slave_path().to_owned();
+    let node: ProximitySerialNode<PtyLink> = ProximitySerialNode::new(
+        pty.into_master(),
+        ProximitySerialConfig {
+            sensor: 0,
+            period_ns: SENSOR_PERIOD_NS,
+        },
+    )
+    .expect("serial sensor");
+    let arm = VirtualCanBus::open(&cell, "arm").expect("arm endpoint");
+    let mut rig = Rig::new(cell, vec![node], arm, true);
+    rig.sensors[0].set_distance(FAR_M);
+    let mut opts = ControllerOptions::virtual_buses(&instance, 1);
+    opts.sensor_serial = Some(slave);
+    rig.controller = Some(ControllerProcess::spawn(&opts));
+    let base = rig.wait_ready(1);
+
+    // Garbage of every kind between good frames.
+    let noise = garbage(7, 40);
+    let fake_sync = [0xA5, 0x5A, 0x09, 0x01, 0x02];
+    let good = proximity_serial::encode(&ProximityReading {
+        sensor: 0,
+        distance_m: FAR_M,
+        status: SensorStatus::Ok,
+        seq: 0,
+    });
+    let truncated = &good[..6];
+    let bad_status = serial_frame_with_status(9);
+    let mut queued = 0;
+    for chunk in [&noise[..], &fake_sync[..], truncated, &bad_status[..]] {
+        queued += rig.sensors[0].inject_garbage(chunk);
+    }
+    assert_eq!(queued, 40 + 5 + 6 + 10, "garbage fits the emulator's FIFO");
+    rig.sensors[0].corrupt_next(3);
+    // Skipped bytes: all 40 of noise, the 5 of the fake sync, the 6 of the truncated frame;
+    // bad frames: 3 corrupt + 1 unknown status (the truncated one almost surely too).
+    let want_garbage = base.stats.serial_garbage_bytes + 51;
+    let want_malformed = base.stats.malformed_frames + 4;
+    let counted = rig.wait_state("the garbage to be counted", |s| {
+        s.stats.serial_garbage_bytes >= want_garbage && s.stats.malformed_frames >= want_malformed
+    });
+    // Good frames after the garbage are read.
+    let frames = counted.sensors[0].frames;
+    rig.wait_state("good frames after the garbage", |s| {
+        s.sensors[0].frames > frames + 5
+    });
+
+    // The controller kept running and still works: an approach starts ...
+    let id = rig.start_approach(0.1, 0b1);
+    // ... survives more garbage mid-approach ...
+    let g = rig.latest.expect("state").stats.serial_garbage_bytes;
+    rig.sensors[0].inject_garbage(&garbage(8, 30));
+    rig.sensors[0].corrupt_next(2);
+    rig.wait_state("garbage mid-approach to be counted", |s| {
+        s.stats.serial_garbage_bytes >= g + 30
+    });
+    let s = rig.latest.expect("state");
+    assert_eq!(
+        s.mode,
+        ControllerMode::Approaching as u32,
+        "garbage aborted the approach\n{}",
+        rig.describe()
+    );
+    // ... and a real trip still aborts it.
+    let tripped_ns = monotonic_ns();
+    rig.sensors[0].set_distance(NEAR_M);
+    let abort = rig.wait_abort("the trip to abort the approach", |a| a.request_id == id);
+    assert_eq!(
+        AbortCause::from_raw(abort.cause),
+        Some(AbortCause::Proximity),
+        "{abort:?}"
+    );
+    assert_eq!(abort.sensor, 0);
+    assert!((abort.distance_m - NEAR_M as f64).abs() < 1e-3, "{abort:?}");
+    assert_stop_in_same_iteration(&abort);
+    rig.wait_until("the quick-stop at the arm", |r| {
+        first_quick_stop(r.arm_log_since(tripped_ns)).is_some()
+    });
+    let (_, reason) = first_quick_stop(rig.arm_log_since(tripped_ns)).expect("quick-stop");
+    assert_eq!(reason, StopReason::ProximityTrip as u8);
+    assert_no_setpoint_after_stop(&mut rig, tripped_ns);
+}
+
+/// A proximity frame of sensor `sensor` (layout base 0x180, 2 sensors) with its data bytes
+/// passed through `edit` and, if `fix_crc`, a recomputed CRC.
+fn sensor_frame(
+    sensor: u8,
+    distance_m: f32,
+    edit: impl FnOnce(&mut Vec<u8>),
+    fix_crc: bool,
+) -> CanFrame {
+    let layout = ProximityCanLayout {
+        base_id: 0x180,
+        count: 2,
+    };
+    let good = layout
+        .encode(&ProximityReading {
+            sensor,
+            distance_m,
+            status: SensorStatus::Ok,
+            seq: 1,
+        })
+        .expect("encode");
+    let mut data = good.data().to_vec();
+    edit(&mut data);
+    if fix_crc && data.len() == 8 {
+        let mut buf = [0u8; 9];
+        buf[..2].copy_from_slice(&(good.id().raw() as u16).to_le_bytes());
+        buf[2..].copy_from_slice(&data[..7]);
+        data[7] = crc8_j1850(&buf);
+    }
+    CanFrame::new(good.id(), &data).expect("frame")
+}
+
+/// Sends every kind of malformed frame the controller can meet; returns how many it must count
+/// at least.
+fn inject_malformed_can(
+    sensor_bus: &mut VirtualCanBus,
+    arm_bus: &mut VirtualCanBus,
+    raw: &iceoryx2::port::publisher::Publisher<iceoryx2::prelude::ipc::Service, CanWireFrame, ()>,
+) -> u64 {
+    let mut frames = vec![
+        // Bad CRC (distance bit flipped), claiming a near object.
+        sensor_frame(0, NEAR_M, |d| d[0] ^= 0x01, false),
+        sensor_frame(1, NEAR_M, |d| d[7] ^= 0xFF, false),
+        // Wrong DLC.
+        sensor_frame(0, FAR_M, |d| d.truncate(6), false),
+        sensor_frame(1, FAR_M, |d| d.clear(), false),
+        // Valid CRC, but the payload names another sensor than the id.
+        sensor_frame(0, FAR_M, |d| d[4] = 1, true),
+        // Valid CRC, unknown status byte.
+        sensor_frame(1, FAR_M, |d| d[2] = 7, true),
+    ];
+    let mut count = frames.len() as u64;
+    for f in frames.drain(..) {
+        sensor_bus.transmit(&f).expect("inject sensor frame");
+    }
+    // Frames no CAN controller could put on a wire, written by a foreign process: DLC 12,
+    // a remote frame, an error frame. The transport drops and counts them.
+    let id = sensor_id(0).to_socketcan();
+    for (can_id, len) in [(id, 12u8), (id | 0x4000_0000, 8), (id | 0x2000_0000, 8)] {
+        raw.send_copy(CanWireFrame {
+            tx_ns: monotonic_ns(),
+            sender: 0x0bad_f00d,
+            can_id,
+            len,
+            reserved: [0; 3],
+            data: [0; 8],
+        })
+        .expect("inject wire frame");
+        count += 1;
+    }
+    // On the arm bus: a STATUS with a bad CRC, a feedback rotation with no position.
+    let layout = ArmCanLayout::default();
+    let mut status = layout
+        .status(ArmState::Streaming, 0, 0, 0)
+        .expect("status")
+        .data()
+        .to_vec();
+    status[7] ^= 0x55;
+    let status = CanFrame::new(CanId::Standard(0x080 + arm_can::STATUS), &status).expect("frame");
+    let rot =
+        CanFrame::new(CanId::Standard(0x080 + arm_can::FEEDBACK_ROT), &[0; 8]).expect("frame");
+    for f in [status, rot] {
+        arm_bus.transmit(&f).expect("inject arm frame");
+        count += 1;
+    }
+    count
+}
+
+#[test]
+fn malformed_can_frames_are_counted_and_survived() {
+    let _wd = Watchdog::arm("malformed_can_frames_are_counted_and_survived", TEST_LIMIT);
+    let instance = instance_name("faults", "canbad");
+    let cell = open_cell(&instance, "faults-rig");
+    let mut bad_sensor = VirtualCanBus::open(&cell, "sensors").expect("injector endpoint");
+    let mut bad_arm = VirtualCanBus::open(&cell, "arm").expect("injector endpoint");
+    let raw = cell
+        .publisher_at::<CanWireFrame>(&catalogue::VIRTUAL_CAN_BUS, Some("sensors"))
+        .expect("raw wire publisher");
+    let nodes = can_sensor_nodes(2, || {
+        VirtualCanBus::open(&cell, "sensors").expect("sensor endpoint")
+    });
+    let arm = VirtualCanBus::open(&cell, "arm").expect("arm endpoint");
+    let mut rig = Rig::new(cell, nodes, arm, true);
+    for s in &mut rig.sensors {
+        s.set_distance(FAR_M);
+    }
+    let opts = ControllerOptions::virtual_buses(&instance, 2);
+    rig.controller = Some(ControllerProcess::spawn(&opts));
+    let base = rig.wait_ready(0b11);
+    assert_eq!(
+        base.stats.malformed_frames, 0,
+        "malformed frames counted in normal operation"
+    );
+
+    let sent_ns = monotonic_ns();
+    let n = inject_malformed_can(&mut bad_sensor, &mut bad_arm, &raw);
+    let after = rig.wait_state_after(sent_ns);
+    assert!(
+        after.stats.malformed_frames >= n,
+        "{n} malformed frames sent, {} counted\n{}",
+        after.stats.malformed_frames,
+        rig.describe()
+    );
+    assert_eq!(after.mode, ControllerMode::Holding as u32);
+    // Readings are the good frames' (a corrupt frame's "near" never lands).
+    for i in 0..2 {
+        assert!(
+            (after.sensors[i].distance_m - FAR_M).abs() < 1e-3,
+            "sensor {i} reads {} after malformed frames",
+            after.sensors[i].distance_m
+        );
+    }
+    let frames = after.sensors[0].frames;
+    rig.wait_state("good frames after the malformed ones", |s| {
+        s.sensors[0].frames > frames + 5 && s.sensors[1].frames > 5
+    });
+
+    // An approach still starts, survives another round mid-approach ...
+    let id = rig.start_approach(0.1, 0b11);
+    let counted = rig.latest.expect("state").stats.malformed_frames;
+    let sent_ns = monotonic_ns();
+    let m = inject_malformed_can(&mut bad_sensor, &mut bad_arm, &raw);
+    let s = rig.wait_state_after(sent_ns);
+    assert!(
+        s.stats.malformed_frames >= counted + m,
+        "{}",
+        rig.describe()
+    );
+    assert_eq!(
+        s.mode,
+        ControllerMode::Approaching as u32,
+        "malformed frames aborted the approach\n{}",
+        rig.describe()
+    );
+    // ... and a real trip of sensor 1 aborts it.
+    let tripped_ns = monotonic_ns();
+    rig.sensors[1].set_distance(NEAR_M);
+    let abort = rig.wait_abort("the trip to abort the approach", |a| a.request_id == id);
+    assert_eq!(
+        AbortCause::from_raw(abort.cause),
+        Some(AbortCause::Proximity),
+        "{abort:?}"
+    );
+    assert_eq!(abort.sensor, 1);
+    assert_stop_in_same_iteration(&abort);
+    rig.wait_until("the quick-stop at the arm", |r| {
+        first_quick_stop(r.arm_log_since(tripped_ns)).is_some()
+    });
+    let (_, reason) = first_quick_stop(rig.arm_log_since(tripped_ns)).expect("quick-stop");
+    assert_eq!(reason, StopReason::ProximityTrip as u8);
+    assert_no_setpoint_after_stop(&mut rig, tripped_ns);
+}
+
+// ---- (d) silent sensor ----------------------------------------------------------------------
+
+#[test]
+fn a_silent_watched_sensor_trips_the_approach() {
+    let _wd = Watchdog::arm("a_silent_watched_sensor_trips_the_approach", TEST_LIMIT);
+    let (mut rig, opts) = virtual_rig("silent", 2, true);
+    for s in &mut rig.sensors {
+        s.set_distance(FAR_M);
+    }
+    rig.controller = Some(ControllerProcess::spawn(&opts));
+    rig.wait_ready(0b11);
+    let timeout_ns = (opts.timeouts.sensor_ms * 1e6) as u64;
+
+    // Watching sensor 0 only: sensor 1 falling silent does not matter ...
+    let id = rig.start_approach(0.1, 0b01);
+    rig.sensors[1].set_silent(true);
+    let s = rig.wait_state(
+        "sensor 1 silent past its timeout (controller's clock)",
+        |s| s.stamp.tov_ns > s.sensors[1].received_ns + 2 * timeout_ns,
+    );
+    assert_eq!(
+        s.mode,
+        ControllerMode::Approaching as u32,
+        "an unwatched silent sensor aborted the approach\n{}",
+        rig.describe()
+    );
+    assert_eq!(s.active_request_id, id);
+    assert!(rig.abort_events.is_empty(), "{}", rig.describe());
+
+    // ... sensor 0 falling silent does.
+    let silenced_ns = monotonic_ns();
+    rig.sensors[0].set_silent(true);
+    let abort = rig.wait_abort("the silent sensor to abort the approach", |a| {
+        a.request_id == id
+    });
+    assert_eq!(
+        AbortCause::from_raw(abort.cause),
+        Some(AbortCause::SensorSilent),
+        "{abort:?}\n{}",
+        rig.describe()
+    );
+    assert_eq!(abort.sensor, 0, "{abort:?}");
+    assert_stop_in_same_iteration(&abort);
+    rig.wait_until("the quick-stop at the arm", |r| {
+        first_quick_stop(r.arm_log_since(silenced_ns)).is_some()
+    });
+    let (_, reason) = first_quick_stop(rig.arm_log_since(silenced_ns)).expect("quick-stop");
+    assert_eq!(reason, StopReason::SensorFault as u8);
+    assert_no_setpoint_after_stop(&mut rig, silenced_ns);
+    let s = rig.latest.expect("state");
+    assert!(
+        abort.detected_ns > s.sensors[0].received_ns + timeout_ns,
+        "tripped before the sensor timeout ran out: {abort:?}, last frame {}",
+        s.sensors[0].received_ns
+    );
+    assert_eq!(s.mode, ControllerMode::Aborted as u32);
+
+    // After the reset, a new approach watching the silent sensor is refused.
+    rig.wait_arm_still();
+    rig.wait_state_after(monotonic_ns());
+    let reset = rig.next_id();
+    rig.send_accepted(request(reset, MotionKind::Reset, s.measured_tcp));
+    let again = rig.next_id();
+    let from = rig.latest.expect("state").measured_tcp;
+    let reason = rig.send_refused(approach_request(again, offset_z(from, -0.05), 0b01));
+    assert!(reason.contains("sensor 0 is silent"), "{reason:?}");
+}
+
+// ---- (e) refused requests -------------------------------------------------------------------
+
+#[test]
+fn malformed_and_out_of_workspace_requests_are_refused_and_move_nothing() {
+    let _wd = Watchdog::arm(
+        "malformed_and_out_of_workspace_requests_are_refused_and_move_nothing",
+        TEST_LIMIT,
+    );
+    let (mut rig, opts) = virtual_rig("refuse", 1, true);
+    rig.sensors[0].set_distance(FAR_M);
+    rig.set_heartbeats(false);
+    rig.controller = Some(ControllerProcess::spawn(&opts));
+    let ready = rig.wait_ready(1);
+    let here = ready.measured_tcp;
+    let initial_arm_pose = rig.arm.tcp_pose();
+    let near = offset_z(here, -0.05);
+
+    // No supervisor, no motion.
+    let id = rig.next_id();
+    let reason = rig.send_refused(request(id, MotionKind::MoveTo, near));
+    assert!(reason.contains("no supervisor heartbeat"), "{reason:?}");
+    rig.set_heartbeats(true);
+    rig.wait_state("the heartbeat to be seen", |s| {
+        s.supervisor_heartbeat_ns != 0
+    });
+
+    // Request id 0 is reserved (the state cannot name it by id: match the reason).
+    rig.send(request(0, MotionKind::MoveTo, near));
+    let s = rig.wait_state("request id 0 to be refused", |s| {
+        s.refusal.as_str().contains("request id 0")
+    });
+    assert_eq!(s.active_request_id, 0, "request id 0 was taken up");
+
+    let bad = |f: &dyn Fn(&mut MotionRequest)| {
+        let mut r = request(0, MotionKind::MoveTo, near);
+        f(&mut r);
+        r
+    };
+    let nan = f64::NAN;
+    let cases: Vec<(&str, MotionRequest, &str)> = vec![
+        (
+            "unknown kind",
+            bad(&|r| r.kind = 99),
+            "unknown motion kind 99",
+        ),
+        ("kind 0", bad(&|r| r.kind = 0), "unknown motion kind 0"),
+        (
+            "NaN x",
+            bad(&|r| r.target.translation_m[0] = nan),
+            "not finite",
+        ),
+        (
+            "infinite y",
+            bad(&|r| r.target.translation_m[1] = f64::INFINITY),
+            "not finite",
+        ),
+        (
+            "non-unit quaternion",
+            bad(&|r| r.target.rotation_xyzw = [0.0, 0.0, 0.0, 2.0]),
+            "unit quaternion",
+        ),
+        (
+            "zero quaternion",
+            bad(&|r| r.target.rotation_xyzw = [0.0; 4]),
+            "unit quaternion",
+        ),
+        (
+            "x beyond the workspace",
+            bad(&|r| r.target.translation_m[0] = 1.5),
+            "x = 1500.0 mm is outside the workspace",
+        ),
+        (
+            "z under the table",
+            bad(&|r| r.target.translation_m[2] = -0.2),
+            "z = -200.0 mm is outside the workspace",
+        ),
+        (
+            "too fast",
+            bad(&|r| r.speed_m_s = 10.0),
+            "exceeds the limit",
+        ),
+        (
+            "negative speed",
+            bad(&|r| r.speed_m_s = -0.1),
+            "is not a speed",
+        ),
+        ("NaN speed", bad(&|r| r.speed_m_s = nan), "is not a speed"),
+        (
+            "approach watching nothing",
+            bad(&|r| {
+                *r = approach_request(0, near, 0);
+            }),
+            "at least one sensor",
+        ),
+        (
+            "approach watching an unconfigured sensor",
+            bad(&|r| {
+                *r = approach_request(0, near, 0b10);
+            }),
+            "beyond the 1 configured",
+        ),
+        (
+            "approach trip beyond the sensor range",
+            bad(&|r| {
+                *r = approach_request(0, near, 1);
+                r.trip_distance_m = 0.5;
+            }),
+            "trip distance",
+        ),
+        (
+            "approach with NaN trip distance",
+            bad(&|r| {
+                *r = approach_request(0, near, 1);
+                r.trip_distance_m = nan;
+            }),
+            "trip distance",
+        ),
+        (
+            "approach faster than the approach limit",
+            bad(&|r| {
+                *r = approach_request(0, near, 1);
+                r.speed_m_s = 0.1;
+            }),
+            "exceeds the limit",
+        ),
+        (
+            "approach out of the workspace",
+            bad(&|r| {
+                *r = approach_request(0, near, 1);
+                r.target.translation_m[1] = -2.0;
+            }),
+            "outside the workspace",
+        ),
+    ];
+    for (what, mut req, want) in cases {
+        let id = rig.next_id();
+        req.request_id = id;
+        req.stamp.seq = id;
+        let reason = rig.send_refused(req);
+        assert!(
+            reason.contains(want),
+            "{what}: refused with {reason:?}, expected it to say {want:?}"
+        );
+        let s = rig.latest.expect("state");
+        assert_eq!(
+            s.mode,
+            ControllerMode::Holding as u32,
+            "{what}: a refusal changed the mode\n{}",
+            rig.describe()
+        );
+    }
+
+    // Nothing moved: the arm got the start-up halt and nothing else.
+    rig.wait_iterations(20);
+    let log: Vec<ArmCommand> = rig.arm.bus().log().iter().map(|(_, c)| *c).collect();
+    assert!(
+        log.iter().all(|c| matches!(
+            c,
+            ArmCommand::Control {
+                command: ControlCommand::Halt,
+                ..
+            }
+        )),
+        "refused requests reached the arm: {log:?}"
+    );
+    assert_eq!(rig.arm.counters().setpoints_applied, 0);
+    assert_eq!(rig.arm.counters().setpoints_ignored, 0);
+    assert_eq!(rig.arm.state(), ArmState::Idle);
+    assert_eq!(rig.arm.tcp_pose(), initial_arm_pose, "the arm moved");
+    let s = rig.latest.expect("state");
+    assert_eq!(s.commanded_speed_m_s, 0.0);
+
+    // Refusals latch nothing: a good request right after is carried out.
+    let id = rig.next_id();
+    let moved_from = rig.arm.tcp_pose();
+    rig.send_accepted(MotionRequest {
+        speed_m_s: 0.05,
+        ..request(id, MotionKind::MoveTo, near)
+    });
+    rig.wait_state("the good move to complete", |s| {
+        s.completed_request_id == id && s.mode == ControllerMode::Holding as u32
+    });
+    assert!(rig.arm.counters().setpoints_applied > 0);
+    assert_ne!(
+        rig.arm.tcp_pose(),
+        moved_from,
+        "the good move did not move the arm"
+    );
+}
