@@ -144,7 +144,8 @@ impl MarkReader {
         }
     }
 
-    /// Read every mark in an image. The image must match the camera's size.
+    /// Read every mark in an image. The image must match the camera's size (otherwise the
+    /// result is empty; `cli::read_image_file` turns that into an error).
     pub fn read(&self, img: &RgbImage) -> FrameResult {
         let mut res = FrameResult::default();
         if img.width() != self.camera.width_px
