@@ -2,4 +2,5 @@
 //! ([`camera`]) and the perception benchmark ([`bench_perception`]).
 
 pub mod bench_perception;
+pub mod calibrate_stddev;
 pub mod camera;
