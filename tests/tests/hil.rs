@@ -15,6 +15,18 @@
 use std::io;
 use std::time::Instant;
 
+use drivers::can::{CanBus, SocketCanBus};
+use drivers::emulator::{ArmEmulator, ProximityCanConfig, ProximityCanNode};
+use drivers::protocol::arm_can::{
+    ArmCanLayout, ArmReport, ArmReportDecoder, ArmState, ControlCommand, StopReason,
+};
+use drivers::protocol::proximity::{ProximityReading, SensorStatus};
+use drivers::protocol::proximity_can::ProximityCanLayout;
+use markcell_tests::{
+    ControllerOptions, ControllerProcess, FAR_M, NEAR_M, Rig, TEST_LIMIT, Watchdog,
+    can_sensor_nodes, instance_name, open_cell,
+};
+use shm_schema::{AbortCause, ControllerMode};
 use socketcan::{CanFrame, CanSocket, EmbeddedFrame, ExtendedId, Id, StandardId};
 
 /// Helpers shared by every HIL test.
@@ -382,4 +394,386 @@ fn socketcan_bus_passes_the_can_conformance_suite() {
     if let Err(failure) = drivers::can::conformance::run_all(&mut fixture) {
         panic!("{failure}");
     }
+}
+
+// ---- the cell's CAN protocols over SocketCAN ------------------------------------------------
+
+/// The next frame on `bus` (the project's own SocketCAN transport, non-blocking), polled until
+/// `deadline`.
+fn recv_on(bus: &mut SocketCanBus, deadline: Instant) -> drivers::can::CanFrame {
+    loop {
+        match bus.receive() {
+            Ok(Some(f)) => return f,
+            Ok(None) => {}
+            Err(e) => panic!("receive on {}: {e}", bus.interface()),
+        }
+        assert!(
+            Instant::now() < deadline,
+            "no frame on {} before the deadline",
+            bus.interface()
+        );
+        std::thread::sleep(std::time::Duration::from_micros(200));
+    }
+}
+
+fn open_bus(iface: &str) -> SocketCanBus {
+    SocketCanBus::open(iface).unwrap_or_else(|e| panic!("{e}"))
+}
+
+#[test]
+fn proximity_node_emulator_frames_decode_over_vcan0() {
+    let Some(_buses) = hil::exclusive(
+        "proximity_node_emulator_frames_decode_over_vcan0",
+        &["vcan0"],
+    ) else {
+        return;
+    };
+    const MS: u64 = 1_000_000;
+    let layout = ProximityCanLayout {
+        base_id: 0x180,
+        count: 2,
+    };
+    let mut host = open_bus("vcan0");
+    let mut nodes: Vec<ProximityCanNode<SocketCanBus>> = (0..2)
+        .map(|sensor| {
+            ProximityCanNode::new(
+                open_bus("vcan0"),
+                ProximityCanConfig {
+                    layout,
+                    sensor,
+                    period_ns: MS,
+                },
+            )
+            .expect("node configuration")
+        })
+        .collect();
+    // Steps both nodes at (synthetic) time `t` and returns what the host decodes, in order.
+    let mut t = 0;
+    let mut step = |nodes: &mut Vec<ProximityCanNode<SocketCanBus>>, host: &mut SocketCanBus| {
+        t += MS;
+        let mut sent = 0;
+        for n in nodes.iter_mut() {
+            if n.step(t).expect("node step") {
+                sent += 1;
+            }
+        }
+        (0..sent)
+            .map(|_| layout.decode(&recv_on(host, deadline())))
+            .collect::<Vec<_>>()
+    };
+    let reading = |r: &Result<Option<ProximityReading>, _>| -> ProximityReading {
+        match r {
+            Ok(Some(r)) => *r,
+            other => panic!("expected a reading, decoded {other:?}"),
+        }
+    };
+
+    // Distances and "no target".
+    nodes[0].set_distance(0.0421);
+    let got = step(&mut nodes, &mut host);
+    assert_eq!(got.len(), 2);
+    let (a, b) = (reading(&got[0]), reading(&got[1]));
+    assert_eq!((a.sensor, a.status, a.seq), (0, SensorStatus::Ok, 0));
+    assert!((a.distance_m - 0.0421).abs() < 1e-4, "{a:?}");
+    assert_eq!((b.sensor, b.status, b.seq), (1, SensorStatus::NoTarget, 0));
+    assert_eq!(b.distance_m, f32::INFINITY);
+
+    // A forced fault status, and a distance change on the other node.
+    nodes[0].force_status(Some(SensorStatus::Fault));
+    nodes[1].set_distance(0.0123);
+    let got = step(&mut nodes, &mut host);
+    let (a, b) = (reading(&got[0]), reading(&got[1]));
+    assert_eq!((a.sensor, a.status, a.seq), (0, SensorStatus::Fault, 1));
+    assert!(!a.status.is_trustworthy());
+    assert_eq!((b.sensor, b.status, b.seq), (1, SensorStatus::Ok, 1));
+    assert!((b.distance_m - 0.0123).abs() < 1e-4, "{b:?}");
+
+    // A corrupt frame is refused with the reason, its neighbour is fine.
+    nodes[0].force_status(None);
+    nodes[0].corrupt_next(1);
+    let got = step(&mut nodes, &mut host);
+    assert_eq!(
+        got[0],
+        Err(drivers::protocol::proximity_can::ProximityCanError::Checksum { sensor: 0 })
+    );
+    assert_eq!(reading(&got[1]).seq, 2);
+
+    // A silent node sends nothing: the next frame the host sees is the other node's.
+    nodes[0].set_silent(true);
+    let got = step(&mut nodes, &mut host);
+    assert_eq!(got.len(), 1);
+    assert_eq!(reading(&got[0]).sensor, 1);
+    nodes[0].set_silent(false);
+    let got = step(&mut nodes, &mut host);
+    let a = reading(&got[0]);
+    assert_eq!(
+        (a.sensor, a.seq),
+        (0, 3),
+        "counter counts frames sent: {a:?}"
+    );
+
+    // The sample counter wraps at 255.
+    nodes[0].set_silent(true);
+    for i in 5..300u32 {
+        let got = step(&mut nodes, &mut host);
+        assert_eq!(reading(&got[0]).seq, (i % 256) as u8, "frame {i}");
+    }
+    assert_eq!(nodes[1].frames_sent(), 300);
+    assert_eq!(host.malformed_frames(), 0);
+}
+
+#[test]
+fn arm_commands_over_vcan1_drive_the_arm_emulator() {
+    let Some(_buses) = hil::exclusive("arm_commands_over_vcan1_drive_the_arm_emulator", &["vcan1"])
+    else {
+        return;
+    };
+    const MS: u64 = 1_000_000;
+    let layout = ArmCanLayout::default();
+    let mut host = open_bus("vcan1");
+    let mut arm = ArmEmulator::new(open_bus("vcan1"), markcell_tests::test_arm_config())
+        .expect("arm configuration");
+    let mut decoder = ArmReportDecoder::new(layout);
+    let mut t = 0;
+    // Steps the arm once and decodes everything it reported.
+    let mut step = |arm: &mut ArmEmulator<SocketCanBus>, host: &mut SocketCanBus| {
+        t += MS;
+        arm.step(t).expect("arm step");
+        let mut reports = Vec::new();
+        while let Some(f) = host.receive().expect("host receive") {
+            match decoder.decode(&f) {
+                Ok(Some(r)) => reports.push(r),
+                Ok(None) => {}
+                Err(e) => panic!("arm sent a bad frame {f:?}: {e}"),
+            }
+        }
+        reports
+    };
+    let send = |host: &mut SocketCanBus, f: &drivers::can::CanFrame| {
+        host.transmit(f).expect("host transmit");
+    };
+    // A frame written on vcan1 normally reaches the arm's socket before the next step reads
+    // it, but the kernel may deliver it a little later (softirq): every check below steps
+    // until it holds, bounded by a deadline.
+    let status_in = |reports: &[ArmReport]| {
+        reports.iter().rev().find_map(|r| match r {
+            ArmReport::Status {
+                state, quick_stops, ..
+            } => Some((*state, *quick_stops)),
+            _ => None,
+        })
+    };
+
+    // Power-on report: idle at the initial pose.
+    let first = step(&mut arm, &mut host);
+    assert_eq!(status_in(&first), Some((ArmState::Idle, 0)), "{first:?}");
+    let initial = arm.config().initial_pose;
+    let fb = first
+        .iter()
+        .find_map(|r| match r {
+            ArmReport::Feedback { pose } => Some(*pose),
+            _ => None,
+        })
+        .expect("feedback at power-on");
+    for i in 0..3 {
+        assert!((fb.translation_m[i] - initial.translation_m[i]).abs() < 1e-4);
+    }
+
+    // Enable streaming.
+    send(
+        &mut host,
+        &layout
+            .control(ControlCommand::EnableStreaming, 1)
+            .expect("control"),
+    );
+    let end = deadline();
+    loop {
+        let r = step(&mut arm, &mut host);
+        if status_in(&r).map(|s| s.0) == Some(ArmState::Streaming) {
+            break;
+        }
+        assert!(
+            Instant::now() < end,
+            "arm did not report streaming: {:?}",
+            arm.state()
+        );
+    }
+    assert_eq!(arm.state(), ArmState::Streaming);
+
+    // A corrupt command is counted and ignored.
+    let mut bad = layout
+        .control(ControlCommand::Halt, 2)
+        .expect("control")
+        .data()
+        .to_vec();
+    bad[7] ^= 0x5A;
+    send(
+        &mut host,
+        &drivers::can::CanFrame::new(drivers::can::CanId::Standard(layout.base_id + 1), &bad)
+            .expect("frame"),
+    );
+    let end = deadline();
+    while arm.counters().bad_frames == 0 {
+        step(&mut arm, &mut host);
+        assert!(Instant::now() < end, "corrupt frame not seen by the arm");
+    }
+    assert_eq!(arm.counters().bad_frames, 1);
+    assert_eq!(arm.state(), ArmState::Streaming);
+
+    // Stream setpoints 5 mm along x; the arm follows and reports where it is.
+    let mut target = initial;
+    target.translation_m[0] += 0.005;
+    let mut last_fb = None;
+    for k in 0..200u32 {
+        let f = (f64::from(k) / 100.0).min(1.0);
+        let mut p = initial;
+        p.translation_m[0] += 0.005 * f;
+        for fr in layout.setpoint(&p, (k % 64) as u8).expect("setpoint") {
+            send(&mut host, &fr);
+        }
+        for r in step(&mut arm, &mut host) {
+            if let ArmReport::Feedback { pose } = r {
+                last_fb = Some(pose);
+            }
+        }
+    }
+    let end = deadline();
+    while arm.counters().setpoints_applied < 200 {
+        step(&mut arm, &mut host);
+        assert!(Instant::now() < end, "{:?}", arm.counters());
+    }
+    assert_eq!(arm.counters().setpoints_applied, 200);
+    for _ in 0..100 {
+        step(&mut arm, &mut host); // settle on the last setpoint
+    }
+    let tcp = arm.tcp_pose();
+    assert!(
+        (tcp.translation_m[0] - target.translation_m[0]).abs() < 5e-4,
+        "arm at {tcp:?}, target {target:?}"
+    );
+    let fb = last_fb.expect("feedback while streaming");
+    assert!(
+        (fb.translation_m[0] - initial.translation_m[0]) > 0.004,
+        "feedback shows the motion: {fb:?}"
+    );
+
+    // QUICK_STOP: stopped, and the arm says so.
+    send(
+        &mut host,
+        &layout
+            .quick_stop(StopReason::ProximityTrip as u8, 7)
+            .expect("quick-stop"),
+    );
+    let mut seen = None;
+    let end = deadline();
+    while seen != Some((ArmState::Stopped, 1)) {
+        let r = step(&mut arm, &mut host);
+        if let Some(s) = status_in(&r) {
+            seen = Some(s);
+        }
+        assert!(
+            Instant::now() < end,
+            "arm did not report Stopped after 1 quick-stop: last status {seen:?}, state {:?}",
+            arm.state()
+        );
+    }
+    let qs = arm.first_quick_stop().expect("quick-stop recorded");
+    assert_eq!(
+        (qs.reason, qs.seq, qs.state_before),
+        (StopReason::ProximityTrip as u8, 7, ArmState::Streaming)
+    );
+
+    // A setpoint after the stop moves nothing.
+    let still = arm.tcp_pose();
+    for fr in layout.setpoint(&initial, 1).expect("setpoint") {
+        send(&mut host, &fr);
+    }
+    let end = deadline();
+    while arm.counters().setpoints_ignored == 0 {
+        step(&mut arm, &mut host);
+        assert!(Instant::now() < end, "{:?}", arm.counters());
+    }
+    assert_eq!(arm.counters().setpoints_ignored, 1);
+    assert_eq!(arm.counters().setpoints_applied, 200);
+    assert_eq!(arm.tcp_pose(), still);
+}
+
+// ---- the abort scenario with cell-controller on vcan0/vcan1 ----------------------------------
+
+#[test]
+fn abort_scenario_on_vcan_quick_stops_the_arm() {
+    let Some(_buses) = hil::exclusive(
+        "abort_scenario_on_vcan_quick_stops_the_arm",
+        &["vcan0", "vcan1"],
+    ) else {
+        return;
+    };
+    let _wd = Watchdog::arm("abort_scenario_on_vcan_quick_stops_the_arm", TEST_LIMIT);
+    let instance = instance_name("hil", "abort");
+    let cell = open_cell(&instance, "hil-rig");
+    let nodes = can_sensor_nodes(1, || open_bus("vcan0"));
+    let mut rig = Rig::new(cell, nodes, open_bus("vcan1"), true);
+    rig.sensors[0].set_distance(FAR_M);
+    let mut opts = ControllerOptions::virtual_buses(&instance, 1);
+    opts.sensor_bus = "vcan0".to_owned();
+    opts.arm_bus = "vcan1".to_owned();
+    rig.controller = Some(ControllerProcess::spawn(&opts));
+    let ready = rig.wait_ready(1);
+    assert_eq!(ready.stats.malformed_frames, 0);
+
+    // Frames a sensor could never send, on the real socket layer: counted, not used.
+    let mut injector = open_bus("vcan0");
+    let id = markcell_tests::sensor_id(0).to_socketcan();
+    injector
+        .transmit_raw(id | 0x4000_0000, 8, [0; 8])
+        .expect("remote frame");
+    injector
+        .transmit(
+            &drivers::can::CanFrame::new(markcell_tests::sensor_id(0), &[1, 2, 3]).expect("frame"),
+        )
+        .expect("short frame");
+    let sent = shm_schema::time::monotonic_ns();
+    let after = rig.wait_state_after(sent);
+    assert!(
+        after.stats.malformed_frames >= 2,
+        "malformed frames on vcan0 not counted\n{}",
+        rig.describe()
+    );
+
+    // Approach, then a trip from the sensor node on vcan0.
+    let id = rig.start_approach(0.1, 1);
+    let tripped = shm_schema::time::monotonic_ns();
+    rig.sensors[0].set_distance(NEAR_M);
+    let abort = rig.wait_abort("the trip to abort the approach", |a| a.request_id == id);
+    assert_eq!(
+        AbortCause::from_raw(abort.cause),
+        Some(AbortCause::Proximity),
+        "{abort:?}"
+    );
+    assert_eq!(abort.sensor, 0);
+    assert!(
+        abort.stop_sent_ns != 0 && abort.stop_sent_ns >= abort.detected_ns,
+        "quick-stop not sent in the iteration that saw the trip: {abort:?}"
+    );
+    // QUICK_STOP arrived on vcan1, and the arm stopped without another setpoint.
+    rig.wait_until("the quick-stop on vcan1", |r| {
+        markcell_tests::first_quick_stop(r.arm_log_since(tripped)).is_some()
+    });
+    let log = rig.arm_log_since(tripped).to_vec();
+    let (at, reason) = markcell_tests::first_quick_stop(&log).expect("quick-stop");
+    assert_eq!(reason, StopReason::ProximityTrip as u8);
+    rig.wait_until("the arm to stop", |r| r.arm.state() == ArmState::Stopped);
+    rig.wait_iterations(20);
+    let log = rig.arm_log_since(tripped);
+    assert_eq!(
+        markcell_tests::setpoints_in(&log[at..]),
+        0,
+        "setpoints after the quick-stop"
+    );
+    let s = rig.latest.expect("state");
+    assert_eq!(s.mode, ControllerMode::Aborted as u32, "{}", rig.describe());
+    println!(
+        "abort on vcan: stop sent {:.1} µs after detection (emulated guest: not a latency figure)",
+        (abort.stop_sent_ns - abort.detected_ns) as f64 / 1e3
+    );
 }
