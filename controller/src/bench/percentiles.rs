@@ -15,7 +15,8 @@ fn rank(sorted_ns: &[u64], p: f64) -> f64 {
     if sorted_ns.is_empty() {
         return f64::NAN;
     }
-    let idx = ((p / 100.0) * sorted_ns.len() as f64).ceil() as usize;
+    // The epsilon keeps 99.9% of 1000 at rank 999 despite binary floating point.
+    let idx = ((p / 100.0) * sorted_ns.len() as f64 - 1e-9).ceil() as usize;
     sorted_ns[idx.clamp(1, sorted_ns.len()) - 1] as f64 / 1e3
 }
 
