@@ -195,3 +195,21 @@ jaw_opening_mm = 52
         a.unwatched
     );
 }
+
+#[test]
+fn shipped_blind_spot_scene() {
+    let text = std::fs::read_to_string(concat!(
+        env!("CARGO_MANIFEST_DIR"),
+        "/scenes/blind-spot.toml"
+    ))
+    .unwrap();
+    let plan = plan(&parse_scene(&text).unwrap()).unwrap();
+    let coaster = object(&plan, "coaster").chosen.as_ref().unwrap();
+    assert_eq!(coaster.coverage_class, CoverageClass::NotCovered);
+    assert_eq!(coaster.watched_sensors, 0);
+    assert_eq!(coaster.coverage.covered_fraction, 0.0);
+    let mug = object(&plan, "mug");
+    assert_eq!(mug.chosen.as_ref().unwrap().candidate_name, "high");
+    assert_eq!(mug.fallbacks[0].candidate_name, "low");
+    assert_eq!(mug.fallbacks[0].coverage_class, CoverageClass::NotCovered);
+}
