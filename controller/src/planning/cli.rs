@@ -141,7 +141,7 @@ fn scenes(seed: u64, count: usize, objects: usize, candidates: usize) -> Vec<Sce
 fn svg_chart(points: &[(usize, Timing)]) -> String {
     let (w, h, left, bottom, top, right) = (560.0, 340.0, 60.0, 40.0, 20.0, 20.0);
     let max_x = points.iter().map(|p| p.0).max().unwrap_or(1) as f64;
-    let max_y = points.iter().map(|p| p.1.p90_s * 1e3).fold(1e-3, f64::max) * 1.1;
+    let max_y = points.iter().map(|p| p.1.p90_s * 1e3).fold(22.0, f64::max) * 1.1;
     let x = |v: f64| left + (w - left - right) * v / max_x;
     let y = |v: f64| h - bottom - (h - bottom - top) * v / max_y;
     let mut s = format!(
@@ -169,6 +169,17 @@ fn svg_chart(points: &[(usize, Timing)]) -> String {
             h - bottom + 16.0
         );
     }
+    let y20 = y(20.0);
+    s += &format!(
+        "<line x1=\"{left}\" y1=\"{y20:.1}\" x2=\"{}\" y2=\"{y20:.1}\" stroke=\"#d62728\" stroke-dasharray=\"6 4\"/>\n<text x=\"{}\" y=\"{:.1}\" fill=\"#d62728\">target, 50 objects: 20 ms</text>\n",
+        w - right,
+        left + 8.0,
+        y20 - 5.0,
+    );
+    s += &format!(
+        "<text x=\"{}\" y=\"14\" text-anchor=\"middle\">markcell planner, one core: plan time vs. objects</text>\n",
+        (left + w - right) / 2.0
+    );
     let line: Vec<String> = points
         .iter()
         .map(|(n, t)| format!("{:.1},{:.1}", x(*n as f64), y(t.median_s * 1e3)))
