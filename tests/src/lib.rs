@@ -600,6 +600,8 @@ pub struct Rig<S: SensorEmulator, A: CanBus> {
     /// How many states were received (the subscriber keeps only the newest few, so some
     /// iterations may be missed).
     pub states_seen: u64,
+    /// Every state received, oldest first (see `states_seen` for the gaps).
+    pub history: Vec<ControllerState>,
     /// Every abort event received, oldest first.
     pub abort_events: Vec<AbortEvent>,
     next_request_id: u64,
@@ -640,6 +642,7 @@ impl<S: SensorEmulator, A: CanBus> Rig<S, A> {
             aborts,
             latest: None,
             states_seen: 0,
+            history: Vec::new(),
             abort_events: Vec::new(),
             next_request_id: 0,
         }
@@ -681,6 +684,7 @@ impl<S: SensorEmulator, A: CanBus> Rig<S, A> {
         }
         while let Some(s) = self.states.receive().expect("receive controller state") {
             self.latest = Some(*s.payload());
+            self.history.push(*s.payload());
             self.states_seen += 1;
         }
         if let Some(c) = self.controller.as_mut()

@@ -210,6 +210,24 @@ fn killing_the_supervisor_mid_approach_stops_the_arm() {
         abort.detected_ns > last_hb + timeout_ns,
         "aborted before the heartbeat timeout ran out: last heartbeat {last_hb}, abort {abort:?}"
     );
+    // "Within the heartbeat timeout", by the controller's own clock and independent of
+    // scheduling: no state it published while approaching had a heartbeat older than the
+    // timeout (the first iteration past it aborted).
+    let approaching: Vec<&ControllerState> = rig
+        .history
+        .iter()
+        .filter(|s| s.mode == ControllerMode::Approaching as u32)
+        .collect();
+    assert!(!approaching.is_empty());
+    for st in approaching {
+        let age = st.stamp.tov_ns.saturating_sub(st.supervisor_heartbeat_ns);
+        assert!(
+            age <= timeout_ns,
+            "the controller was still approaching with a heartbeat {age} ns old (timeout \
+             {timeout_ns} ns): {}",
+            describe_state(st)
+        );
+    }
     println!(
         "supervisor killed (pid {child_pid}); heartbeat age at abort {:.1} ms (timeout {:.0} ms), \
          quick-stop sent {:.1} µs after detection",
@@ -610,8 +628,9 @@ fn malformed_can_frames_are_counted_and_survived() {
         "malformed frames counted in normal operation"
     );
 
-    let sent_ns = monotonic_ns();
     let n = inject_malformed_can(&mut bad_sensor, &mut bad_arm, &raw);
+    // A state from an iteration that started after the last frame went out has drained them all.
+    let sent_ns = monotonic_ns();
     let after = rig.wait_state_after(sent_ns);
     assert!(
         after.stats.malformed_frames >= n,
@@ -636,8 +655,8 @@ fn malformed_can_frames_are_counted_and_survived() {
     // An approach still starts, survives another round mid-approach ...
     let id = rig.start_approach(0.1, 0b11);
     let counted = rig.latest.expect("state").stats.malformed_frames;
-    let sent_ns = monotonic_ns();
     let m = inject_malformed_can(&mut bad_sensor, &mut bad_arm, &raw);
+    let sent_ns = monotonic_ns();
     let s = rig.wait_state_after(sent_ns);
     assert!(
         s.stats.malformed_frames >= counted + m,
@@ -725,6 +744,20 @@ fn a_silent_watched_sensor_trips_the_approach() {
         s.sensors[0].received_ns
     );
     assert_eq!(s.mode, ControllerMode::Aborted as u32);
+    // By the controller's own clock: it never approached with sensor 0 silent past its
+    // timeout (the first iteration past it aborted), whatever the scheduling.
+    for st in rig
+        .history
+        .iter()
+        .filter(|st| st.mode == ControllerMode::Approaching as u32)
+    {
+        let age = st.stamp.tov_ns.saturating_sub(st.sensors[0].received_ns);
+        assert!(
+            age <= timeout_ns,
+            "still approaching with watched sensor 0 silent for {age} ns: {}",
+            describe_state(st)
+        );
+    }
 
     // After the reset, a new approach watching the silent sensor is refused.
     rig.wait_arm_still();
