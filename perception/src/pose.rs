@@ -364,7 +364,14 @@ pub fn refine(
     if !residuals(cam, &pose, kappa, &obs, &mut r) {
         return None;
     }
-    let inliers: Vec<f64> = r.iter().copied().filter(|v| v.abs() < 1.0).collect();
+    // Inliers: within 3 robust sigmas (1.4826 x median |r|), but never tighter than 1 px nor
+    // looser than 1.5 px, so image noise does not reject good marks and a wrong fit cannot
+    // buy itself inliers.
+    let mut abs: Vec<f64> = r.iter().map(|v| v.abs()).collect();
+    abs.sort_by(|a, b| a.partial_cmp(b).unwrap_or(std::cmp::Ordering::Equal));
+    let mad_sigma = abs.get(abs.len() / 2).copied().unwrap_or(f64::INFINITY) * 1.4826;
+    let gate = (3.0 * mad_sigma).clamp(1.0, 1.5);
+    let inliers: Vec<f64> = r.iter().copied().filter(|v| v.abs() < gate).collect();
     let rms = if inliers.is_empty() {
         f64::INFINITY
     } else {
@@ -379,7 +386,7 @@ pub fn refine(
     let inlier_obs: Vec<&EdgeObs> = obs
         .iter()
         .zip(r.iter())
-        .filter(|(_, v)| v.abs() < 1.0)
+        .filter(|(_, v)| v.abs() < gate)
         .map(|(o, _)| *o)
         .collect();
     let mut jtj = nalgebra::Matrix6::<f64>::zeros();

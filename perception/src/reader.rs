@@ -37,7 +37,7 @@ impl Default for ReaderConfig {
     fn default() -> Self {
         ReaderConfig {
             min_component_px: 40,
-            max_rms_px: 0.5,
+            max_rms_px: 0.8,
             min_inlier_fraction: 0.85,
             ambiguity_ratio: 1.5,
             edge_samples_per_side: 8,
@@ -124,6 +124,19 @@ pub struct MarkReader {
     pub camera: Camera,
     pub config: ReaderConfig,
     samples: Vec<EdgeSample>,
+}
+
+/// The classic planar-ambiguity partner of a pose: the mark normal reflected about the line
+/// of sight through the mark's origin, same position.
+fn mirror_about_line_of_sight(pose: &Pose) -> Pose {
+    let n = pose.rotation * nalgebra::Vector3::z();
+    let v = pose.translation.vector.normalize();
+    let n_b = v * (2.0 * n.dot(&v)) - n;
+    let r = crate::geometry::rotation_between(&n, &n_b);
+    Pose::from_parts(
+        pose.translation,
+        nalgebra::UnitQuaternion::from_rotation_matrix(&r) * pose.rotation,
+    )
 }
 
 fn better(a: &Fit, b: &Fit) -> bool {
@@ -377,35 +390,6 @@ impl MarkReader {
                 rms_px: best.rms_px,
             });
         }
-        // The other planar-ambiguity solution: a distinct pose that fits nearly as well.
-        let other = fits[1..]
-            .iter()
-            .find(|f| (f.pose.rotation.inverse() * best.pose.rotation).angle() > 3f64.to_radians())
-            .cloned();
-        let mut reason = if distinct {
-            "only one planar solution converged".to_string()
-        } else {
-            "near-frontal view: the two planar solutions coincide".to_string()
-        };
-        if let Some(o) = &other {
-            if o.inlier_fraction >= c.min_inlier_fraction
-                && o.rms_px < c.ambiguity_ratio * best.rms_px
-            {
-                return Err(RejectReason::Ambiguous {
-                    best: best.rms_px,
-                    other: o.rms_px,
-                });
-            }
-            reason = format!(
-                "kept the solution with {:.0}% of edges at rms {:.3} px; the other had {:.0}% at {:.3} px",
-                best.inlier_fraction * 100.0,
-                best.rms_px,
-                o.inlier_fraction * 100.0,
-                o.rms_px
-            );
-        } else if fits.len() > 1 && distinct {
-            reason = "both planar solutions converged to the same pose".to_string();
-        }
         tracing::debug!("before qr {:?} ({} fits)", t0.elapsed(), fits.len());
         let read = qr::read(g, cam, &best.pose, best.kappa);
         tracing::debug!("after qr {:?}", t0.elapsed());
@@ -446,6 +430,50 @@ impl MarkReader {
                 RejectReason::PoorFit(fit.rms_px)
             });
         }
+        // The planar ambiguity, judged with the payload's own surface model: start from the
+        // fit mirrored about the line of sight; if that converges to a distinct pose that fits
+        // nearly as well, refuse rather than guess.
+        let mirrored = mirror_about_line_of_sight(&fit.pose);
+        let other = if (mirrored.rotation.inverse() * fit.pose.rotation).angle() > 1f64.to_radians()
+        {
+            refine(
+                &e,
+                cam,
+                &mirrored,
+                kappa_p,
+                false,
+                &self.samples,
+                range,
+                c.min_edge_contrast,
+            )
+            .filter(|o| (o.pose.rotation.inverse() * fit.pose.rotation).angle() > 3f64.to_radians())
+        } else {
+            None
+        };
+        let reason = match &other {
+            Some(o)
+                if o.inlier_fraction >= c.min_inlier_fraction
+                    && o.rms_px < c.ambiguity_ratio * fit.rms_px =>
+            {
+                return Err(RejectReason::Ambiguous {
+                    best: fit.rms_px,
+                    other: o.rms_px,
+                });
+            }
+            Some(o) => format!(
+                "kept the solution with {:.0}% of edges at rms {:.3} px; the mirrored one had {:.0}% at {:.3} px",
+                fit.inlier_fraction * 100.0,
+                fit.rms_px,
+                o.inlier_fraction * 100.0,
+                o.rms_px
+            ),
+            None if (mirrored.rotation.inverse() * fit.pose.rotation).angle()
+                <= 1f64.to_radians() =>
+            {
+                "near-frontal view: the two planar solutions coincide".to_string()
+            }
+            None => "the mirrored solution converged back to this one (or not at all)".to_string(),
+        };
         let scale = |p: &Pose| {
             Pose::from_parts(
                 Translation3::from(p.translation.vector * payload.size_m),

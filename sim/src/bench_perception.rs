@@ -115,6 +115,8 @@ fn random_effects(rng: &mut StdRng) -> Effects {
 /// One benchmark case.
 #[derive(Debug, Clone)]
 pub struct Case {
+    /// The seed the case was generated from (reproduce with `planar_case` / `cylinder_case`).
+    pub seed: u64,
     pub scene: Scene,
     pub cylinder: bool,
     pub occluded: bool,
@@ -168,6 +170,7 @@ pub fn planar_case(cam: &Camera, tex: &Arc<MarkTexture>, seed: u64, allow_occlus
             occluders.push(occluder_over(cam, &pose, tex.size_m, &mut rng));
         }
         return Case {
+            seed,
             scene: Scene {
                 marks: vec![SceneMark {
                     texture: tex.clone(),
@@ -232,6 +235,7 @@ pub fn cylinder_case(cam: &Camera, tex: &Arc<MarkTexture>, radius_m: f64, seed: 
             continue;
         }
         return Case {
+            seed,
             scene: Scene {
                 marks: vec![SceneMark {
                     texture: tex.clone(),
@@ -270,6 +274,7 @@ pub fn thread_cpu_s() -> f64 {
 /// Outcome of one frame.
 #[derive(Debug, Clone, Serialize)]
 pub struct FrameOutcome {
+    pub seed: u64,
     pub cylinder: bool,
     pub occluded: bool,
     pub distance_mm: f64,
@@ -305,6 +310,7 @@ pub fn run_case(vc: &VirtualCamera, reader: &MarkReader, case: &Case) -> FrameOu
         wrong = dt > 0.010 || dr > 5f64.to_radians();
     }
     FrameOutcome {
+        seed: case.seed,
         cylinder: case.cylinder,
         occluded: case.occluded,
         distance_mm: case.distance_m * 1e3,
