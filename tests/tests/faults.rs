@@ -959,3 +959,58 @@ fn malformed_and_out_of_workspace_requests_are_refused_and_move_nothing() {
         "the good move did not move the arm"
     );
 }
+
+// ---- known bugs (failing tests, ignored until fixed) -----------------------------------------
+
+/// BUG (drivers/src/can/frame.rs, `CanId::from_socketcan`, the error-frame check at line 51):
+/// a `can_id` with CAN_ERR_FLAG (bit 29) *and* the extended flag (bit 31) is decoded as the
+/// extended data frame `id & 0x1FFF_FFFF` instead of being refused as an error frame. Linux
+/// treats bit 29 as the error flag whatever bit 31 says (`an_error_frame_with_the_extended_
+/// flag_never_reaches_a_socket` in hil.rs shows the kernel never delivers such a frame), so the
+/// virtual bus, which promises to drop and count error frames written by a foreign process
+/// (drivers/src/can/virtual_bus.rs module docs), delivers one as data: the two transports of
+/// one trait disagree, and the conformance suite's `inject_raw` for SocketCAN
+/// (drivers/src/can/conformance.rs:520) encodes the same mistaken rule. Fix: refuse
+/// `raw & 0x2000_0000 != 0` regardless of bit 31 (extended ids are 29 bits, bit 29 is never
+/// part of one). Remove the `ignore` once fixed.
+#[test]
+#[ignore = "known bug in drivers CanId::from_socketcan (see the doc comment); run with --ignored"]
+fn bug_virtual_bus_delivers_an_error_frame_with_the_extended_flag_as_data() {
+    let _wd = Watchdog::arm(
+        "bug_virtual_bus_delivers_an_error_frame_with_the_extended_flag_as_data",
+        TEST_LIMIT,
+    );
+    let instance = instance_name("faults", "errframe");
+    let cell = open_cell(&instance, "faults-errframe");
+    let mut rx = VirtualCanBus::open(&cell, "bus").expect("endpoint");
+    let raw = cell
+        .publisher_at::<CanWireFrame>(&catalogue::VIRTUAL_CAN_BUS, Some("bus"))
+        .expect("raw wire publisher");
+    // Both through one publisher: iceoryx2 keeps one publisher's samples in order, so the
+    // marker arriving first proves the error frame was not delivered.
+    for (can_id, data) in [(0xA000_0123, [0xEE; 8]), (0x321, [1; 8])] {
+        raw.send_copy(CanWireFrame {
+            tx_ns: monotonic_ns(),
+            sender: 0x0bad_f00d,
+            can_id,
+            len: 1,
+            reserved: [0; 3],
+            data,
+        })
+        .expect("inject");
+    }
+    let marker = CanFrame::new(CanId::Standard(0x321), &[1]).expect("frame");
+    let end = monotonic_ns() + DEADLINE.as_nanos() as u64;
+    let got = loop {
+        if let Some(f) = rx.receive().expect("receive") {
+            break f;
+        }
+        assert!(monotonic_ns() < end, "nothing received");
+        std::thread::sleep(Duration::from_millis(1));
+    };
+    assert_eq!(
+        got, marker,
+        "an error frame (CAN_ERR_FLAG | CAN_EFF_FLAG) was delivered as data: {got:?}"
+    );
+    assert_eq!(rx.malformed_frames(), 1, "the error frame was not counted");
+}

@@ -777,3 +777,28 @@ fn abort_scenario_on_vcan_quick_stops_the_arm() {
         (abort.stop_sent_ns - abort.detected_ns) as f64 / 1e3
     );
 }
+
+/// The kernel's rule that the virtual bus must copy: a `can_id` with CAN_ERR_FLAG (bit 29) is
+/// an error frame whether or not the extended flag (bit 31) is set, and a socket with an
+/// empty error mask (the project's) never receives it. Counterpart of the virtual-bus test
+/// `bug_virtual_bus_delivers_an_error_frame_with_the_extended_flag_as_data` in faults.rs.
+#[test]
+fn an_error_frame_with_the_extended_flag_never_reaches_a_socket() {
+    let Some(_buses) = hil::exclusive(
+        "an_error_frame_with_the_extended_flag_never_reaches_a_socket",
+        &["vcan0"],
+    ) else {
+        return;
+    };
+    let mut tx = open_bus("vcan0");
+    let mut rx = open_bus("vcan0");
+    let marker =
+        drivers::can::CanFrame::new(drivers::can::CanId::Standard(0x321), &[1]).expect("frame");
+    let sent = tx.transmit_raw(0xA000_0123, 1, [0xEE; 8]);
+    println!("error frame with EFF set: transmit {sent:?}");
+    tx.transmit(&marker).expect("marker");
+    // Ordering proves absence: had the error frame been delivered, it would come first.
+    let got = recv_on(&mut rx, deadline());
+    assert_eq!(got, marker, "the socket received {got:?} before the marker");
+    assert_eq!(rx.malformed_frames(), 0);
+}
