@@ -272,6 +272,10 @@ fn measure_floor(
         instance,
         "--to",
         arm_bus_name,
+        "--wait",
+        &args.wait,
+        "--rate-hz",
+        &args.rate_hz.to_string(),
     ])
     .stdin(Stdio::null())
     .stdout(Stdio::null());
@@ -337,6 +341,11 @@ pub struct EchoPeerArgs {
     /// Arm CAN bus to write.
     #[arg(long)]
     pub to: String,
+    /// Wait like the controller: spin-poll or sleep.
+    #[arg(long, default_value = "spin-poll")]
+    pub wait: String,
+    #[arg(long, default_value_t = 1000.0)]
+    pub rate_hz: f64,
 }
 
 /// Copies every sensor frame to the arm bus as id 0x7F0, as fast as it can, until killed.
@@ -360,13 +369,32 @@ pub fn echo_peer(args: &EchoPeerArgs) -> anyhow::Result<()> {
     // Scheduled and waiting exactly like the controller's default loop, so the floor differs
     // from the abort path only by the controller's own work.
     let _ = crate::rt::apply(80, false, None);
-    let cfg = crate::config::ControllerConfig::default().resolve()?;
+    let mut file = crate::config::ControllerConfig::default();
+    file.loop_.rate_hz = args.rate_hz;
+    file.loop_.wait = match args.wait.as_str() {
+        "sleep" => crate::config::WaitStrategy::Sleep,
+        "spin-poll" => crate::config::WaitStrategy::SpinPoll,
+        other => bail!("--wait {other:?}: expected spin-poll or sleep"),
+    };
+    let cfg = file.resolve()?;
     let (slice, nap) = (cfg.spin_slice_ns, cfg.nap_ns);
     let clock = crate::clock::MonotonicClock;
     // Ends when the parent kills it (SIGTERM's default action).
     let mut result = Ok(());
     while result.is_ok() {
-        let deadline = monotonic_ns() + 1_000_000;
+        let deadline = monotonic_ns() + cfg.period_ns;
+        if cfg.wait == crate::config::WaitStrategy::Sleep {
+            result = echo_once(
+                &mut from_can,
+                &mut serial,
+                &mut to,
+                &mut decoder,
+                &mut buf,
+                echo_id,
+            );
+            crate::clock::Clock::sleep_until(&clock, deadline);
+            continue;
+        }
         crate::hard_loop::spin_nap_until(&clock, deadline, slice, nap, || {
             if result.is_ok() {
                 result = echo_once(

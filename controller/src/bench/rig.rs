@@ -238,13 +238,32 @@ impl Rig {
             last_abort: None,
             _cell: cell,
         };
-        rig.wait_for(10_000_000_000, "the controller to come up", |s| {
-            s.measured_tcp.is_valid()
-                && s.sensors[0].frames > 0
-                && s.supervisor_heartbeat_ns != 0
-                && s.mode == ControllerMode::Holding as u32
-        })?;
-        Ok(rig)
+        // Up = holding, with arm feedback, a sensor frame and our heartbeat seen. A heartbeat
+        // that lapsed while the controller started (a slow machine) latches SupervisorLost:
+        // acknowledge it the way a supervisor does, with a Reset.
+        let deadline = monotonic_ns() + 20_000_000_000;
+        loop {
+            let s = rig.wait_for(
+                deadline.saturating_sub(monotonic_ns()),
+                "the controller to come up",
+                |s| {
+                    s.measured_tcp.is_valid()
+                        && s.sensors[0].frames > 0
+                        && s.supervisor_heartbeat_ns != 0
+                        && (s.mode == ControllerMode::Holding as u32
+                            || s.mode == ControllerMode::SupervisorLost as u32)
+                },
+            )?;
+            if s.mode == ControllerMode::Holding as u32 {
+                return Ok(rig);
+            }
+            rig.request(MotionKind::Reset, Pose::IDENTITY, 0.0, 0, 0.0)?;
+            let settle = monotonic_ns() + 100_000_000;
+            while monotonic_ns() < settle {
+                rig.step()?;
+                std::thread::sleep(std::time::Duration::from_micros(200));
+            }
+        }
     }
 
     /// When the arm last read a QUICK_STOP frame (`CLOCK_MONOTONIC` ns; 0 = never).
