@@ -48,7 +48,9 @@ impl CanId {
         if raw & 0x4000_0000 != 0 {
             return Err(FrameError::RemoteFrame);
         }
-        if raw & 0x2000_0000 != 0 && raw & 0x8000_0000 == 0 {
+        // CAN_ERR_FLAG (bit 29) lies outside every 29-bit id: an error frame whatever the
+        // format bit says.
+        if raw & 0x2000_0000 != 0 {
             return Err(FrameError::ErrorFrame);
         }
         if raw & 0x8000_0000 != 0 {
@@ -140,6 +142,11 @@ mod tests {
             Err(FrameError::ErrorFrame)
         );
         assert!(CanId::from_socketcan(0x0000_0800).is_err());
+        // Regression: CAN_ERR_FLAG | CAN_EFF_FLAG was taken for an extended data frame.
+        assert_eq!(
+            CanId::from_socketcan(0xA000_0004),
+            Err(FrameError::ErrorFrame)
+        );
     }
 
     #[test]
