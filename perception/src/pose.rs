@@ -286,6 +286,32 @@ pub fn refine(
     search_px: f64,
     min_contrast: f64,
 ) -> Option<Fit> {
+    refine_rounds(
+        img,
+        cam,
+        init,
+        kappa0,
+        fit_kappa,
+        samples,
+        search_px,
+        min_contrast,
+        4,
+    )
+}
+
+/// [`refine`] with a chosen number of search-and-fit rounds (each halves the search range).
+#[allow(clippy::too_many_arguments)]
+pub fn refine_rounds(
+    img: &Channel,
+    cam: &Camera,
+    init: &Pose,
+    kappa0: f64,
+    fit_kappa: bool,
+    samples: &[EdgeSample],
+    search_px: f64,
+    min_contrast: f64,
+    rounds: usize,
+) -> Option<Fit> {
     let mut pose = *init;
     let mut kappa = kappa0;
     let np = if fit_kappa { 7 } else { 6 };
@@ -293,7 +319,7 @@ pub fn refine(
     let mut r = Vec::new();
     let mut r2 = Vec::new();
     let mut last_obs_count = 0;
-    for round in 0..4 {
+    for round in 0..rounds {
         let found = search_edges(img, cam, &pose, kappa, samples, range, min_contrast);
         let obs: Vec<&EdgeObs> = found.iter().flatten().collect();
         last_obs_count = obs.len();

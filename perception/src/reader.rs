@@ -11,6 +11,7 @@ use crate::mark::{EdgeSample, HOLE_CENTRE, edge_samples};
 use crate::payload::{MarkPayload, PayloadError};
 use crate::pose::{
     ANTI_MAGENTA, Channel, Fit, homography, poses_from_homography, project_mark, refine,
+    refine_rounds,
 };
 use crate::qr;
 use image::RgbImage;
@@ -434,9 +435,24 @@ impl MarkReader {
         // fit mirrored about the line of sight; if that converges to a distinct pose that fits
         // nearly as well, refuse rather than guess.
         let mirrored = mirror_about_line_of_sight(&fit.pose);
-        let other = if (mirrored.rotation.inverse() * fit.pose.rotation).angle() > 1f64.to_radians()
-        {
-            refine(
+        // For a flat mark the homography's second solution, already refined, is that partner.
+        let planar_partner = if kappa_p == 0.0 && best.kappa == 0.0 {
+            fits.iter()
+                .skip(1)
+                .find(|f| {
+                    f.kappa == 0.0
+                        && (f.pose.rotation.inverse() * fit.pose.rotation).angle()
+                            > 3f64.to_radians()
+                })
+                .cloned()
+        } else {
+            None
+        };
+        let other = if planar_partner.is_some() {
+            planar_partner
+        } else if (mirrored.rotation.inverse() * fit.pose.rotation).angle() > 1f64.to_radians() {
+            // Three rounds: the partner starts close to its own minimum if it has one.
+            refine_rounds(
                 &e,
                 cam,
                 &mirrored,
@@ -445,6 +461,7 @@ impl MarkReader {
                 &self.samples,
                 range,
                 c.min_edge_contrast,
+                3,
             )
             .filter(|o| (o.pose.rotation.inverse() * fit.pose.rotation).angle() > 3f64.to_radians())
         } else {

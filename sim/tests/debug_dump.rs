@@ -19,18 +19,10 @@ fn dump_cases() {
     for i in which {
         let case = if cyl {
             cylinder_case(
-                &cam,
-                &bottle,
-                0.033,
-                2003u64.wrapping_mul(7_000_003).wrapping_add(i),
+                &cam, &bottle, 0.033, i, // a case seed as the bench dump prints it
             )
         } else {
-            planar_case(
-                &cam,
-                &juice,
-                2003u64.wrapping_mul(1_000_003).wrapping_add(i),
-                true,
-            )
+            planar_case(&cam, &juice, i, true)
         };
         let f = vc.render(&case.scene);
         f.image
