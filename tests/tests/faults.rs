@@ -960,24 +960,17 @@ fn malformed_and_out_of_workspace_requests_are_refused_and_move_nothing() {
     );
 }
 
-// ---- known bugs (failing tests, ignored until fixed) -----------------------------------------
+// ---- regressions ------------------------------------------------------------------------------
 
-/// BUG (drivers/src/can/frame.rs, `CanId::from_socketcan`, the error-frame check at line 51):
-/// a `can_id` with CAN_ERR_FLAG (bit 29) *and* the extended flag (bit 31) is decoded as the
-/// extended data frame `id & 0x1FFF_FFFF` instead of being refused as an error frame. Linux
-/// treats bit 29 as the error flag whatever bit 31 says (`an_error_frame_with_the_extended_
-/// flag_never_reaches_a_socket` in hil.rs shows the kernel never delivers such a frame), so the
-/// virtual bus, which promises to drop and count error frames written by a foreign process
-/// (drivers/src/can/virtual_bus.rs module docs), delivers one as data: the two transports of
-/// one trait disagree, and the conformance suite's `inject_raw` for SocketCAN
-/// (drivers/src/can/conformance.rs:520) encodes the same mistaken rule. Fix: refuse
-/// `raw & 0x2000_0000 != 0` regardless of bit 31 (extended ids are 29 bits, bit 29 is never
-/// part of one). Remove the `ignore` once fixed.
+/// Regression: `CanId::from_socketcan` (drivers/src/can/frame.rs) used to decode a `can_id` with
+/// CAN_ERR_FLAG (bit 29) *and* the extended flag (bit 31) as the extended data frame
+/// `id & 0x1FFF_FFFF`, so the virtual bus delivered an error frame written by a foreign process
+/// as data, where Linux never delivers it (`an_error_frame_with_the_extended_flag_never_
+/// reaches_a_socket` in hil.rs). Found by this suite, fixed in d4d0b16.
 #[test]
-#[ignore = "known bug in drivers CanId::from_socketcan (see the doc comment); run with --ignored"]
-fn bug_virtual_bus_delivers_an_error_frame_with_the_extended_flag_as_data() {
+fn virtual_bus_drops_an_error_frame_with_the_extended_flag() {
     let _wd = Watchdog::arm(
-        "bug_virtual_bus_delivers_an_error_frame_with_the_extended_flag_as_data",
+        "virtual_bus_drops_an_error_frame_with_the_extended_flag",
         TEST_LIMIT,
     );
     let instance = instance_name("faults", "errframe");

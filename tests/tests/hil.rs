@@ -781,7 +781,7 @@ fn abort_scenario_on_vcan_quick_stops_the_arm() {
 /// The kernel's rule that the virtual bus must copy: a `can_id` with CAN_ERR_FLAG (bit 29) is
 /// an error frame whether or not the extended flag (bit 31) is set, and a socket with an
 /// empty error mask (the project's) never receives it. Counterpart of the virtual-bus test
-/// `bug_virtual_bus_delivers_an_error_frame_with_the_extended_flag_as_data` in faults.rs.
+/// `virtual_bus_drops_an_error_frame_with_the_extended_flag` in faults.rs.
 #[test]
 fn an_error_frame_with_the_extended_flag_never_reaches_a_socket() {
     let Some(_buses) = hil::exclusive(
