@@ -86,11 +86,28 @@ pub struct BenchPlanArgs {
     pub seed: u64,
 }
 
+/// CPU time of the calling thread (s): unlike the wall clock, it does not count the time
+/// other processes held the core.
+fn thread_cpu_s() -> f64 {
+    let mut ts = libc::timespec {
+        tv_sec: 0,
+        tv_nsec: 0,
+    };
+    // SAFETY: a valid, owned timespec; CLOCK_THREAD_CPUTIME_ID exists on every Linux.
+    let rc = unsafe { libc::clock_gettime(libc::CLOCK_THREAD_CPUTIME_ID, &mut ts) };
+    if rc != 0 {
+        return f64::NAN;
+    }
+    ts.tv_sec as f64 + ts.tv_nsec as f64 * 1e-9
+}
+
 /// Median, 10th and 90th percentile of samples (seconds) and their count.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Timing {
-    /// Median (s).
+    /// Median wall-clock time (s).
     pub median_s: f64,
+    /// Median thread CPU time (s): the figure without other processes' interference.
+    pub cpu_median_s: f64,
     /// 10th percentile (s).
     pub p10_s: f64,
     /// 90th percentile (s).
@@ -105,16 +122,21 @@ pub fn time_plans(scenes: &[Scene], reps: usize) -> Timing {
         let _ = black_box(plan(black_box(s)));
     }
     let mut samples = Vec::with_capacity(scenes.len() * reps);
+    let mut cpu = Vec::with_capacity(scenes.len() * reps);
     for _ in 0..reps {
         for s in scenes {
+            let cpu_start = thread_cpu_s();
             let start = Instant::now();
             let out = plan(black_box(s));
             let elapsed = start.elapsed().as_secs_f64();
+            let cpu_elapsed = thread_cpu_s() - cpu_start;
             let _ = black_box(out);
             samples.push(elapsed);
+            cpu.push(cpu_elapsed);
         }
     }
     samples.sort_unstable_by(f64::total_cmp);
+    cpu.sort_unstable_by(f64::total_cmp);
     let at = |q: f64| {
         samples
             .get(((samples.len().saturating_sub(1)) as f64 * q).round() as usize)
@@ -123,6 +145,7 @@ pub fn time_plans(scenes: &[Scene], reps: usize) -> Timing {
     };
     Timing {
         median_s: at(0.5),
+        cpu_median_s: cpu.get(cpu.len() / 2).copied().unwrap_or(f64::NAN),
         p10_s: at(0.1),
         p90_s: at(0.9),
         runs: samples.len(),
@@ -188,6 +211,21 @@ fn svg_chart(points: &[(usize, Timing)]) -> String {
         "<polyline fill=\"none\" stroke=\"#1f77b4\" stroke-width=\"2\" points=\"{}\"/>\n",
         line.join(" ")
     );
+    let cpu_line: Vec<String> = points
+        .iter()
+        .map(|(n, t)| format!("{:.1},{:.1}", x(*n as f64), y(t.cpu_median_s * 1e3)))
+        .collect();
+    s += &format!(
+        "<polyline fill=\"none\" stroke=\"#2ca02c\" stroke-width=\"2\" stroke-dasharray=\"3 3\" points=\"{}\"/>\n",
+        cpu_line.join(" ")
+    );
+    s += &format!(
+        "<text x=\"{}\" y=\"{}\" fill=\"#1f77b4\">wall clock, median (bars p10–p90)</text>\n<text x=\"{}\" y=\"{}\" fill=\"#2ca02c\">thread CPU time, median</text>\n",
+        left + 8.0,
+        top + 16.0,
+        left + 8.0,
+        top + 32.0
+    );
     for (n, t) in points {
         let cx = x(*n as f64);
         s += &format!(
@@ -249,6 +287,7 @@ pub fn run_bench_plan(args: &BenchPlanArgs) -> anyhow::Result<()> {
                             "objects": n,
                             "candidates": 24,
                             "median_ms": t.median_s * 1e3,
+                            "cpu_median_ms": t.cpu_median_s * 1e3,
                             "p10_ms": t.p10_s * 1e3,
                             "p90_ms": t.p90_s * 1e3,
                             "runs": t.runs,
@@ -260,25 +299,28 @@ pub fn run_bench_plan(args: &BenchPlanArgs) -> anyhow::Result<()> {
         println!("{out}");
     } else {
         println!(
-            "small (3 objects x 6 candidates): median {:.1} µs (p10 {:.1}, p90 {:.1}) over {} plans; target ≤ 100 µs",
+            "small (3 objects x 6 candidates): median {:.1} µs (p10 {:.1}, p90 {:.1}; CPU {:.1}) over {} plans; target ≤ 100 µs",
             small.median_s * 1e6,
             small.p10_s * 1e6,
             small.p90_s * 1e6,
+            small.cpu_median_s * 1e6,
             small.runs
         );
         println!(
-            "large (50 objects x 24 candidates): median {:.2} ms (p10 {:.2}, p90 {:.2}) over {} plans; target ≤ 20 ms",
+            "large (50 objects x 24 candidates): median {:.2} ms (p10 {:.2}, p90 {:.2}; CPU {:.2}) over {} plans; target ≤ 20 ms",
             large.median_s * 1e3,
             large.p10_s * 1e3,
             large.p90_s * 1e3,
+            large.cpu_median_s * 1e3,
             large.runs
         );
         for (n, t) in &scaling {
             println!(
-                "scaling: {n:>3} objects x 24 candidates: median {:.3} ms (p10 {:.3}, p90 {:.3}) over {} plans",
+                "scaling: {n:>3} objects x 24 candidates: median {:.3} ms (p10 {:.3}, p90 {:.3}; CPU {:.3}) over {} plans",
                 t.median_s * 1e3,
                 t.p10_s * 1e3,
                 t.p90_s * 1e3,
+                t.cpu_median_s * 1e3,
                 t.runs
             );
         }
