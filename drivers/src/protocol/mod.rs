@@ -11,6 +11,7 @@
 
 pub mod arm_can;
 pub mod crc;
+pub mod modbus_rtu;
 pub mod pack;
 pub mod proximity;
 pub mod proximity_can;
