@@ -1,7 +1,7 @@
 //! Rigid transforms, the conversions at the library boundaries, and axis-aligned bounds.
 //!
 //! Inside planning every pose is an `Isometry3<f64>` named `a_from_b` (it maps b-coordinates
-//! into a). parry3d 0.31 is glam-based and single precision; [`to_parry_pose`] converts at
+//! into a). parry3d 0.31 is glam-based and single precision; `to_parry_pose` converts at
 //! that boundary through glamx's nalgebra conversions, and [`shm_pose_from_transform`] /
 //! [`transform_from_shm_pose`] convert to and from the shared-memory [`shm_schema::Pose`].
 
