@@ -16,6 +16,7 @@
 //! `step` does not allocate on its success path (the transports' own figures apply).
 
 pub mod arm;
+pub mod gripper;
 mod motion;
 pub mod proximity_can;
 pub mod proximity_serial;
