@@ -224,7 +224,8 @@ impl MarkReader {
                 .partial_cmp(&scores[*a])
                 .unwrap_or(std::cmp::Ordering::Equal)
         });
-        if scores[idx[0]] < 0.5 || scores[idx[1]] > 0.3 {
+        if scores[idx[0]] < 0.55 || scores[idx[1]] > 0.45 || scores[idx[0]] - scores[idx[1]] < 0.35
+        {
             return Err(unclear(scores));
         }
         Ok(idx[0])
@@ -318,14 +319,21 @@ impl MarkReader {
                 crate::geometry::view_angle(&pb).to_degrees()
             );
         }
-        // If no planar fit is tight, fit the cylinder-wrapped model (curvature free). The
-        // cylinder axis is the mark's y axis, so try both in-plane axis assignments.
-        if !fits.iter().any(good) {
+        // If no planar fit is good, or the best one shows no clear orientation hole (a
+        // wrapped mark fitted as flat misplaces its corners), fit the cylinder-wrapped model
+        // (curvature free). The cylinder axis is the mark's y axis, so try both in-plane axis
+        // assignments.
+        let planar_hole = if fits.iter().any(good) {
+            self.hole_corner(&e, &fits[0]).ok()
+        } else {
+            None
+        };
+        if planar_hole.is_none() {
             // The four outer corners of a wrapped mark are coplanar, at (±a, ±0.5, z0) with
             // a = sin(k/2)/k, z0 = -(1 - cos(k/2))/k: a homography per curvature hypothesis
             // gives a close start for each axis assignment.
             let mut extra: Vec<Fit> = Vec::new();
-            let worth_it = fits.iter().any(|f| f.inlier_fraction >= 0.3);
+            let worth_it = fits.iter().any(|f| f.inlier_fraction >= 0.15);
             'hyp: for k0 in [1.4f64, 0.7, 2.1] {
                 if !worth_it {
                     break;
@@ -355,7 +363,7 @@ impl MarkReader {
                         ) {
                             let done = good(&fc);
                             extra.push(fc);
-                            if done && extra.iter().filter(|f| good(f)).count() >= 2 {
+                            if done {
                                 break 'hyp;
                             }
                         }
@@ -373,7 +381,10 @@ impl MarkReader {
         });
         // Turn the mark frame so the orientation hole is at the top-left corner (a wrapped
         // mark may only turn by 180 degrees: its y axis is the cylinder axis).
-        let j = self.hole_corner(&e, &fits[0])?;
+        let j = match planar_hole {
+            Some(j) => j,
+            None => self.hole_corner(&e, &fits[0])?,
+        };
         if fits[0].kappa.abs() > 0.05 && j % 2 == 1 {
             return Err(RejectReason::Geometry(
                 "orientation hole says the cylinder axis is the mark's x axis".into(),
