@@ -2,8 +2,8 @@
 //!
 //! Method. Each seeded trial places the paper's three objects (500 ml bottle, 250 ml juice
 //! pack, flashlight lying down) close together on the table in front of the robot, each
-//! shifted by up to ±20 mm and turned to a uniformly random yaw. The search looks from four
-//! viewpoints (front, front-left, front-right, above); every mark that faces a viewpoint
+//! shifted by up to ±20 mm and turned to a uniformly random yaw. The search looks from six
+//! viewpoints (front, front-left, front-right, left, right, above); every mark that faces a viewpoint
 //! within 60° and is not hidden behind another object's box is then measured the way the
 //! cell does it: the camera moves to 200–300 mm from the mark along the viewpoint's line of
 //! sight with the mark in the image centre, and reads it (`--frames` frames, averaged).
@@ -34,9 +34,10 @@ use perception::mark::MarkDesign;
 use perception::payload::MarkPayload;
 use perception::reliability::averaging::average_poses;
 use perception::reliability::fusion::{
-    CHI2_6DOF_P999, ObjectObservation, best_single, fuse_se3, fuse_wls, unweighted_mean,
+    DEFAULT_GATE_CHI2, ObjectObservation, best_single, fuse_se3, fuse_wls, unweighted_mean,
 };
 use perception::reliability::propagation::{Cov6, UncertainPose, perturb};
+use perception::reliability::stddev_map::from_reader_order;
 use perception::reliability::{CameraAtExposure, MarkMeasurement, StdDevMaps, propagate_mark};
 use perception::{MarkReader, ObjectDescription, ReaderConfig};
 use rand::rngs::StdRng;
@@ -86,11 +87,15 @@ pub struct BenchFusionArgs {
     #[arg(long, default_value_t = 0.02)]
     pub hand_eye_sigma_deg: f64,
     /// χ² gate of method (b).
-    #[arg(long, default_value_t = CHI2_6DOF_P999)]
+    #[arg(long, default_value_t = DEFAULT_GATE_CHI2)]
     pub gate_chi2: f64,
     /// Worker threads (0: all cores).
     #[arg(long, default_value_t = 0)]
     pub threads: usize,
+    /// Use only the maps for the camera-frame covariance (the paper's model), not the maps
+    /// shaped by the reader's own first-order covariance.
+    #[arg(long)]
+    pub maps_only: bool,
 }
 
 impl Default for BenchFusionArgs {
@@ -105,8 +110,9 @@ impl Default for BenchFusionArgs {
             arm_sigma_mm: 0.02,
             hand_eye_sigma_mm: 0.1,
             hand_eye_sigma_deg: 0.02,
-            gate_chi2: CHI2_6DOF_P999,
+            gate_chi2: DEFAULT_GATE_CHI2,
             threads: 0,
+            maps_only: false,
         }
     }
 }
@@ -164,13 +170,16 @@ fn load_objects() -> anyhow::Result<Vec<BenchObject>> {
     Ok(out)
 }
 
-/// The search viewpoints, robot frame, looking at the scene centre.
-fn viewpoints() -> [Vector3<f64>; 4] {
+/// The search viewpoints, robot frame, looking at the scene centre: front, front-left,
+/// front-right, left, right (each about 45° down) and one from above.
+fn viewpoints() -> [Vector3<f64>; 6] {
     let c = Vector3::new(0.55, 0.0, 0.06);
     [
         c + Vector3::new(-0.32, 0.0, 0.22),
         c + Vector3::new(-0.20, 0.28, 0.22),
         c + Vector3::new(-0.20, -0.28, 0.22),
+        c + Vector3::new(0.05, 0.34, 0.20),
+        c + Vector3::new(0.05, -0.34, 0.20),
         c + Vector3::new(-0.08, 0.0, 0.36),
     ]
 }
@@ -244,6 +253,10 @@ pub struct ObjectErrors {
     pub se3: Option<(f64, f64)>,
     /// Good observations method (b) rejected (clean run).
     pub se3_false_rejections: usize,
+    /// Frames of this object's marks attempted / read.
+    pub frames_attempted: usize,
+    /// See `frames_attempted`.
+    pub frames_read: usize,
 }
 
 /// One trial's outcome.
@@ -318,6 +331,7 @@ fn run_trial(ctx: &Context, trial: usize) -> TrialOutcome {
     ));
     let mut out = TrialOutcome::default();
     let mut per_object: Vec<Vec<ObjectObservation>> = vec![Vec::new(); ctx.objects.len()];
+    let mut frames_of: Vec<(usize, usize)> = vec![(0, 0); ctx.objects.len()];
     for (view_index, eye) in viewpoints().iter().enumerate() {
         for (oi, obj) in ctx.objects.iter().enumerate() {
             for m in &obj.marks {
@@ -347,7 +361,7 @@ fn run_trial(ctx: &Context, trial: usize) -> TrialOutcome {
                 let frame_seeds: Vec<u64> = (0..a.frames.max(1)).map(|_| rng.random()).collect();
                 let body: [u8; 3] = random_plain_colour(&mut rng);
                 out.readings_attempted += frame_seeds.len();
-                let readings: Vec<Pose> = match a.source {
+                let readings: Vec<(Pose, Option<Cov6>)> = match a.source {
                     Source::Camera => {
                         let sm = SceneMark {
                             texture: m.texture.clone(),
@@ -375,7 +389,9 @@ fn run_trial(ctx: &Context, trial: usize) -> TrialOutcome {
                                         o.payload.name == obj.name
                                             && u32::from(o.payload.mark_index) == m.index
                                     })
-                                    .map(|o| o.camera_from_mark)
+                                    .map(|o| {
+                                        (o.camera_from_mark, Some(from_reader_order(&o.covariance)))
+                                    })
                             })
                             .collect()
                     }
@@ -389,7 +405,7 @@ fn run_trial(ctx: &Context, trial: usize) -> TrialOutcome {
                                     .map(|s| {
                                         let mut r = StdRng::seed_from_u64(*s);
                                         let z = gaussian6(&mut r, [1.0; 6]);
-                                        perturb(&camera_from_mark, &(l * z))
+                                        (perturb(&camera_from_mark, &(l * z)), None)
                                     })
                                     .collect()
                             }
@@ -398,7 +414,14 @@ fn run_trial(ctx: &Context, trial: usize) -> TrialOutcome {
                     }
                 };
                 out.readings_ok += readings.len();
-                let Ok(avg) = average_poses(&readings) else {
+                frames_of[oi].0 += frame_seeds.len();
+                frames_of[oi].1 += readings.len();
+                let poses: Vec<Pose> = readings.iter().map(|r| r.0).collect();
+                let fits: Vec<Cov6> = readings.iter().filter_map(|r| r.1).collect();
+                let fit_covariance =
+                    (!a.maps_only && !fits.is_empty() && fits.len() == readings.len())
+                        .then(|| fits.iter().sum::<Cov6>() / fits.len() as f64);
+                let Ok(avg) = average_poses(&poses) else {
                     continue;
                 };
                 // The pose the cell believes the camera had: hand-eye bias + arm noise.
@@ -426,6 +449,7 @@ fn run_trial(ctx: &Context, trial: usize) -> TrialOutcome {
                     mark_size_m: m.size_m,
                     object_from_mark: m.object_from_mark,
                     scatter_of_mean: (avg.samples > 2).then_some(avg.covariance_of_mean),
+                    fit_covariance,
                 };
                 per_object[oi].push(propagate_mark(&ctx.maps, &camera, &meas).observation);
             }
@@ -435,6 +459,8 @@ fn run_trial(ctx: &Context, trial: usize) -> TrialOutcome {
         let truth = &truths[oi];
         let mut e = ObjectErrors {
             observations: obs.len(),
+            frames_attempted: frames_of[oi].0,
+            frames_read: frames_of[oi].1,
             ..ObjectErrors::default()
         };
         if !obs.is_empty() {
@@ -443,7 +469,7 @@ fn run_trial(ctx: &Context, trial: usize) -> TrialOutcome {
             e.wls = fuse_wls(obs)
                 .ok()
                 .map(|f| err_of(&f.robot_from_object, truth));
-            match fuse_se3(obs, a.gate_chi2, 20) {
+            match fuse_se3(obs, a.gate_chi2, 50) {
                 Ok(f) => {
                     e.se3 = Some(err_of(&f.robot_from_object, truth));
                     e.se3_false_rejections = f.rejected.len();
@@ -480,7 +506,8 @@ fn run_trial(ctx: &Context, trial: usize) -> TrialOutcome {
             p.rotation,
         );
         out.outlier_injected = true;
-        out.outlier_rejected = match fuse_se3(&obs, a.gate_chi2, 20) {
+        let res = fuse_se3(&obs, a.gate_chi2, 50);
+        out.outlier_rejected = match res {
             Ok(f) => f.rejected.iter().any(|r| r.observation == bad),
             Err(perception::reliability::FusionError::NoneUsable(r)) => {
                 r.iter().any(|r| r.observation == bad)
@@ -735,6 +762,9 @@ fn print_report(
             .filter_map(|o| o.se3.map(|e| e.1))
             .fold(0.0, f64::max);
         let false_rej: usize = objs.iter().map(|o| o.se3_false_rejections).sum();
+        let fa: usize = objs.iter().map(|o| o.frames_attempted).sum();
+        let fr: usize = objs.iter().map(|o| o.frames_read).sum();
+        println!("{name:<14} frames read {fr}/{fa}");
         println!(
             "{name:<14} seen in {seen}/{} trials, median {} observations; median (a) {:.3} mm, (b) {:.3} mm; worst (b) {:.3} mm / {:.3}°; good observations rejected by the gate: {false_rej}",
             objs.len(),
@@ -795,6 +825,7 @@ mod tests {
             hand_eye_sigma_deg: env_f("BENCH_HE_DEG", d.hand_eye_sigma_deg),
             arm_sigma_mm: env_f("BENCH_ARM_MM", d.arm_sigma_mm),
             gate_chi2: env_f("BENCH_GATE", d.gate_chi2),
+            maps_only: std::env::var("BENCH_MAPS_ONLY").is_ok(),
             ..d
         })
         .expect("bench");

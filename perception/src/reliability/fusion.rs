@@ -29,8 +29,13 @@ use std::f64::consts::{PI, TAU};
 
 /// Most observations fused into one object.
 pub const MAX_OBSERVATIONS: usize = 64;
-/// χ²(6) quantile at p = 0.999: the default gate.
+/// χ²(6) quantile at p = 0.999.
 pub const CHI2_6DOF_P999: f64 = 22.458;
+/// The default gate: χ²(6) at p = 0.999 on covariances inflated 4x (the maps are
+/// estimated from a dozen views per cell and with a planar reference mark, so they are
+/// themselves uncertain by tens of percent; a 30 mm outlier has m² in the thousands to
+/// millions, so the margin costs nothing there).
+pub const DEFAULT_GATE_CHI2: f64 = 4.0 * CHI2_6DOF_P999;
 
 /// One observation of an object: one mark from one view, in the robot frame.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -72,8 +77,8 @@ impl Default for FusionConfig {
     fn default() -> Self {
         FusionConfig {
             method: FusionMethod::Se3,
-            gate_chi2: CHI2_6DOF_P999,
-            max_iterations: 20,
+            gate_chi2: DEFAULT_GATE_CHI2,
+            max_iterations: 50,
         }
     }
 }
@@ -231,28 +236,46 @@ pub fn manifold_mean(
     let start = (0..poses.len())
         .max_by(|&a, &b| weights[a].trace().total_cmp(&weights[b].trace()))
         .unwrap_or(0);
+    let cost = |x: &Pose| -> f64 {
+        poses
+            .iter()
+            .zip(weights)
+            .map(|(p, w)| {
+                let r = difference(p, x);
+                r.dot(&(w * r))
+            })
+            .sum()
+    };
     let mut x = poses[start];
+    let mut c = cost(&x);
+    let mut last = f64::INFINITY;
     for _ in 0..max_iterations.max(1) {
         let mut g = Vector6::zeros();
         for (p, w) in poses.iter().zip(weights) {
             g += w * difference(p, &x);
         }
-        let step = h_inv * g;
-        x = perturb(&x, &step);
-        if step.norm() < 1e-13 {
-            return Some((x, h_inv));
+        // Gauss-Newton step, halved until the cost does not increase (inconsistent inputs
+        // with strongly correlated covariances otherwise make it oscillate).
+        let mut step = h_inv * g;
+        let mut accepted = false;
+        for _ in 0..30 {
+            let candidate = perturb(&x, &step);
+            let cc = cost(&candidate);
+            if cc <= c * (1.0 + 1e-12) {
+                x = candidate;
+                c = cc;
+                accepted = true;
+                break;
+            }
+            step *= 0.5;
+        }
+        last = if accepted { step.norm() } else { 0.0 };
+        if last < 1e-12 {
+            break;
         }
     }
-    // Accept a small residual step (numerically settled).
-    let mut g = Vector6::zeros();
-    for (p, w) in poses.iter().zip(weights) {
-        g += w * difference(p, &x);
-    }
-    if (h_inv * g).norm() < 1e-9 {
-        Some((x, h_inv))
-    } else {
-        None
-    }
+    // Settled to a micrometre / microradian: good enough for a pose; otherwise refuse.
+    (last < 1e-6 && x.translation.vector.iter().all(|v| v.is_finite())).then_some((x, h_inv))
 }
 
 /// Fuse with the configured method.

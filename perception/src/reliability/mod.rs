@@ -72,6 +72,10 @@ pub struct MarkMeasurement {
     /// Covariance of the mean from the readings' own scatter, when known: the camera-frame
     /// covariance used is the larger (in each variance) of this and the map's.
     pub scatter_of_mean: Option<Cov6>,
+    /// The reader's first-order covariance of the pose (camera frame, this crate's order:
+    /// convert with [`stddev_map::from_reader_order`]), when known: it gives the shape of the
+    /// covariance, the maps its size ([`StdDevMaps::camera_covariance_shaped`]).
+    pub fit_covariance: Option<Cov6>,
 }
 
 /// Everything one observation carries after propagation.
@@ -92,7 +96,12 @@ pub fn propagate_mark(
     camera: &CameraAtExposure,
     m: &MarkMeasurement,
 ) -> PropagatedMark {
-    let mut cam = maps.camera_covariance(&m.camera_from_mark, m.mark_size_m, m.frames);
+    let mut cam = match &m.fit_covariance {
+        Some(fit) => {
+            maps.camera_covariance_shaped(&m.camera_from_mark, m.mark_size_m, m.frames, fit)
+        }
+        None => maps.camera_covariance(&m.camera_from_mark, m.mark_size_m, m.frames),
+    };
     if let Some(s) = &m.scatter_of_mean {
         // Never claim less than the readings themselves show (per variance, diagonal
         // entries; off-diagonals kept from the map model).

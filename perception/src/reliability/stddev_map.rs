@@ -657,6 +657,74 @@ impl StdDevMaps {
     }
 }
 
+impl StdDevMaps {
+    /// As [`StdDevMaps::camera_covariance`], but with the *shape* (anisotropy and
+    /// correlations) of the measurement's own first-order covariance `fit` (camera frame,
+    /// this crate's (x, y, z, rx, ry, rz) order; see [`from_reader_order`]) and the
+    /// *magnitudes* of the maps: the position block keeps the fit's relative axis variances
+    /// rescaled so that its mean per-axis variance is σ_d², the rotation variances about the
+    /// facing axes are the maps' σ², and every correlation coefficient comes from the fit.
+    /// The maps are calibrated, the fit knows which directions are weak: together they give
+    /// a full covariance the SE(3) fusion can use. Falls back to the map-only covariance
+    /// when `fit` is not a usable covariance.
+    pub fn camera_covariance_shaped(
+        &self,
+        camera_from_mark: &Pose,
+        mark_size_m: f64,
+        frames: u32,
+        fit: &Cov6,
+    ) -> MarkCovariance {
+        let base = self.camera_covariance(camera_from_mark, mark_size_m, frames);
+        if !super::propagation::is_valid_covariance(fit) {
+            return base;
+        }
+        // Work in the facing frame, where the maps' rotation σ are diagonal.
+        let facing_from_camera =
+            UnitQuaternion::from_rotation_matrix(&base.view.facing_from_camera);
+        let f = super::propagation::rotate_covariance(&facing_from_camera, fit);
+        let b = super::propagation::rotate_covariance(&facing_from_camera, &base.camera_covariance);
+        let pos_trace = f[(0, 0)] + f[(1, 1)] + f[(2, 2)];
+        let target_pos = b[(0, 0)] + b[(1, 1)] + b[(2, 2)];
+        let mut sd = [0.0; 6];
+        for k in 0..3 {
+            sd[k] = (f[(k, k)] / pos_trace * target_pos).sqrt();
+            sd[3 + k] = b[(3 + k, 3 + k)].sqrt();
+        }
+        let mut c = Cov6::zeros();
+        for i in 0..6 {
+            for j in 0..6 {
+                // Correlations shrunk by SHAPE_SHRINKAGE towards none: the fit is
+                // first-order and knows only the edge noise.
+                let rho = if i == j {
+                    1.0
+                } else {
+                    (1.0 - SHAPE_SHRINKAGE) * f[(i, j)] / (f[(i, i)] * f[(j, j)]).sqrt()
+                };
+                c[(i, j)] = rho * sd[i] * sd[j];
+            }
+        }
+        let camera = super::propagation::rotate_covariance(&facing_from_camera.inverse(), &c);
+        if !super::propagation::is_valid_covariance(&camera) {
+            return base;
+        }
+        MarkCovariance {
+            camera_covariance: camera,
+            ..base
+        }
+    }
+}
+
+/// How much [`StdDevMaps::camera_covariance_shaped`] shrinks the fit's correlation
+/// coefficients towards zero (0: keep them, 1: drop them).
+pub const SHAPE_SHRINKAGE: f64 = 0.2;
+
+/// Reorder a covariance from the mark reader's (ω_x, ω_y, ω_z, t_x, t_y, t_z) order
+/// (`perception::reader::MarkObservation::covariance`) to (x, y, z, rx, ry, rz).
+pub fn from_reader_order(c: &Cov6) -> Cov6 {
+    let idx = [3, 4, 5, 0, 1, 2];
+    Cov6::from_fn(|i, j| c[(idx[i], idx[j])])
+}
+
 /// `camera_from_mark` of a mark on the optical axis at `distance_m` whose viewing angles
 /// (roll-pitch-yaw of `facing_from_mark`) are (rx, ry, rz): how the calibration places the
 /// reference mark.
