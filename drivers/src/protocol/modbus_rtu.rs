@@ -174,6 +174,9 @@ impl fmt::Display for ExceptionCode {
 }
 
 /// A request PDU (what a client asks a server).
+///
+/// Register blocks are held inline (no allocation), so the write variant is the large one.
+#[allow(clippy::large_enum_variant)]
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub enum Request {
     /// 0x03: read `count` holding registers from `address`.
@@ -227,6 +230,9 @@ impl Request {
 }
 
 /// A response PDU (what a server answers).
+///
+/// Register blocks are held inline (no allocation), so the read variants are the large ones.
+#[allow(clippy::large_enum_variant)]
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub enum Response {
     /// 0x03: the registers read.
@@ -600,10 +606,7 @@ fn candidate(side: Side, bytes: &[u8]) -> Candidate {
         return Candidate::NeedMore;
     };
     // Length from a count byte at `at`: header + count + trailer.
-    let counted = |at: usize, fixed: usize| match bytes.get(at) {
-        None => None,
-        Some(&n) => Some(fixed + usize::from(n)),
-    };
+    let counted = |at: usize, fixed: usize| bytes.get(at).map(|&n| fixed + usize::from(n));
     let len = match (side, fc) {
         (_, 0) => return Candidate::Implausible,
         (Side::Request, fc) if fc & EXCEPTION_BIT != 0 => return Candidate::Implausible,
@@ -645,6 +648,8 @@ struct Framer {
     stats: DecoderStats,
 }
 
+/// A framer's result; the frame is held inline (no allocation).
+#[allow(clippy::large_enum_variant)]
 enum Framed {
     Frame(Adu),
     Error(DecodeError),
@@ -1297,7 +1302,7 @@ mod tests {
             .collect();
         assert_eq!(firsts, vec![1, 3]);
         assert_eq!(d.stats().bad_crc, 1);
-        assert!(d.stats().garbage_bytes >= garbage + 1);
+        assert!(d.stats().garbage_bytes > garbage);
     }
 
     proptest! {
