@@ -144,9 +144,9 @@ impl ControllerCore {
 
     // ---- inputs -------------------------------------------------------------------------
 
-    /// A supervisor heartbeat arrived.
-    pub fn on_heartbeat(&mut self, now_ns: u64) {
-        self.heartbeat_ns = Some(now_ns);
+    /// A supervisor heartbeat arrived; `sent_ns` is the sender's stamp.
+    pub fn on_heartbeat(&mut self, sent_ns: u64) {
+        self.heartbeat_ns = Some(self.heartbeat_ns.map_or(sent_ns, |t| t.max(sent_ns)));
     }
 
     /// An arm status or feedback frame arrived.
@@ -535,5 +535,6 @@ impl ControllerCore {
         }
         state.aborts = self.aborts;
         state.supervisor_heartbeat_ns = self.heartbeat_ns.unwrap_or(0);
+        state.arm_report_ns = self.arm_report_ns.unwrap_or(0);
     }
 }

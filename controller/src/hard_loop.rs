@@ -281,8 +281,15 @@ impl<B: CanBus, S: SerialLink> HardLoop<B, S> {
         for _ in 0..MAX_MESSAGES_PER_DRAIN {
             match self.ports.heartbeats.receive() {
                 Ok(Some(hb)) => {
-                    if hb.schema_fingerprint == shm_schema::SCHEMA_FINGERPRINT {
-                        self.core.on_heartbeat(clock.now_ns());
+                    // The sender's stamp counts, not the time we read it: the service keeps
+                    // its last sample for late joiners, so a restarted controller would
+                    // otherwise take a dead supervisor's last heartbeat for a fresh one.
+                    // (CLOCK_MONOTONIC is one clock for every process on the host.)
+                    let now = clock.now_ns();
+                    if hb.schema_fingerprint == shm_schema::SCHEMA_FINGERPRINT
+                        && hb.stamp.tov_ns != 0
+                    {
+                        self.core.on_heartbeat(hb.stamp.tov_ns.min(now));
                     }
                 }
                 Ok(None) => break,
@@ -427,6 +434,7 @@ impl<B: CanBus, S: SerialLink> HardLoop<B, S> {
             sensor_count: 0,
             aborts: 0,
             supervisor_heartbeat_ns: 0,
+            arm_report_ns: 0,
             stats: self.stats.snapshot(),
         };
         self.core.fill_state(&mut state);

@@ -118,6 +118,7 @@ impl Rig {
             sensor_count: 0,
             aborts: 0,
             supervisor_heartbeat_ns: 0,
+            arm_report_ns: 0,
             stats: Default::default(),
         };
         self.core.fill_state(&mut s);
@@ -451,4 +452,28 @@ fn a_stop_request_brakes_to_rest() {
     }
     assert_eq!(rig.core.mode(), ControllerMode::Holding);
     assert!(rig.state().commanded_tcp.translation_m[1] < 0.5);
+}
+
+#[test]
+fn a_heartbeat_stamped_long_ago_does_not_count() {
+    // A restarted controller reads the dead supervisor's last heartbeat from the service's
+    // history: its stamp, not the time it was read, decides.
+    let mut rig = Rig::new();
+    rig.now = 1_000 * MS;
+    let mut file = ControllerConfig::default();
+    file.sensors.count = 2;
+    rig.core = ControllerCore::new(file.resolve().unwrap(), rig.now);
+    rig.core.on_heartbeat(rig.now - 300 * MS);
+    rig.core.on_arm_report(
+        ArmReport::Feedback {
+            pose: pose(0.4, 0.0, 0.3),
+        },
+        rig.now,
+    );
+    rig.core.on_request(
+        &request(5, MotionKind::MoveTo, pose(0.4, 0.1, 0.3)),
+        rig.now,
+    );
+    assert_eq!(rig.state().refused_request_id, 5);
+    assert!(rig.state().refusal.as_str().contains("heartbeat"));
 }

@@ -119,6 +119,10 @@ fn the_loop_allocates_nothing_from_the_system_heap() {
             while arm_node.receive().unwrap().is_some() {}
             heartbeats
                 .send_copy(Heartbeat {
+                    stamp: Stamp {
+                        tov_ns: clock.now_ns(),
+                        seq: 1,
+                    },
                     schema_fingerprint: shm_schema::SCHEMA_FINGERPRINT,
                     ..Heartbeat::default()
                 })
@@ -155,7 +159,17 @@ fn the_loop_allocates_nothing_from_the_system_heap() {
         }
     }
     let after = rt_alloc::stats();
-    assert!(saw_abort, "the scenario never tripped");
+    hard_loop.iterate(clock.now_ns(), &clock);
+    let mut last = None;
+    while let Some(s) = state.receive().unwrap() {
+        last = Some(*s.payload());
+    }
+    assert!(
+        saw_abort,
+        "the scenario never tripped (mode {:?}, refusal {:?})",
+        hard_loop.core().mode(),
+        last.map(|s| s.refusal.as_str().to_owned())
+    );
     assert!(
         hard_loop.core().mode() == ControllerMode::Holding
             || hard_loop.core().mode() == ControllerMode::Approaching

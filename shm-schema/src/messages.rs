@@ -360,6 +360,9 @@ pub struct ControllerState {
     pub aborts: u64,
     /// Time of the last supervisor heartbeat the controller accepted; 0 = none yet.
     pub supervisor_heartbeat_ns: u64,
+    /// When the last arm status or feedback frame arrived; 0 = never (then `measured_tcp`
+    /// is meaningless).
+    pub arm_report_ns: u64,
     pub stats: LoopStats,
 }
 

@@ -99,7 +99,7 @@ impl SensorOut {
     }
 }
 
-/// The binary `name` beside this executable (target/<profile>/).
+/// The binary `name` beside this executable (`target/<profile>/`).
 pub fn sibling_binary(name: &str) -> anyhow::Result<PathBuf> {
     let exe = std::env::current_exe().context("locating the cell binary")?;
     let dir = exe.parent().context("cell binary has no directory")?;

@@ -3,6 +3,7 @@
 use clap::{Parser, Subcommand};
 use controller::bench::abort::{self, AbortBenchArgs, EchoPeerArgs};
 use controller::bench::loop_rate::{self, LoopBenchArgs};
+use controller::planning::cli::{self as plan_cli, BenchPlanArgs, PlanArgs};
 
 #[derive(Parser, Debug)]
 #[command(
@@ -17,6 +18,8 @@ struct Cli {
 
 #[derive(Subcommand, Debug)]
 enum Command {
+    /// Plan a scene file: conveyance order, grasp choice, sensor coverage.
+    Plan(PlanArgs),
     /// Benchmarks (they measure and report; they never fail on a figure).
     #[command(subcommand)]
     Bench(Bench),
@@ -28,6 +31,8 @@ enum Bench {
     Abort(AbortBenchArgs),
     /// Timing of the hard loop over a long run with motion (overruns, jitter).
     Loop(LoopBenchArgs),
+    /// Planner speed on seeded random scenes (3 x 6 and 50 x 24 objects x candidates).
+    Plan(BenchPlanArgs),
     /// The far end of the abort benchmark's transport floor (started by `bench abort`).
     #[command(hide = true)]
     EchoPeer(EchoPeerArgs),
@@ -39,5 +44,7 @@ fn main() -> anyhow::Result<()> {
         Command::Bench(Bench::Abort(args)) => abort::run(&args),
         Command::Bench(Bench::EchoPeer(args)) => abort::echo_peer(&args),
         Command::Bench(Bench::Loop(args)) => loop_rate::run(&args),
+        Command::Bench(Bench::Plan(args)) => plan_cli::run_bench_plan(&args),
+        Command::Plan(args) => plan_cli::run_plan(&args),
     }
 }

@@ -516,8 +516,9 @@ impl Fixture for SocketCanFixture {
     }
 
     fn inject_raw(&mut self, can_id: u32, len: u8, data: [u8; 8]) -> Result<bool, String> {
-        // Error frames never reach a socket whose error mask is 0 (ours is).
-        let filtered = can_id & 0x2000_0000 != 0 && can_id & 0x8000_0000 == 0;
+        // Error frames (CAN_ERR_FLAG, whatever the format bit) never reach a socket whose
+        // error mask is 0 (ours is).
+        let filtered = can_id & 0x2000_0000 != 0;
         let mut raw = SocketCanBus::open(&self.ifname).map_err(|e| e.to_string())?;
         match raw.transmit_raw(can_id, len, data) {
             Ok(()) => Ok(!filtered),
