@@ -28,12 +28,16 @@
 //! (counted as truncated). The t1.5 inter-character limit is not enforced (most masters do
 //! not either; a pseudo-terminal or a USB adapter delivers bytes in bursts anyway).
 //!
-//! **Resynchronisation.** After a bad CRC, a byte that cannot start a frame, or an incomplete
-//! frame, the decoder drops one byte and hunts for the next frame start; before waiting for
-//! more bytes it also looks ahead for a complete frame with a good CRC later in its buffer,
-//! so garbage in front of a frame costs no silence. Skipped bytes count as garbage; a CRC
-//! failure counts as a bad CRC only for a frame that started at a frame boundary (after a
-//! silence or a good frame), so hunting through garbage does not inflate that count.
+//! **Resynchronisation.** After a bad CRC or a byte that cannot start a frame, the decoder
+//! drops one byte and hunts for the next frame start, without waiting for a silence; while
+//! hunting, a function code of unknown length counts as garbage too. A frame start whose
+//! claimed length is not yet in waits for its bytes or for the silence; at the silence, if
+//! the bytes are not one good frame, the decoder looks inside them for a complete frame with
+//! a good CRC (garbage in front of a frame then costs one t3.5, never the frame) and drops
+//! the rest. Looking ahead only at a silence keeps a frame still arriving from being cut
+//! by a chance CRC match inside it. Skipped bytes count as garbage; a CRC failure counts as a
+//! bad CRC only for a frame that started at a frame boundary (after a silence or a good
+//! frame), so hunting through garbage does not inflate that count.
 //!
 //! Decoders never panic, never allocate, and keep at most one ADU (256 bytes) buffered.
 
@@ -751,11 +755,9 @@ impl Framer {
                     }
                 }
                 Candidate::Implausible => self.skip_garbage(1),
+                // While hunting through garbage, an unknown function is not a frame start.
+                Candidate::Undeterminable if !self.at_frame_start => self.skip_garbage(1),
                 pending @ (Candidate::NeedMore | Candidate::Undeterminable) => {
-                    if let Some(i) = self.look_ahead(end) {
-                        self.skip_garbage(i);
-                        continue;
-                    }
                     if pending == Candidate::Undeterminable && end == MAX_ADU_LEN {
                         // Longer than any RTU frame: cannot be one.
                         self.skip_garbage(1);
@@ -764,9 +766,14 @@ impl Framer {
                     if !silent {
                         return None;
                     }
-                    // The frame ended with the silence.
+                    // The line went silent: these bytes are all the frame there is.
                     if pending == Candidate::Undeterminable && crc_ok(&self.buf[..end]) {
                         return Some(Framed::Frame(self.take(end)));
+                    }
+                    // Not a frame as a whole, but a frame may follow garbage inside it.
+                    if let Some(i) = self.look_ahead(end) {
+                        self.skip_garbage(i);
+                        continue;
                     }
                     let at_start = self.at_frame_start;
                     self.stats.garbage_bytes += end as u64;
@@ -1303,6 +1310,69 @@ mod tests {
         assert_eq!(firsts, vec![1, 3]);
         assert_eq!(d.stats().bad_crc, 1);
         assert!(d.stats().garbage_bytes > garbage);
+    }
+
+    #[test]
+    fn a_frame_inside_a_frame_still_arriving_is_not_taken_out_of_it() {
+        // A write whose register values spell a complete, valid read request.
+        let inner = encode_request(
+            9,
+            &Request::ReadInputRegisters {
+                address: 2000,
+                count: 3,
+            },
+        )
+        .unwrap();
+        let b = inner.as_bytes();
+        let values: Registers = b
+            .chunks(2)
+            .map(|c| u16::from_be_bytes([c[0], c[1]]))
+            .collect();
+        let outer = RequestFrame {
+            unit: 9,
+            request: Request::WriteMultipleRegisters {
+                address: 1000,
+                values,
+            },
+        };
+        let adu = encode_request(9, &outer.request).unwrap();
+        let (head, tail) = adu.as_bytes().split_at(adu.len() - 2);
+        let mut d = RequestDecoder::new(BAUD);
+        d.push(head, 0);
+        assert_eq!(d.next_request(500_000), None);
+        d.push(tail, 600_000);
+        assert_eq!(d.next_request(600_000), Some(Ok(outer)));
+        assert_eq!(d.next_request(600_000), None);
+        assert_eq!(d.stats().garbage_bytes, 0);
+    }
+
+    #[test]
+    fn garbage_claiming_a_long_frame_costs_one_silence_not_the_frame_behind_it() {
+        let good = encode_response(
+            9,
+            &Response::WriteMultipleRegisters {
+                address: 1000,
+                count: 3,
+            },
+        )
+        .unwrap();
+        // Unit 9, read response, 240 bytes claimed: waits for them or a silence.
+        let mut bytes = vec![0x09, 0x03, 0xF0];
+        bytes.extend_from_slice(good.as_bytes());
+        let mut d = ResponseDecoder::new(BAUD);
+        d.push(&bytes, 0);
+        assert_eq!(d.next_response(1_000_000), None);
+        let got = drain_responses(&mut d, 1_750_000);
+        assert_eq!(got.len(), 1, "{got:?}");
+        assert_eq!(
+            got[0].as_ref().unwrap().response,
+            Response::WriteMultipleRegisters {
+                address: 1000,
+                count: 3
+            }
+        );
+        assert_eq!(d.stats().garbage_bytes, 3);
+        assert_eq!(d.buffered(), 0);
     }
 
     proptest! {
