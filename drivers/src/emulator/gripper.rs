@@ -699,6 +699,52 @@ mod tests {
         assert_eq!(g.activation(), Activation::Reset);
     }
 
+    /// An in-memory line: bytes to deliver, bytes written.
+    #[derive(Debug, Default)]
+    struct Script {
+        rx: std::collections::VecDeque<u8>,
+        tx: Vec<u8>,
+    }
+
+    impl SerialLink for Script {
+        fn write(&mut self, bytes: &[u8]) -> Result<usize, SerialError> {
+            self.tx.extend_from_slice(bytes);
+            Ok(bytes.len())
+        }
+        fn read(&mut self, buf: &mut [u8]) -> Result<usize, SerialError> {
+            let n = buf.len().min(self.rx.len());
+            for (slot, b) in buf.iter_mut().zip(self.rx.drain(..n)) {
+                *slot = b;
+            }
+            Ok(n)
+        }
+    }
+
+    proptest::proptest! {
+        #[test]
+        fn arbitrary_bytes_never_panic_and_a_request_after_a_silence_is_answered(
+            noise in proptest::collection::vec(proptest::prelude::any::<u8>(), 0..600),
+        ) {
+            use crate::protocol::modbus_rtu::{ResponseDecoder, encode_request};
+            let mut g = GripperEmulator::new(Script::default(), GripperEmulatorConfig::default()).unwrap();
+            g.link.rx.extend(noise.iter().copied());
+            g.step(0).unwrap();
+            g.step(MS).unwrap();
+            g.step(10 * MS).unwrap();
+            g.link.tx.clear();
+            let request = encode_request(9, &Request::ReadInputRegisters { address: STATUS_BASE, count: 3 }).unwrap();
+            g.link.rx.extend(request.as_bytes().iter().copied());
+            g.step(10 * MS).unwrap();
+            let mut d = ResponseDecoder::new(DEFAULT_BAUD);
+            d.push(&g.link.tx, 10 * MS);
+            let got = d.next_response(10 * MS);
+            proptest::prop_assert!(
+                matches!(&got, Some(Ok(f)) if matches!(f.response, Response::ReadInputRegisters { .. })),
+                "{:?}", got
+            );
+        }
+    }
+
     #[test]
     fn config_is_checked() {
         let bad = GripperEmulatorConfig {

@@ -1205,6 +1205,47 @@ mod tests {
         );
     }
 
+    /// A line that answers every read with the next bytes of a script.
+    #[derive(Debug, Default)]
+    struct Script {
+        rx: std::collections::VecDeque<u8>,
+        written: usize,
+    }
+
+    impl SerialLink for Script {
+        fn write(&mut self, bytes: &[u8]) -> Result<usize, SerialError> {
+            self.written += bytes.len();
+            Ok(bytes.len())
+        }
+        fn read(&mut self, buf: &mut [u8]) -> Result<usize, SerialError> {
+            let n = buf.len().min(self.rx.len()).min(7);
+            for (slot, b) in buf.iter_mut().zip(self.rx.drain(..n)) {
+                *slot = b;
+            }
+            Ok(n)
+        }
+    }
+
+    proptest! {
+        #[test]
+        fn arbitrary_responses_never_panic_the_driver(
+            noise in proptest::collection::vec(any::<u8>(), 0..2000),
+        ) {
+            let mut g = Gripper::new(Script::default(), GripperConfig::default()).unwrap();
+            g.link.rx.extend(noise.iter().copied());
+            let mut now = 0;
+            for _ in 0..400 {
+                match g.poll(now) {
+                    Ok(_) => {}
+                    Err(GripperError::Timeout { .. } | GripperError::Exception { .. }) => {}
+                    Err(e) => prop_assert!(false, "{}", e),
+                }
+                now += 1_000_000;
+            }
+            prop_assert!(g.link.written > 0);
+        }
+    }
+
     proptest! {
         #[test]
         fn status_decoding_is_total(r in any::<[u16; 3]>()) {
