@@ -77,14 +77,17 @@ pub struct BenchFusionArgs {
     /// StdDev maps file (default: the shipped maps).
     #[arg(long)]
     pub maps: Option<PathBuf>,
-    /// Arm position error per exposure, mm (σ per axis; rotation σ = this / 200 mm).
-    #[arg(long, default_value_t = 0.02)]
+    /// Arm position error per exposure, mm (σ per axis; rotation σ = this / 200 mm). The
+    /// default 0 is the virtual cell as it is: its arm reports its exact pose.
+    #[arg(long, default_value_t = 0.0)]
     pub arm_sigma_mm: f64,
-    /// Hand-eye calibration position error, mm (σ per axis, one draw per trial).
-    #[arg(long, default_value_t = 0.1)]
+    /// Hand-eye calibration position error, mm (σ per axis, one draw per trial, fixed in
+    /// the flange frame). Default 0: the virtual cell has no hand-eye calibration to get
+    /// wrong; 0.1 mm / 0.02° is a good real calibration.
+    #[arg(long, default_value_t = 0.0)]
     pub hand_eye_sigma_mm: f64,
     /// Hand-eye calibration rotation error, degrees (σ per axis, one draw per trial).
-    #[arg(long, default_value_t = 0.02)]
+    #[arg(long, default_value_t = 0.0)]
     pub hand_eye_sigma_deg: f64,
     /// χ² gate of method (b).
     #[arg(long, default_value_t = DEFAULT_GATE_CHI2)]
@@ -107,9 +110,9 @@ impl Default for BenchFusionArgs {
             source: Source::Camera,
             frames: 1,
             maps: None,
-            arm_sigma_mm: 0.02,
-            hand_eye_sigma_mm: 0.1,
-            hand_eye_sigma_deg: 0.02,
+            arm_sigma_mm: 0.0,
+            hand_eye_sigma_mm: 0.0,
+            hand_eye_sigma_deg: 0.0,
             gate_chi2: DEFAULT_GATE_CHI2,
             threads: 0,
             maps_only: false,
@@ -577,8 +580,8 @@ pub fn run_trials(args: &BenchFusionArgs) -> anyhow::Result<(Vec<TrialOutcome>, 
         ("--hand-eye-sigma-mm", args.hand_eye_sigma_mm),
         ("--hand-eye-sigma-deg", args.hand_eye_sigma_deg),
     ] {
-        if !(v.is_finite() && v > 0.0 && v < 100.0) {
-            anyhow::bail!("{name} {v} is outside (0, 100)");
+        if !(v.is_finite() && (0.0..100.0).contains(&v)) {
+            anyhow::bail!("{name} {v} is outside [0, 100)");
         }
     }
     if !(args.gate_chi2.is_finite() && args.gate_chi2 > 0.0) {
@@ -719,6 +722,14 @@ fn print_report(
         args.hand_eye_sigma_mm,
         args.hand_eye_sigma_deg
     );
+    println!(
+        "camera-frame covariance: {}",
+        if args.maps_only || args.source == Source::Synthetic {
+            "StdDev maps only (the paper's model)"
+        } else {
+            "StdDev maps, shaped by the reader's first-order fit covariance"
+        }
+    );
     println!();
     println!(
         "{:<22} {:>10} {:>10} {:>10} {:>10} {:>10} {:>10}",
@@ -817,7 +828,7 @@ mod tests {
                 .unwrap_or(d)
         };
         let d = BenchFusionArgs::default();
-        run_bench_fusion(BenchFusionArgs {
+        let args = BenchFusionArgs {
             trials,
             source,
             json,
@@ -827,8 +838,13 @@ mod tests {
             gate_chi2: env_f("BENCH_GATE", d.gate_chi2),
             maps_only: std::env::var("BENCH_MAPS_ONLY").is_ok(),
             ..d
-        })
-        .expect("bench");
+        };
+        let (outcomes, names) = run_trials(&args).expect("bench");
+        let s = summarise(&args, &outcomes);
+        if !json {
+            print_report(&args, &outcomes, &names, &s);
+        }
+        println!("{}", serde_json::to_string_pretty(&s).expect("json"));
     }
 
     #[test]
