@@ -137,7 +137,13 @@ impl Rig {
 
     fn activate(&mut self) -> GripperStatus {
         self.host.activate().unwrap();
-        self.wait_status("activation complete", |s| s.is_ready())
+        for _ in 0..MAX_TICKS {
+            let s = self.wait_status("activation complete", |s| s.is_ready());
+            if self.host.is_ready() {
+                return s;
+            }
+        }
+        panic!("the driver never took the gripper as ready");
     }
 }
 
@@ -438,4 +444,89 @@ fn two_runs_of_the_same_script_report_the_same_statuses() {
         assert!(a.len() > 50);
         assert_eq!(a, run());
     });
+}
+
+#[test]
+fn a_caller_commanding_every_cycle_still_gets_status() {
+    with_watchdog("gripper_spam", || {
+        let mut rig = Rig::default_pair();
+        rig.activate();
+        let mut statuses = 0;
+        let mut last = None;
+        for i in 0..500u32 {
+            // A new target every millisecond, as a hard loop might send.
+            let target = 0.02 + 0.0001 * (i % 100) as f32;
+            rig.host.move_to(target, 0.1, 50.0).unwrap();
+            for r in rig.tick() {
+                last = Some(r.unwrap());
+                statuses += 1;
+            }
+        }
+        // At least one status read per command-acknowledge cycle while busy.
+        assert!(statuses >= 50, "{statuses}");
+        assert!(last.is_some_and(|s| s.opening_m < 0.085));
+        assert_eq!(rig.host.stats().timeouts, 0);
+    });
+}
+
+#[test]
+fn reactivating_refuses_motion_until_the_new_activation_completes() {
+    with_watchdog("gripper_reactivate", || {
+        let mut rig = Rig::default_pair();
+        rig.activate();
+        assert!(rig.host.is_ready());
+        rig.host.activate().unwrap();
+        assert!(!rig.host.is_ready());
+        let err = rig.host.move_to(0.04, 0.1, 50.0).unwrap_err();
+        assert!(matches!(err, GripperError::NotActivated { .. }), "{err}");
+        let s = rig.wait_status("activation in progress", |s| {
+            s.activation == Activation::InProgress
+        });
+        assert!(!s.is_ready());
+        rig.activate();
+        rig.host.move_to(0.04, 0.1, 50.0).unwrap();
+        let s = rig.wait_status("at 40 mm", |s| {
+            s.object == ObjectStatus::AtPosition && s.go_to
+        });
+        assert!(close(s.opening_m, 0.04));
+    });
+}
+
+/// A line that takes no bytes and delivers none (a stalled UART or unplugged adapter).
+#[derive(Debug)]
+struct Stalled;
+
+impl SerialLink for Stalled {
+    fn write(&mut self, _bytes: &[u8]) -> Result<usize, SerialError> {
+        Ok(0)
+    }
+    fn read(&mut self, _buf: &mut [u8]) -> Result<usize, SerialError> {
+        Ok(0)
+    }
+}
+
+#[test]
+fn a_line_that_takes_nothing_times_out_too() {
+    let mut host = Gripper::new(Stalled, GripperConfig::default()).unwrap();
+    let mut errors = Vec::new();
+    for t in 0..1_000u64 {
+        if let Err(e) = host.poll(t * MS) {
+            errors.push(e);
+        }
+    }
+    assert!(!errors.is_empty());
+    assert!(
+        matches!(
+            errors[0],
+            GripperError::Timeout {
+                unit: 9,
+                operation: Operation::ReadStatus,
+                attempts: 3,
+                ..
+            }
+        ),
+        "{}",
+        errors[0]
+    );
+    assert_eq!(host.stats().requests, 0, "nothing was ever sent");
 }

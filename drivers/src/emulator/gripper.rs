@@ -14,7 +14,8 @@
 //! * With activation complete, a write with `rGTO` 1 moves the jaws towards `rPR` at the
 //!   speed `rSP` (a constant-speed profile, the limit the device enforces); `rGTO` 0 stops
 //!   them where they are (`gOBJ` then reads 3 unless an object is held).
-//! * An object set with [`GripperEmulator::set_object_width`] stands between the jaws: a
+//! * An object set with [`GripperEmulator::set_object_width`] stands between the jaws (if
+//!   it is no wider than their opening; a wider one is not between them): a
 //!   closing move whose target is narrower stops at its width with `gOBJ` 2 (contact while
 //!   closing) and the motor current of the requested force. Removing the object while it is
 //!   held lets the jaws close on to their target (`gOBJ` 3: object lost). Contact while
@@ -363,10 +364,10 @@ impl<L: SerialLink> GripperEmulator<L> {
         }
     }
 
-    /// Whether the object (if any) stops the jaws closing from where they are.
+    /// Whether the jaws rest on the object (if any) and their target is narrower than it.
     fn blocked_closing(&self) -> bool {
         self.object_width_m
-            .is_some_and(|w| self.target_m < w && self.opening_m <= w + 1e-6)
+            .is_some_and(|w| self.target_m < w && (self.opening_m - w).abs() <= 1e-6)
     }
 
     /// Serves one decoded request; returns whether it was for this unit.

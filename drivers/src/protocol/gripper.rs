@@ -34,8 +34,13 @@
 //! `activate`, `move_to` and `stop` queue a register write and return at once; `poll(now_ns)`
 //! moves bytes, matches the response, retries a request that went unanswered, reads the
 //! status registers at a fixed period, keeps the t3.5 silence between frames, and returns a
-//! status when one arrived. Lifecycle: motion commands are refused (nothing is sent) until a
-//! status shows activation complete. `poll` does not allocate; errors carry no heap data
+//! status when one arrived. Commands go before status reads, but a status read that is due
+//! goes before a second command in a row, so a caller commanding every cycle still sees the
+//! status. A transaction that gets no valid response (or cannot be written) within the
+//! timeout is resent up to `retries` times, then reported as a timeout naming the gripper.
+//! Lifecycle: motion commands are refused (nothing is sent) until a status read issued
+//! after the activation was acknowledged shows activation complete and no major fault
+//! ([`Gripper::is_ready`]). `poll` does not allocate; errors carry no heap data
 //! except the transport's own.
 
 use super::modbus_rtu::{
@@ -708,9 +713,15 @@ struct InFlight {
     command: Option<CommandRegisters>,
     adu: Adu,
     written: usize,
+    /// When this attempt began (the deadline runs from here while the line does not take
+    /// the bytes).
+    started_ns: u64,
     /// When the last byte went out.
     sent_ns: Option<u64>,
     attempts: u32,
+    /// A status read issued after every queued activation step was acknowledged: its answer
+    /// says whether the gripper is ready.
+    counts_for_readiness: bool,
 }
 
 const QUEUE_LEN: usize = 4;
@@ -728,6 +739,12 @@ pub struct Gripper<L: SerialLink> {
     line_busy_until_ns: u64,
     next_status_ns: Option<u64>,
     last_status: Option<GripperStatus>,
+    /// Whether a current status shows the gripper ready for motion commands.
+    ready: bool,
+    /// An activation (reset + activate) is queued or on the line.
+    activation_outstanding: bool,
+    /// The last transaction started was a command (status reads then go first).
+    last_was_command: bool,
     /// The last command block sent, to stop without changing position, speed and force.
     last_command: CommandRegisters,
     stats: GripperStats,
@@ -762,6 +779,9 @@ impl<L: SerialLink> Gripper<L> {
             line_busy_until_ns: 0,
             next_status_ns: None,
             last_status: None,
+            ready: false,
+            activation_outstanding: false,
+            last_was_command: false,
             last_command: CommandRegisters::default(),
             stats: GripperStats::default(),
         })
@@ -774,6 +794,8 @@ impl<L: SerialLink> Gripper<L> {
             return Err(self.busy(Operation::Activate));
         }
         self.enqueue(Operation::Reset, CommandRegisters::default())?;
+        self.ready = false;
+        self.activation_outstanding = true;
         self.enqueue(
             Operation::Activate,
             CommandRegisters {
@@ -817,7 +839,7 @@ impl<L: SerialLink> Gripper<L> {
     /// Queues a stop (go-to bit cleared, activation kept). A no-op when the gripper is not
     /// activated, since it cannot be moving then; a motion command waiting is replaced.
     pub fn stop(&mut self) -> Result<(), GripperError> {
-        if !self.last_status.is_some_and(|s| s.is_ready()) {
+        if !self.ready {
             return Ok(());
         }
         let regs = CommandRegisters {
@@ -843,6 +865,12 @@ impl<L: SerialLink> Gripper<L> {
     /// The last status received.
     pub fn status(&self) -> Option<&GripperStatus> {
         self.last_status.as_ref()
+    }
+
+    /// Whether motion commands are accepted: a status read issued after the last
+    /// activation was acknowledged shows activation complete and no major fault.
+    pub fn is_ready(&self) -> bool {
+        self.ready
     }
 
     /// Whether no command is queued or on the line.
@@ -886,7 +914,7 @@ impl<L: SerialLink> Gripper<L> {
     }
 
     fn require_ready(&self, operation: Operation) -> Result<(), GripperError> {
-        if self.last_status.is_some_and(|s| s.is_ready()) {
+        if self.ready {
             Ok(())
         } else {
             Err(GripperError::NotActivated {
@@ -1006,6 +1034,7 @@ impl<L: SerialLink> Gripper<L> {
         }
         let operation = f.operation;
         let command = f.command;
+        let counts_for_readiness = f.counts_for_readiness;
         let outcome = match frame.response {
             Response::Exception { code, .. } => Err(code),
             Response::ReadInputRegisters { values } if values.len() == 3 => {
@@ -1024,6 +1053,9 @@ impl<L: SerialLink> Gripper<L> {
         // The transaction is over.
         self.in_flight = None;
         self.line_busy_until_ns = now_ns.saturating_add(self.gap_ns);
+        if operation == Operation::Activate {
+            self.activation_outstanding = false;
+        }
         match outcome {
             Err(code) => {
                 self.stats.exceptions += 1;
@@ -1041,6 +1073,9 @@ impl<L: SerialLink> Gripper<L> {
                     now_ns,
                 );
                 self.last_status = Some(status);
+                if counts_for_readiness && !self.activation_outstanding {
+                    self.ready = status.is_ready();
+                }
                 Ok(Some(status))
             }
             Ok(None) => {
@@ -1060,10 +1095,8 @@ impl<L: SerialLink> Gripper<L> {
         let Some(f) = self.in_flight.as_mut() else {
             return Ok(());
         };
-        let Some(sent) = f.sent_ns else {
-            return Ok(());
-        };
-        if now_ns.saturating_sub(sent) < timeout {
+        let since = f.sent_ns.unwrap_or(f.started_ns);
+        if now_ns.saturating_sub(since) < timeout {
             return Ok(());
         }
         // Whatever partial response is buffered belongs to the abandoned attempt.
@@ -1072,6 +1105,7 @@ impl<L: SerialLink> Gripper<L> {
         if f.attempts <= u32::from(self.config.retries) {
             f.attempts += 1;
             f.written = 0;
+            f.started_ns = now_ns;
             f.sent_ns = None;
             self.stats.retries += 1;
             return Ok(());
@@ -1081,6 +1115,9 @@ impl<L: SerialLink> Gripper<L> {
         self.stats.timeouts += 1;
         if operation == Operation::ReadStatus {
             self.next_status_ns = Some(now_ns);
+        }
+        if operation == Operation::Activate {
+            self.activation_outstanding = false;
         }
         Err(GripperError::Timeout {
             unit: self.config.unit,
@@ -1099,7 +1136,15 @@ impl<L: SerialLink> Gripper<L> {
             return Ok(());
         }
         let unit = self.config.unit;
-        let (operation, command, request) = if let Some(c) = self.queue.pop_front() {
+        let status_due = self.next_status_ns.is_none_or(|t| now_ns >= t);
+        // Commands go first, but never starve the status reads.
+        let command_first = !(status_due && self.last_was_command);
+        let next_command = if command_first {
+            self.queue.pop_front()
+        } else {
+            None
+        };
+        let (operation, command, request) = if let Some(c) = next_command {
             let mut values = Registers::new();
             for v in c.regs.to_registers() {
                 // 3 < capacity.
@@ -1113,7 +1158,7 @@ impl<L: SerialLink> Gripper<L> {
                     values,
                 },
             )
-        } else if self.next_status_ns.is_none_or(|t| now_ns >= t) {
+        } else if status_due {
             self.next_status_ns = Some(now_ns.saturating_add(self.config.status_period_ns));
             (
                 Operation::ReadStatus,
@@ -1132,10 +1177,13 @@ impl<L: SerialLink> Gripper<L> {
             operation,
             command,
             adu,
+            started_ns: now_ns,
             written: 0,
             sent_ns: None,
             attempts: 1,
+            counts_for_readiness: !self.activation_outstanding,
         });
+        self.last_was_command = command.is_some();
         self.flush(now_ns)
     }
 }
