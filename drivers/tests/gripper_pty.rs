@@ -14,7 +14,7 @@ use drivers::protocol::gripper::{
     Operation, Quantity,
 };
 use drivers::protocol::modbus_rtu::ExceptionCode;
-use drivers::serial::{PtyLink, PtyPair, SerialError, SerialLink};
+use drivers::serial::{PtyLink, PtyPair, SerialError, SerialLink, TtySerial};
 use std::sync::Arc;
 use std::sync::atomic::{AtomicI64, AtomicU64, Ordering};
 use std::time::{Duration, Instant};
@@ -26,13 +26,13 @@ const MAX_TICKS: u64 = 20_000;
 /// A pty end that keeps count of the bytes on the line (written by either end and not yet
 /// read by the other) and of the bytes this end wrote.
 #[derive(Debug)]
-struct Metered {
-    inner: PtyLink,
+struct Metered<L> {
+    inner: L,
     in_transit: Arc<AtomicI64>,
     written: Arc<AtomicU64>,
 }
 
-impl SerialLink for Metered {
+impl<L: SerialLink> SerialLink for Metered<L> {
     fn write(&mut self, bytes: &[u8]) -> Result<usize, SerialError> {
         let n = self.inner.write(bytes)?;
         self.in_transit.fetch_add(n as i64, Ordering::SeqCst);
@@ -47,9 +47,9 @@ impl SerialLink for Metered {
     }
 }
 
-struct Rig {
-    host: Gripper<Metered>,
-    device: GripperEmulator<Metered>,
+struct Rig<H: SerialLink = PtyLink> {
+    host: Gripper<Metered<H>>,
+    device: GripperEmulator<Metered<PtyLink>>,
     in_transit: Arc<AtomicI64>,
     host_written: Arc<AtomicU64>,
     now: u64,
@@ -57,9 +57,39 @@ struct Rig {
 
 type PollResult = Result<GripperStatus, GripperError>;
 
-impl Rig {
+impl Rig<PtyLink> {
     fn new(host: GripperConfig, device: GripperEmulatorConfig) -> Self {
         let (device_end, host_end) = PtyPair::open().unwrap().into_links();
+        Rig::with_links(device_end, host_end, host, device)
+    }
+
+    fn default_pair() -> Self {
+        Self::new(GripperConfig::default(), GripperEmulatorConfig::default())
+    }
+}
+
+impl Rig<TtySerial> {
+    /// The emulator on a pty master, the host on the slave opened as a serial port, as the
+    /// virtual cell and the controller would run in two processes.
+    fn over_tty() -> Self {
+        let pair = PtyPair::open().unwrap();
+        let port = TtySerial::open(pair.slave_path(), 115_200).unwrap();
+        Rig::with_links(
+            pair.into_master(),
+            port,
+            GripperConfig::default(),
+            GripperEmulatorConfig::default(),
+        )
+    }
+}
+
+impl<H: SerialLink> Rig<H> {
+    fn with_links(
+        device_end: PtyLink,
+        host_end: H,
+        host: GripperConfig,
+        device: GripperEmulatorConfig,
+    ) -> Self {
         let in_transit = Arc::new(AtomicI64::new(0));
         let host_written = Arc::new(AtomicU64::new(0));
         let device_end = Metered {
@@ -79,10 +109,6 @@ impl Rig {
             host_written,
             now: 0,
         }
-    }
-
-    fn default_pair() -> Self {
-        Self::new(GripperConfig::default(), GripperEmulatorConfig::default())
     }
 
     /// One simulated millisecond: both ends at `now` until the line is empty, then time
@@ -529,4 +555,18 @@ fn a_line_that_takes_nothing_times_out_too() {
         errors[0]
     );
     assert_eq!(host.stats().requests, 0, "nothing was ever sent");
+}
+
+#[test]
+fn the_host_on_a_serial_port_grasps_through_the_emulator_on_the_pty_master() {
+    with_watchdog("gripper_tty", || {
+        let mut rig = Rig::over_tty();
+        rig.activate();
+        rig.device.set_object_width(Some(0.062));
+        rig.host.move_to(0.0, 0.15, 120.0).unwrap();
+        let s = rig.wait_status("contact", |s| s.object != ObjectStatus::Moving);
+        assert_eq!(s.object, ObjectStatus::ContactClosing);
+        assert!(close(s.opening_m, 0.062), "{s:?}");
+        assert_eq!(rig.host.stats().decoder.garbage_bytes, 0);
+    });
 }
