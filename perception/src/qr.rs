@@ -9,7 +9,7 @@ use crate::mark::{INNER, QR_HALF};
 use crate::pose::{Channel, project_mark};
 
 /// Unsharp-mask strengths tried in turn.
-const ATTEMPTS: [f64; 3] = [0.5, 0.0, 1.0];
+const ATTEMPTS: [f64; 5] = [0.5, 0.0, 1.0, 1.5, 2.0];
 
 /// A successfully read code.
 #[derive(Debug, Clone)]
