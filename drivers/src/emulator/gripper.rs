@@ -746,6 +746,151 @@ mod tests {
         }
     }
 
+    /// Sends one request frame to a scripted emulator and decodes what came back.
+    fn exchange(g: &mut GripperEmulator<Script>, frame: &[u8], now: u64) -> Option<Response> {
+        use crate::protocol::modbus_rtu::ResponseDecoder;
+        g.link.tx.clear();
+        g.link.rx.extend(frame.iter().copied());
+        g.step(now).unwrap();
+        let mut d = ResponseDecoder::new(DEFAULT_BAUD);
+        d.push(&g.link.tx, now);
+        d.next_response(now).map(|r| r.unwrap().response)
+    }
+
+    #[test]
+    fn the_register_map_is_served_with_modbus_exceptions_for_the_rest() {
+        use crate::protocol::modbus_rtu::{crc16_modbus, encode_request};
+        let mut g =
+            GripperEmulator::new(Script::default(), GripperEmulatorConfig::default()).unwrap();
+        let req = |unit, r: Request| encode_request(unit, &r).unwrap().as_bytes().to_vec();
+        // Write single register 1000: activate.
+        let got = exchange(
+            &mut g,
+            &req(
+                9,
+                Request::WriteSingleRegister {
+                    address: 1000,
+                    value: 0x0100,
+                },
+            ),
+            0,
+        );
+        assert_eq!(
+            got,
+            Some(Response::WriteSingleRegister {
+                address: 1000,
+                value: 0x0100
+            })
+        );
+        assert_eq!(g.activation(), Activation::InProgress);
+        // Read back the command block.
+        let got = exchange(
+            &mut g,
+            &req(
+                9,
+                Request::ReadHoldingRegisters {
+                    address: 1000,
+                    count: 3,
+                },
+            ),
+            10 * MS,
+        );
+        assert_eq!(
+            got,
+            Some(Response::ReadHoldingRegisters {
+                values: [0x0100, 0, 0].into_iter().collect()
+            })
+        );
+        // Part of the status block: gSTA 1 (in progress), gACT.
+        let got = exchange(
+            &mut g,
+            &req(
+                9,
+                Request::ReadInputRegisters {
+                    address: 2000,
+                    count: 1,
+                },
+            ),
+            20 * MS,
+        );
+        assert_eq!(
+            got,
+            Some(Response::ReadInputRegisters {
+                values: [0x1100].into_iter().collect()
+            })
+        );
+        // Outside the map: illegal data address.
+        for r in [
+            Request::ReadInputRegisters {
+                address: 2001,
+                count: 3,
+            },
+            Request::ReadHoldingRegisters {
+                address: 2000,
+                count: 1,
+            },
+            Request::WriteSingleRegister {
+                address: 1003,
+                value: 0,
+            },
+        ] {
+            let function = r.function();
+            assert_eq!(
+                exchange(&mut g, &req(9, r), 30 * MS),
+                Some(Response::Exception {
+                    function,
+                    code: ExceptionCode::IllegalDataAddress
+                })
+            );
+        }
+        // An unsupported function (0x01 read coils): illegal function.
+        let mut coils = vec![9, 0x01, 0, 0, 0, 8];
+        coils.extend_from_slice(&crc16_modbus(&coils).to_le_bytes());
+        assert_eq!(
+            exchange(&mut g, &coils, 40 * MS),
+            Some(Response::Exception {
+                function: 1,
+                code: ExceptionCode::IllegalFunction
+            })
+        );
+        // Another unit, and a broadcast write: served silently or not at all.
+        assert_eq!(
+            exchange(
+                &mut g,
+                &req(
+                    5,
+                    Request::WriteSingleRegister {
+                        address: 1000,
+                        value: 0
+                    }
+                ),
+                50 * MS
+            ),
+            None
+        );
+        assert_eq!(g.activation(), Activation::InProgress);
+        assert_eq!(
+            exchange(
+                &mut g,
+                &req(
+                    0,
+                    Request::WriteSingleRegister {
+                        address: 1000,
+                        value: 0
+                    }
+                ),
+                60 * MS
+            ),
+            None
+        );
+        assert_eq!(
+            g.activation(),
+            Activation::Reset,
+            "the broadcast reset was carried out"
+        );
+        assert_eq!(g.stats().exceptions, 4);
+    }
+
     #[test]
     fn config_is_checked() {
         let bad = GripperEmulatorConfig {
