@@ -52,6 +52,8 @@ struct Rig<H: SerialLink = PtyLink> {
     device: GripperEmulator<Metered<PtyLink>>,
     in_transit: Arc<AtomicI64>,
     host_written: Arc<AtomicU64>,
+    /// Simulated times at which the host put bytes on the line.
+    host_write_times: Vec<u64>,
     now: u64,
 }
 
@@ -107,6 +109,7 @@ impl<H: SerialLink> Rig<H> {
             device: GripperEmulator::new(device_end, device).unwrap(),
             in_transit,
             host_written,
+            host_write_times: Vec::new(),
             now: 0,
         }
     }
@@ -118,7 +121,12 @@ impl<H: SerialLink> Rig<H> {
         let deadline = Instant::now() + Duration::from_secs(10);
         loop {
             self.device.step(self.now).unwrap();
-            match self.host.poll(self.now) {
+            let before = self.host_written.load(Ordering::SeqCst);
+            let polled = self.host.poll(self.now);
+            if self.host_written.load(Ordering::SeqCst) != before {
+                self.host_write_times.push(self.now);
+            }
+            match polled {
                 Ok(Some(s)) => out.push(Ok(s)),
                 Ok(None) => {}
                 Err(e) => out.push(Err(e)),
@@ -490,6 +498,13 @@ fn a_caller_commanding_every_cycle_still_gets_status() {
         }
         // At least one status read per command-acknowledge cycle while busy.
         assert!(statuses >= 50, "{statuses}");
+        // Every request waited out t3.5 (1.75 ms at 115200 baud) after the previous frame.
+        let gaps = rig.host_write_times.windows(2).map(|w| w[1] - w[0]);
+        assert!(
+            gaps.clone().all(|g| g >= 1_750_000),
+            "{:?}",
+            gaps.collect::<Vec<_>>()
+        );
         assert!(last.is_some_and(|s| s.opening_m < 0.085));
         assert_eq!(rig.host.stats().timeouts, 0);
     });
