@@ -15,11 +15,13 @@
 
 pub mod averaging;
 pub mod calibrate;
+pub mod fuser;
 pub mod fusion;
 pub mod propagation;
 pub mod stddev_map;
 
 pub use averaging::{AveragedPose, average_poses};
+pub use fuser::{ObjectFuser, to_object_estimate};
 pub use fusion::{
     FusedObject, FusionConfig, FusionError, FusionMethod, ObjectObservation, RejectReason,
     Rejected, fuse,
