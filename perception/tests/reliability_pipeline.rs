@@ -113,3 +113,26 @@ fn shaped_covariance_keeps_map_magnitudes_and_fit_correlations() {
         base.camera_covariance
     );
 }
+
+#[test]
+fn reliability_config_defaults_loads_and_refuses_typos() {
+    use perception::reliability::ReliabilityConfig;
+    let c: ReliabilityConfig =
+        toml::from_str("frames_per_view = 5\n[fusion]\nmethod = \"wls\"\n").unwrap();
+    assert_eq!(c.frames_per_view, 5);
+    assert!(c.load_maps().is_ok());
+    assert!(toml::from_str::<ReliabilityConfig>("frames_per_veiw = 5").is_err());
+    let bad = ReliabilityConfig {
+        frames_per_view: 0,
+        ..ReliabilityConfig::default()
+    };
+    assert!(bad.load_maps().is_err());
+    let missing = ReliabilityConfig {
+        stddev_maps: Some("/nonexistent/maps.toml".into()),
+        ..ReliabilityConfig::default()
+    };
+    assert!(matches!(
+        missing.load_maps(),
+        Err(perception::reliability::MapError::Io { .. })
+    ));
+}

@@ -131,3 +131,65 @@ pub fn propagate_mark(
         camera: cam,
     }
 }
+
+/// The `[reliability]` table of the perception process's config (TOML, typo-proof).
+///
+/// ```toml
+/// [reliability]
+/// stddev_maps = "perception/data/stddev/default.toml"  # omit: the shipped maps
+/// frames_per_view = 3        # readings averaged per mark and view
+/// use_fit_shape = true       # maps give the size, the reader's fit the shape
+///
+/// [reliability.fusion]
+/// method = "se3"             # or "wls" (the paper's Eq. 1)
+/// gate_chi2 = 89.83          # 4 x chi2(6, 0.999)
+/// ```
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ReliabilityConfig {
+    /// Maps file; `None`: the maps shipped in the binary.
+    pub stddev_maps: Option<std::path::PathBuf>,
+    /// Readings averaged per mark and view (paper §3.2).
+    pub frames_per_view: u32,
+    /// Shape the map covariance with the reader's first-order fit covariance.
+    pub use_fit_shape: bool,
+    /// Fusion settings.
+    pub fusion: FusionConfig,
+}
+
+impl Default for ReliabilityConfig {
+    fn default() -> Self {
+        ReliabilityConfig {
+            stddev_maps: None,
+            frames_per_view: 3,
+            use_fit_shape: true,
+            fusion: FusionConfig::default(),
+        }
+    }
+}
+
+impl ReliabilityConfig {
+    /// Validate the settings and load the maps they name (at process start).
+    pub fn load_maps(&self) -> Result<StdDevMaps, MapError> {
+        if self.frames_per_view == 0 || self.frames_per_view > averaging::MAX_SAMPLES as u32 {
+            return Err(MapError::Field {
+                field: "reliability.frames_per_view".into(),
+                reason: format!(
+                    "{} is outside 1..{}",
+                    self.frames_per_view,
+                    averaging::MAX_SAMPLES
+                ),
+            });
+        }
+        if let Err(e) = self.fusion.validate() {
+            return Err(MapError::Field {
+                field: "reliability.fusion".into(),
+                reason: e.to_string(),
+            });
+        }
+        match &self.stddev_maps {
+            Some(p) => StdDevMaps::load(p),
+            None => StdDevMaps::shipped(),
+        }
+    }
+}
