@@ -15,12 +15,11 @@ use super::percentiles::{Summary, summarise};
 use super::rig::{ChildGuard, Rig, RigOptions, SensorOut};
 use anyhow::{Context, bail};
 use drivers::can::{AnyCanBus, CanBus, CanBusSpec, CanFrame, CanId};
-use drivers::protocol::arm_can::ArmState;
 use drivers::protocol::proximity_serial;
 use drivers::serial::{SerialLink, TtySerial};
 use rand::{Rng, SeedableRng};
 use shm_schema::time::monotonic_ns;
-use shm_schema::{CellBus, ControllerMode, MotionKind, Pose};
+use shm_schema::{CellBus, ControllerMode, MotionKind};
 use std::process::{Command, Stdio};
 
 /// Command-line options of `cell bench abort`.
@@ -73,6 +72,9 @@ pub struct AbortBenchReport {
     /// Approaches the controller aborted before the benchmark tripped them.
     #[serde(skip)]
     pub spurious_aborts: usize,
+    /// Samples after which the cell needed more than one Reset (e.g. an arm fault).
+    #[serde(skip)]
+    pub recoveries: usize,
 }
 
 const TRIP_DISTANCE_M: f64 = 0.02;
@@ -102,8 +104,8 @@ pub fn run(args: &AbortBenchArgs) -> anyhow::Result<()> {
         report.loop_hz
     );
     println!(
-        "samples     {} ({} timed out, {} approaches aborted before the trip)",
-        report.samples, report.failures, report.spurious_aborts
+        "samples     {} ({} timed out, {} approaches aborted before the trip, {} recoveries)",
+        report.samples, report.failures, report.spurious_aborts, report.recoveries
     );
     println!(
         "latency     p50 {:.1} µs   p99 {:.1} µs   p99.9 {:.1} µs   max {:.1} µs",
@@ -152,7 +154,7 @@ pub fn measure(args: &AbortBenchArgs) -> anyhow::Result<AbortBenchReport> {
     rig.distance_m = FAR_M;
     let period_ns = (1e9 / args.rate_hz) as u64;
     let mut latencies = Vec::with_capacity(args.samples);
-    let (mut failures, mut spurious_aborts) = (0usize, 0usize);
+    let (mut failures, mut spurious_aborts, mut recoveries) = (0usize, 0usize, 0usize);
     let mut direction = -1.0;
     let progress = (!args.json).then(|| {
         let bar = indicatif::ProgressBar::new(args.samples as u64);
@@ -169,6 +171,7 @@ pub fn measure(args: &AbortBenchArgs) -> anyhow::Result<AbortBenchReport> {
             );
         }
         // 1. An approach from where the arm is, alternating down and up.
+        rig.recover(FAR_M, TRIP_DISTANCE_M)?;
         let Some(state) = rig.latest else {
             bail!("no controller state");
         };
@@ -219,20 +222,14 @@ pub fn measure(args: &AbortBenchArgs) -> anyhow::Result<AbortBenchReport> {
                 bar.set_position(latencies.len() as u64);
             }
         }
-        // 4. Clear the trip, let the arm stand still, reset.
-        rig.distance_m = FAR_M;
+        // 4. Clear the trip, let the arm stand still, reset; after an unexpected fault the
+        //    same recovery applies and the sample counts as failed.
         rig.wait_for(2_000_000_000, "the abort", |s| {
-            s.mode == ControllerMode::Aborted as u32 || s.mode == ControllerMode::Holding as u32
+            s.mode != ControllerMode::Approaching as u32
         })?;
-        let still = monotonic_ns() + 2_000_000_000;
-        while rig.arm.state() == ArmState::Stopping && monotonic_ns() < still {
-            rig.step()?;
+        if rig.recover(FAR_M, TRIP_DISTANCE_M)? > 1 {
+            recoveries += 1;
         }
-        let reset = rig.request(MotionKind::Reset, Pose::IDENTITY, 0.0, 0, 0.0)?;
-        rig.wait_for(2_000_000_000, "the reset", |s| {
-            (s.completed_request_id == reset && s.mode == ControllerMode::Holding as u32)
-                || s.refused_request_id == reset
-        })?;
     }
     if let Some(bar) = progress {
         bar.finish_and_clear();
@@ -250,6 +247,7 @@ pub fn measure(args: &AbortBenchArgs) -> anyhow::Result<AbortBenchReport> {
         floor,
         failures,
         spurious_aborts,
+        recoveries,
     })
 }
 

@@ -36,6 +36,8 @@ pub struct LoopBenchReport {
     pub max_jitter_us: f64,
     pub worst_iteration_us: f64,
     pub motions: u64,
+    /// Moves that ended in an abort (arm fault, lost heartbeat) instead of arriving.
+    pub aborted_motions: u64,
     pub realtime_flags: u32,
 }
 
@@ -60,26 +62,28 @@ pub fn run(args: &LoopBenchArgs) -> anyhow::Result<()> {
     away.translation_m[1] += 0.1;
     let end = monotonic_ns() + (args.seconds * 1e9) as u64;
     let mut motions = 0u64;
+    let mut aborted_motions = 0u64;
     let mut to_away = true;
     while monotonic_ns() < end {
         let target = if to_away { away } else { home };
         to_away = !to_away;
         let id = rig.request(MotionKind::MoveTo, target, 0.2, 0, 0.0)?;
-        rig.wait_for(5_000_000_000, "a move to finish", |s| {
-            s.completed_request_id == id || s.refused_request_id == id
+        let s = rig.wait_for(5_000_000_000, "a move to finish", |s| {
+            s.completed_request_id == id
+                || s.refused_request_id == id
+                || (s.active_request_id == id
+                    && s.mode != ControllerMode::Moving as u32
+                    && s.mode != ControllerMode::Holding as u32)
         })?;
-        if rig.latest.is_some_and(|s| s.refused_request_id == id) {
-            bail!(
-                "move refused: {:?}",
-                rig.latest.map(|s| s.refusal.as_str().to_owned())
-            );
+        if s.refused_request_id == id {
+            bail!("move refused: {}", s.refusal.as_str());
         }
-        motions += 1;
-        while rig
-            .latest
-            .is_some_and(|s| s.mode != ControllerMode::Holding as u32)
-        {
-            rig.step()?;
+        if s.completed_request_id == id {
+            motions += 1;
+        } else {
+            // Aborted (e.g. the emulated arm faulted): counted, and the cell recovers.
+            aborted_motions += 1;
+            rig.recover(0.25, 0.02)?;
         }
     }
     let Some(last) = rig.latest else {
@@ -97,6 +101,7 @@ pub fn run(args: &LoopBenchArgs) -> anyhow::Result<()> {
         max_jitter_us: last.stats.max_jitter_ns as f64 / 1e3,
         worst_iteration_us: last.stats.worst_iteration_ns as f64 / 1e3,
         motions,
+        aborted_motions,
         realtime_flags: last.stats.realtime_flags,
     };
     if args.json {

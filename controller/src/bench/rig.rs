@@ -369,6 +369,46 @@ impl Rig {
         }
     }
 
+    /// Brings the cell back to Holding after anything: clears the sensor, waits for the arm
+    /// to stand still, and sends Reset (which also resets an arm fault) until the controller
+    /// holds with a fresh far reading. Returns how many Resets it took.
+    pub fn recover(&mut self, far_m: f32, trip_m: f64) -> anyhow::Result<u32> {
+        self.distance_m = far_m;
+        let deadline = monotonic_ns() + 10_000_000_000;
+        let mut resets = 0;
+        loop {
+            let still = monotonic_ns() + 2_000_000_000;
+            while self.arm.state() == drivers::protocol::arm_can::ArmState::Stopping
+                && monotonic_ns() < still
+            {
+                self.step()?;
+                std::thread::sleep(std::time::Duration::from_micros(50));
+            }
+            let ready = |s: &ControllerState| {
+                s.mode == ControllerMode::Holding as u32
+                    && s.sensors[0].distance_m as f64 > trip_m
+                    && s.arm_report_ns != 0
+            };
+            if self.latest.is_some_and(|s| ready(&s))
+                && self.arm.state() != drivers::protocol::arm_can::ArmState::Fault
+            {
+                return Ok(resets);
+            }
+            if monotonic_ns() > deadline {
+                bail!(
+                    "could not bring the cell back to holding (mode {:?}, arm {:?})",
+                    self.latest.and_then(|s| ControllerMode::from_raw(s.mode)),
+                    self.arm.state()
+                );
+            }
+            let reset = self.request(MotionKind::Reset, Pose::IDENTITY, 0.0, 0, 0.0)?;
+            resets += 1;
+            let _ = self.wait_for(1_000_000_000, "the reset", |s| {
+                (s.completed_request_id == reset && ready(s)) || s.refused_request_id == reset
+            });
+        }
+    }
+
     /// Loop rate from the controller's own iteration count between the first and the newest
     /// state seen.
     pub fn loop_hz(&self) -> f64 {
