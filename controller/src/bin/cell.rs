@@ -4,6 +4,10 @@ use clap::{Parser, Subcommand};
 use controller::bench::abort::{self, AbortBenchArgs, EchoPeerArgs};
 use controller::bench::loop_rate::{self, LoopBenchArgs};
 use controller::planning::cli::{self as plan_cli, BenchPlanArgs, PlanArgs};
+use perception::cli::{MarkMakeArgs, MarkReadArgs};
+use sim::bench_fusion::BenchFusionArgs;
+use sim::bench_perception::BenchPerceptionArgs;
+use sim::calibrate_stddev::CalibrateStddevArgs;
 
 #[derive(Parser, Debug)]
 #[command(
@@ -20,9 +24,29 @@ struct Cli {
 enum Command {
     /// Plan a scene file: conveyance order, grasp choice, sensor coverage.
     Plan(PlanArgs),
+    /// Printable marks: make them from an object description, read them from an image.
+    #[command(subcommand)]
+    Mark(Mark),
+    /// Calibrations (StdDev maps).
+    #[command(subcommand)]
+    Calibrate(Calibrate),
     /// Benchmarks (they measure and report; they never fail on a figure).
     #[command(subcommand)]
     Bench(Bench),
+}
+
+#[derive(Subcommand, Debug)]
+enum Mark {
+    /// Write print-ready marks (PNG at a stated DPI, SVG at true size, one sheet) for an object.
+    Make(MarkMakeArgs),
+    /// Find and measure every mark in an image: pose in the camera frame, payload, rejections.
+    Read(MarkReadArgs),
+}
+
+#[derive(Subcommand, Debug)]
+enum Calibrate {
+    /// Build the StdDev maps by measuring a reference mark over the paper's grid.
+    Stddev(CalibrateStddevArgs),
 }
 
 #[derive(Subcommand, Debug)]
@@ -33,6 +57,10 @@ enum Bench {
     Loop(LoopBenchArgs),
     /// Planner speed on seeded random scenes (3 x 6 and 50 x 24 objects x candidates).
     Plan(BenchPlanArgs),
+    /// Mark detection, pose and QR decoding over seeded rendered frames.
+    Perception(BenchPerceptionArgs),
+    /// Fusion of an object's pose from its marks: single mark, mean, WLS (Eq. 1), SE(3).
+    Fusion(BenchFusionArgs),
     /// The far end of the abort benchmark's transport floor (started by `bench abort`).
     #[command(hide = true)]
     EchoPeer(EchoPeerArgs),
@@ -46,5 +74,14 @@ fn main() -> anyhow::Result<()> {
         Command::Bench(Bench::Loop(args)) => loop_rate::run(&args),
         Command::Bench(Bench::Plan(args)) => plan_cli::run_bench_plan(&args),
         Command::Plan(args) => plan_cli::run_plan(&args),
+        Command::Bench(Bench::Perception(args)) => {
+            sim::bench_perception::run_bench_perception(args)
+        }
+        Command::Bench(Bench::Fusion(args)) => sim::bench_fusion::run_bench_fusion(args),
+        Command::Mark(Mark::Make(args)) => perception::cli::run_mark_make(args),
+        Command::Mark(Mark::Read(args)) => perception::cli::run_mark_read(args),
+        Command::Calibrate(Calibrate::Stddev(args)) => {
+            sim::calibrate_stddev::run_calibrate_stddev(args)
+        }
     }
 }
