@@ -60,6 +60,14 @@ pub fn make_marks(desc: &ObjectDescription, out: &Path, dpi: f64) -> anyhow::Res
     for i in 0..desc.marks.len() {
         let payload = MarkPayload::from_description(desc, i)?;
         let design = MarkDesign::new(&payload)?;
+        let px = 2.0 * PRINT_HALF * design.size_m / 0.0254 * dpi;
+        if px > 8192.0 {
+            bail!(
+                "mark {i} of {}: {:.0} px at {dpi} dpi exceeds the 8192 px raster limit; lower --dpi",
+                desc.name,
+                px
+            );
+        }
         let stem = format!("{}_mark{}", desc.name, i);
         let (png, side_m) = design.render_png(dpi);
         let png_path = out.join(format!("{stem}.png"));

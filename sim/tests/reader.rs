@@ -366,3 +366,14 @@ fn a_mark_cut_by_the_image_border_gives_no_wrong_pose() {
         "half-visible marks should be reported as rejected"
     );
 }
+
+#[test]
+fn a_tiny_camera_renders_and_reads_without_panicking() {
+    let cam = perception::Camera::pinhole(16, 16, 20.0);
+    let vc = VirtualCamera::new(cam);
+    let (tex, _) = texture_of(perception::objects::TABLE, 0).unwrap();
+    let pose = view_pose(&cam, 0.3, 0.1, 0.0, 0.0, [0.0, 0.0]);
+    let f = vc.render(&scene(vec![placed(&tex, pose, Shape::Plane)], 1));
+    assert_eq!(f.image.dimensions(), (16, 16));
+    let _ = MarkReader::new(cam, ReaderConfig::default()).read(&f.image);
+}

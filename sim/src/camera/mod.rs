@@ -479,8 +479,8 @@ fn background(w: usize, h: usize, rng: &mut StdRng) -> Vec<f32> {
         let c = random_plain_colour(rng);
         let x0 = rng.random_range(0..w);
         let y0 = rng.random_range(0..h);
-        let x1 = (x0 + rng.random_range(20..w / 2)).min(w);
-        let y1 = (y0 + rng.random_range(20..h / 2)).min(h);
+        let x1 = (x0 + rng.random_range(20..(w / 2).max(21))).min(w);
+        let y1 = (y0 + rng.random_range(20..(h / 2).max(21))).min(h);
         for y in y0..y1 {
             for x in x0..x1 {
                 for k in 0..3 {
