@@ -41,6 +41,8 @@ enum Mark {
     Make(MarkMakeArgs),
     /// Find and measure every mark in an image: pose in the camera frame, payload, rejections.
     Read(MarkReadArgs),
+    /// One virtual hand-camera frame of a mark, with its ground truth.
+    Render(sim::camera::cli::MarkRenderArgs),
 }
 
 #[derive(Subcommand, Debug)]
@@ -80,6 +82,7 @@ fn main() -> anyhow::Result<()> {
         Command::Bench(Bench::Fusion(args)) => sim::bench_fusion::run_bench_fusion(args),
         Command::Mark(Mark::Make(args)) => perception::cli::run_mark_make(args),
         Command::Mark(Mark::Read(args)) => perception::cli::run_mark_read(args),
+        Command::Mark(Mark::Render(args)) => sim::camera::cli::run_mark_render(args),
         Command::Calibrate(Calibrate::Stddev(args)) => {
             sim::calibrate_stddev::run_calibrate_stddev(args)
         }
