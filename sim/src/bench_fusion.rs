@@ -837,6 +837,7 @@ mod tests {
             arm_sigma_mm: env_f("BENCH_ARM_MM", d.arm_sigma_mm),
             gate_chi2: env_f("BENCH_GATE", d.gate_chi2),
             maps_only: std::env::var("BENCH_MAPS_ONLY").is_ok(),
+            maps: std::env::var("BENCH_MAPS").ok().map(Into::into),
             ..d
         };
         let (outcomes, names) = run_trials(&args).expect("bench");
