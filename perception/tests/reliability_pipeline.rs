@@ -136,3 +136,17 @@ fn reliability_config_defaults_loads_and_refuses_typos() {
         Err(perception::reliability::MapError::Io { .. })
     ));
 }
+
+#[test]
+fn shm_pose_round_trip_and_garbage() {
+    use perception::reliability::fuser::{from_shm_pose, to_shm_pose};
+    let p = pose_from_mm_rpy_deg([1.0, -2.0, 3.0], [10.0, 20.0, -170.0]);
+    let back = from_shm_pose(&to_shm_pose(&p)).unwrap();
+    let (dt, dr) = pose_error(&back, &p);
+    assert!(dt < 1e-15 && dr < 1e-12);
+    let mut bad = to_shm_pose(&p);
+    bad.rotation_xyzw = [0.0, 0.0, 0.0, 2.0];
+    assert!(from_shm_pose(&bad).is_none());
+    bad.rotation_xyzw = [f64::NAN, 0.0, 0.0, 1.0];
+    assert!(from_shm_pose(&bad).is_none());
+}

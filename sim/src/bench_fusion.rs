@@ -600,6 +600,9 @@ pub fn run_trials(args: &BenchFusionArgs) -> anyhow::Result<(Vec<TrialOutcome>, 
         args: args.clone(),
     };
     let names = ctx.objects.iter().map(|o| o.name.clone()).collect();
+    if args.threads > 256 {
+        anyhow::bail!("--threads {} is more than 256", args.threads);
+    }
     let threads = if args.threads > 0 {
         args.threads
     } else {

@@ -216,6 +216,12 @@ fn threads(n: usize) -> usize {
 
 /// Run `cell calibrate stddev` against the virtual camera.
 pub fn run_calibrate_stddev(args: CalibrateStddevArgs) -> anyhow::Result<()> {
+    if args.threads > 256 {
+        anyhow::bail!("--threads {} is more than 256", args.threads);
+    }
+    if !(args.jitter_mm.is_finite() && (0.0..=50.0).contains(&args.jitter_mm)) {
+        anyhow::bail!("--jitter-mm {} is outside 0..50", args.jitter_mm);
+    }
     let mut measurer = VirtualReference::new(threads(args.threads))?;
     let plan = CalibrationPlan {
         views_per_cell: args.views_per_cell,

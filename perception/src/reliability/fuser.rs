@@ -100,6 +100,18 @@ pub fn to_shm_pose(p: &Pose) -> shm_schema::Pose {
     }
 }
 
+/// A `shm-schema` pose (e.g. `CameraFrameHeader::robot_from_camera`) as an isometry;
+/// `None` when it is not finite or its quaternion is not unit (a foreign writer's garbage).
+pub fn from_shm_pose(p: &shm_schema::Pose) -> Option<Pose> {
+    if !p.is_valid() {
+        return None;
+    }
+    let [x, y, z] = p.translation_m;
+    let [qx, qy, qz, qw] = p.rotation_xyzw;
+    let q = nalgebra::UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(qw, qx, qy, qz));
+    Some(Pose::from_parts(nalgebra::Translation3::new(x, y, z), q))
+}
+
 /// The bus message for a fused object. Marks are listed once each (a mark is "used" when
 /// any of its observations was used; "rejected" when all of its observations were), at
 /// most `MAX_MARKS_PER_OBJECT` of each.
