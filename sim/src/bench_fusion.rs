@@ -873,6 +873,31 @@ mod tests {
     }
 
     #[test]
+    fn cli_args_parse() {
+        use clap::{CommandFactory, Parser};
+        #[derive(clap::Parser)]
+        struct Cli {
+            #[command(flatten)]
+            args: BenchFusionArgs,
+        }
+        Cli::command().debug_assert();
+        let c = Cli::try_parse_from(["x", "--json", "--trials", "5", "--source", "synthetic"])
+            .expect("parse");
+        assert!(c.args.json && c.args.trials == 5 && c.args.source == Source::Synthetic);
+        assert!(Cli::try_parse_from(["x", "--trials", "-3"]).is_err());
+        let bad = BenchFusionArgs {
+            trials: 0,
+            ..BenchFusionArgs::default()
+        };
+        assert!(run_trials(&bad).is_err());
+        let bad = BenchFusionArgs {
+            hand_eye_sigma_mm: f64::NAN,
+            ..BenchFusionArgs::default()
+        };
+        assert!(run_trials(&bad).is_err());
+    }
+
+    #[test]
     fn boxes_hide_segments_through_them() {
         let b = perception::description::BoxShape {
             min: [-0.05, -0.05, 0.0],

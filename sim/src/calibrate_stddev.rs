@@ -316,6 +316,25 @@ mod tests {
     }
 
     #[test]
+    fn cli_args_parse() {
+        use clap::{CommandFactory, Parser};
+        #[derive(clap::Parser)]
+        struct Cli {
+            #[command(flatten)]
+            args: CalibrateStddevArgs,
+        }
+        Cli::command().debug_assert();
+        let c = Cli::try_parse_from(["x", "-o", "/tmp/m", "--views-per-cell", "4"]).expect("parse");
+        assert_eq!(c.args.views_per_cell, 4);
+        let mut bad = c.args.clone();
+        bad.jitter_mm = f64::INFINITY;
+        assert!(run_calibrate_stddev(bad).is_err());
+        let mut bad = c.args;
+        bad.views_per_cell = 0;
+        assert!(run_calibrate_stddev(bad).is_err());
+    }
+
+    #[test]
     fn a_small_calibration_writes_valid_maps() {
         let mut measurer = VirtualReference::new(1).expect("reference");
         let plan = CalibrationPlan {
