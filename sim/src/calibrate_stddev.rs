@@ -24,7 +24,7 @@ pub struct CalibrateStddevArgs {
     #[arg(long, short = 'o', default_value = "stddev-maps")]
     pub out: PathBuf,
     /// Views per grid cell (sign of the angle alternating, position jittered).
-    #[arg(long, default_value_t = 12)]
+    #[arg(long, default_value_t = 24)]
     pub views_per_cell: u32,
     /// Frames read and averaged per view (the maps then describe an average of this many).
     #[arg(long, default_value_t = 1)]
@@ -302,7 +302,7 @@ mod tests {
         let views = std::env::var("STDDEV_VIEWS")
             .ok()
             .and_then(|v| v.parse().ok())
-            .unwrap_or(12);
+            .unwrap_or(24);
         run_calibrate_stddev(CalibrateStddevArgs {
             out: out.into(),
             views_per_cell: views,
