@@ -46,6 +46,15 @@ pub struct AbortBenchArgs {
     /// Controller wait strategy: spin-poll or sleep.
     #[arg(long, default_value = "spin-poll")]
     pub wait: String,
+    /// Controller spin-poll share of the wait (default: the controller's, 0.9).
+    #[arg(long)]
+    pub spin_fraction: Option<f64>,
+    /// Controller nap between spin slices, µs (default: the controller's, 10).
+    #[arg(long)]
+    pub nap_us: Option<f64>,
+    /// Controller SCHED_FIFO priority (default: the controller's, 80; 0 = none).
+    #[arg(long)]
+    pub realtime_priority: Option<i32>,
     #[arg(long, default_value_t = 1)]
     pub seed: u64,
     /// Print one JSON object instead of the table.
@@ -80,6 +89,20 @@ pub struct AbortBenchReport {
 const TRIP_DISTANCE_M: f64 = 0.02;
 const FAR_M: f32 = 0.25;
 const NEAR_M: f32 = 0.005;
+
+fn controller_flags(args: &AbortBenchArgs) -> Vec<String> {
+    let mut flags = Vec::new();
+    if let Some(v) = args.spin_fraction {
+        flags.extend(["--spin-fraction".to_owned(), v.to_string()]);
+    }
+    if let Some(v) = args.nap_us {
+        flags.extend(["--nap-us".to_owned(), v.to_string()]);
+    }
+    if let Some(v) = args.realtime_priority {
+        flags.extend(["--realtime-priority".to_owned(), v.to_string()]);
+    }
+    flags
+}
 
 fn transport_name(args: &AbortBenchArgs, arm_bus: &str) -> String {
     let sensor = if args.sensor_serial {
@@ -149,6 +172,7 @@ pub fn measure(args: &AbortBenchArgs) -> anyhow::Result<AbortBenchReport> {
         sensor_serial: args.sensor_serial,
         rate_hz: args.rate_hz,
         wait: args.wait.clone(),
+        controller_args: controller_flags(args),
         quiet: args.json,
     })?;
     rig.distance_m = FAR_M;
@@ -200,12 +224,20 @@ pub fn measure(args: &AbortBenchArgs) -> anyhow::Result<AbortBenchReport> {
             let trip_at = monotonic_ns() + rng.random_range(0..3 * period_ns);
             while monotonic_ns() < trip_at {
                 rig.step()?;
+                std::thread::sleep(std::time::Duration::from_micros(20));
             }
             rig.distance_m = NEAR_M;
             let t0 = rig.send_sensor(NEAR_M)?;
-            // 3. Spin on the arm bus until the stop frame is read.
+            // 3. Spin on the arm bus until the stop frame is read, napping 10 µs every 90 µs
+            //    like the controller, so this CPU's kernel work (a pty's flip-buffer worker
+            //    runs there) is not starved by a SCHED_FIFO spinner.
             let deadline = t0 + 200_000_000;
+            let mut slice_end = t0 + 90_000;
             loop {
+                if monotonic_ns() > slice_end {
+                    std::thread::sleep(std::time::Duration::from_micros(10));
+                    slice_end = monotonic_ns() + 90_000;
+                }
                 rig.arm.step(monotonic_ns())?;
                 let stop = rig.last_stop_ns();
                 if stop >= t0 {
@@ -275,6 +307,7 @@ fn measure_floor(
         "--rate-hz",
         &args.rate_hz.to_string(),
     ])
+    .args(controller_flags(args))
     .stdin(Stdio::null())
     .stdout(Stdio::null());
     match &slave_path {
@@ -344,6 +377,12 @@ pub struct EchoPeerArgs {
     pub wait: String,
     #[arg(long, default_value_t = 1000.0)]
     pub rate_hz: f64,
+    #[arg(long)]
+    pub spin_fraction: Option<f64>,
+    #[arg(long)]
+    pub nap_us: Option<f64>,
+    #[arg(long, default_value_t = 80)]
+    pub realtime_priority: i32,
 }
 
 /// Copies every sensor frame to the arm bus as id 0x7F0, as fast as it can, until killed.
@@ -366,9 +405,15 @@ pub fn echo_peer(args: &EchoPeerArgs) -> anyhow::Result<()> {
     let mut buf = [0u8; 64];
     // Scheduled and waiting exactly like the controller's default loop, so the floor differs
     // from the abort path only by the controller's own work.
-    let _ = crate::rt::apply(80, false, None);
+    let _ = crate::rt::apply(args.realtime_priority, false, None);
     let mut file = crate::config::ControllerConfig::default();
     file.loop_.rate_hz = args.rate_hz;
+    if let Some(v) = args.spin_fraction {
+        file.loop_.spin_fraction = v;
+    }
+    if let Some(v) = args.nap_us {
+        file.loop_.nap_us = v;
+    }
     file.loop_.wait = match args.wait.as_str() {
         "sleep" => crate::config::WaitStrategy::Sleep,
         "spin-poll" => crate::config::WaitStrategy::SpinPoll,

@@ -52,6 +52,7 @@ pub fn run(args: &LoopBenchArgs) -> anyhow::Result<()> {
         sensor_serial: false,
         rate_hz: args.rate_hz,
         wait: args.wait.clone(),
+        controller_args: Vec::new(),
         quiet: args.json,
     })?;
     let Some(first) = rig.latest else {

@@ -141,6 +141,8 @@ pub struct RigOptions {
     pub sensor_serial: bool,
     pub rate_hz: f64,
     pub wait: String,
+    /// Extra `cell-controller` flags (e.g. `--spin-fraction 0.95`).
+    pub controller_args: Vec<String>,
     pub quiet: bool,
 }
 

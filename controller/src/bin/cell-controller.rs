@@ -47,6 +47,15 @@ struct Args {
     /// Override sensors.count.
     #[arg(long)]
     sensors: Option<u8>,
+    /// Override loop.spin_fraction.
+    #[arg(long)]
+    spin_fraction: Option<f64>,
+    /// Override loop.nap_us.
+    #[arg(long)]
+    nap_us: Option<f64>,
+    /// Override loop.realtime_priority (0 = no SCHED_FIFO).
+    #[arg(long)]
+    realtime_priority: Option<i32>,
 }
 
 #[global_allocator]
@@ -102,6 +111,15 @@ fn main() -> anyhow::Result<()> {
     }
     if let Some(v) = args.sensors {
         file.sensors.count = v;
+    }
+    if let Some(v) = args.spin_fraction {
+        file.loop_.spin_fraction = v;
+    }
+    if let Some(v) = args.nap_us {
+        file.loop_.nap_us = v;
+    }
+    if let Some(v) = args.realtime_priority {
+        file.loop_.realtime_priority = v;
     }
     if let Some(v) = args.wait {
         file.loop_.wait = match v.as_str() {
