@@ -268,13 +268,18 @@ impl<B: CanBus, S: SerialLink> HardLoop<B, S> {
         if self.pending_quick_stop.is_some() {
             self.send_quick_stop(clock);
         }
+        // The sensor-abort path also runs between the costlier steps of an iteration, so a
+        // trip that arrives mid-iteration waits for one step, not for the whole iteration.
+        self.poll_sensors(clock);
         self.publish_state(now_ns);
+        self.poll_sensors(clock);
         // Connect late-joining abort subscribers now, not on the abort path (iceoryx2 would
         // otherwise set the connection up inside the first abort's send). Cheap when nothing
         // changed.
         if self.ports.aborts.update_connections().is_err() {
             self.io.publish_errors += 1;
         }
+        self.poll_sensors(clock);
     }
 
     fn drain_supervisor(&mut self, clock: &impl Clock) {

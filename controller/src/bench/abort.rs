@@ -228,13 +228,14 @@ pub fn measure(args: &AbortBenchArgs) -> anyhow::Result<AbortBenchReport> {
             }
             rig.distance_m = NEAR_M;
             let t0 = rig.send_sensor(NEAR_M)?;
-            // 3. Spin on the arm bus until the stop frame is read, napping 10 µs every 90 µs
-            //    like the controller, so this CPU's kernel work (a pty's flip-buffer worker
-            //    runs there) is not starved by a SCHED_FIFO spinner.
+            // 3. Spin on the arm bus until the stop frame is read. With the sensor on a pty,
+            //    nap 10 µs every 90 µs like the controller, so this CPU's kernel work (the
+            //    pty's flip-buffer worker runs there) is not starved by a SCHED_FIFO spinner;
+            //    over CAN pure spinning keeps the nap out of the measurement.
             let deadline = t0 + 200_000_000;
             let mut slice_end = t0 + 90_000;
             loop {
-                if monotonic_ns() > slice_end {
+                if args.sensor_serial && monotonic_ns() > slice_end {
                     std::thread::sleep(std::time::Duration::from_micros(10));
                     slice_end = monotonic_ns() + 90_000;
                 }
