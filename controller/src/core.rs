@@ -93,7 +93,7 @@ fn refusal(text: core::fmt::Arguments<'_>) -> Reason {
 
 impl ControllerCore {
     /// A controller that comes up stopped: mode `Holding`, a halt queued for the arm.
-    pub fn new(cfg: Resolved, _now_ns: u64) -> Self {
+    pub fn new(cfg: Resolved) -> Self {
         Self {
             cfg,
             mode: ControllerMode::Holding,

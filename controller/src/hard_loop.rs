@@ -139,7 +139,7 @@ impl<B: CanBus, S: SerialLink> HardLoop<B, S> {
             .map_err(|e| LoopError::Config(e.to_string()))?;
         let period = cfg.period_ns;
         Ok(Self {
-            core: ControllerCore::new(cfg, now_ns),
+            core: ControllerCore::new(cfg),
             sensors,
             arm_bus,
             ports,
@@ -265,10 +265,7 @@ impl<B: CanBus, S: SerialLink> HardLoop<B, S> {
         self.core.tick(now_ns, dt_s);
         let out = self.core.take_outbox();
         self.send(out, clock);
-        if self.pending_quick_stop.is_some() {
-            self.send_quick_stop(clock);
-        }
-        // The sensor-abort path also runs between the costlier steps of an iteration, so a
+        // The sensor-abort path (which also retries a quick-stop the bus refused) also runs between the costlier steps of an iteration, so a
         // trip that arrives mid-iteration waits for one step, not for the whole iteration.
         self.poll_sensors(clock);
         self.publish_state(now_ns);

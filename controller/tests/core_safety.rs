@@ -50,7 +50,7 @@ impl Rig {
         file.sensors.count = 2;
         let cfg = file.resolve().unwrap();
         let mut rig = Self {
-            core: ControllerCore::new(cfg, 0),
+            core: ControllerCore::new(cfg),
             now: 0,
             last: Outbox::default(),
         };
@@ -462,7 +462,7 @@ fn a_heartbeat_stamped_long_ago_does_not_count() {
     rig.now = 1_000 * MS;
     let mut file = ControllerConfig::default();
     file.sensors.count = 2;
-    rig.core = ControllerCore::new(file.resolve().unwrap(), rig.now);
+    rig.core = ControllerCore::new(file.resolve().unwrap());
     rig.core.on_heartbeat(rig.now - 300 * MS);
     rig.core.on_arm_report(
         ArmReport::Feedback {
