@@ -144,6 +144,12 @@ pub struct CameraFrameHeader {
     pub zoom: f64,
     /// `T_robot_camera` at the middle of the exposure (arm pose × hand-eye calibration).
     pub robot_from_camera: Pose,
+    /// The capture request this frame answers (`CaptureRequest::capture_id`), 0 = free-running.
+    pub capture_id: u64,
+    /// Index of this frame within its capture, 0-based.
+    pub frame_index: u32,
+    /// Frames the capture holds (repeated measurement at one view).
+    pub frames_in_capture: u32,
 }
 
 /// Pixel layouts a frame can carry.
