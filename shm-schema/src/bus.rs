@@ -2,6 +2,7 @@
 
 use crate::catalogue::{EventSpec, ServiceSpec};
 use crate::fingerprint::{SCHEMA_FINGERPRINT, fingerprint_hex};
+use crate::messages::CameraFrameHeader;
 use core::fmt::Debug;
 use iceoryx2::port::listener::Listener;
 use iceoryx2::port::notifier::Notifier;
@@ -153,18 +154,79 @@ impl CellBus {
             .open_or_create_with_attributes(&verifier);
         match result {
             Ok(factory) => Ok((full, factory)),
-            Err(PublishSubscribeOpenOrCreateError::PublishSubscribeOpenError(
-                PublishSubscribeOpenError::IncompatibleAttributes,
-            )) => Err(BusError::SchemaMismatch {
-                theirs: self.their_fingerprint::<T>(&name),
-                service: full,
-                ours: fingerprint_hex(SCHEMA_FINGERPRINT),
-            }),
-            Err(PublishSubscribeOpenOrCreateError::PublishSubscribeOpenError(
-                PublishSubscribeOpenError::IncompatibleTypes,
-            )) => Err(BusError::TypeMismatch { service: full }),
-            Err(e) => Err(service_err(format!("{e:?}"))),
+            Err(e) => Err(open_error(e, full, || self.their_fingerprint::<T>(&name))),
         }
+    }
+
+    /// The camera-frame service: `[u8]` pixels with a [`CameraFrameHeader`] user header.
+    fn frame_service(
+        &self,
+    ) -> Result<
+        (
+            String,
+            iceoryx2::service::port_factory::publish_subscribe::PortFactory<
+                ipc::Service,
+                [u8],
+                CameraFrameHeader,
+            >,
+        ),
+        BusError,
+    > {
+        let spec = &crate::catalogue::CAMERA_FRAMES;
+        let full = self.service_name(spec.name, None);
+        let service_err = |detail: String| BusError::Service {
+            service: full.clone(),
+            detail,
+        };
+        let name = ServiceName::new(&full).map_err(|e| service_err(format!("{e:?}")))?;
+        let verifier = fingerprint_verifier().map_err(|e| service_err(e.to_string()))?;
+        let result = self
+            .node
+            .service_builder(&name)
+            .publish_subscribe::<[u8]>()
+            .user_header::<CameraFrameHeader>()
+            .history_size(spec.history)
+            .subscriber_max_buffer_size(spec.subscriber_buffer.max(spec.history))
+            .max_publishers(spec.max_publishers)
+            .max_subscribers(spec.max_subscribers)
+            .enable_safe_overflow(true)
+            .open_or_create_with_attributes(&verifier);
+        match result {
+            Ok(factory) => Ok((full, factory)),
+            Err(e) => Err(open_error(e, full, || "unknown".to_owned())),
+        }
+    }
+
+    /// A publisher of camera frames of at most `max_bytes` pixels.
+    pub fn frame_publisher(
+        &self,
+        max_bytes: usize,
+    ) -> Result<Publisher<ipc::Service, [u8], CameraFrameHeader>, BusError> {
+        let (full, factory) = self.frame_service()?;
+        factory
+            .publisher_builder()
+            .initial_max_slice_len(max_bytes)
+            .create()
+            .map_err(|e| BusError::Port {
+                service: full,
+                port: "publisher",
+                detail: format!("{e:?}"),
+            })
+    }
+
+    /// A subscriber of camera frames.
+    pub fn frame_subscriber(
+        &self,
+    ) -> Result<Subscriber<ipc::Service, [u8], CameraFrameHeader>, BusError> {
+        let (full, factory) = self.frame_service()?;
+        factory
+            .subscriber_builder()
+            .create()
+            .map_err(|e| BusError::Port {
+                service: full,
+                port: "subscriber",
+                detail: format!("{e:?}"),
+            })
     }
 
     /// Reads the fingerprint attribute of an existing service, for the error message.
@@ -327,4 +389,28 @@ pub fn remove_stale_nodes(config: &Config) -> usize {
     dead.into_iter()
         .filter(|view| view.clone().try_remove_stale_resources().is_ok())
         .count()
+}
+
+/// The error of opening or creating a service, with the schema and type mismatches named.
+fn open_error(
+    e: PublishSubscribeOpenOrCreateError,
+    service: String,
+    theirs: impl FnOnce() -> String,
+) -> BusError {
+    match e {
+        PublishSubscribeOpenOrCreateError::PublishSubscribeOpenError(
+            PublishSubscribeOpenError::IncompatibleAttributes,
+        ) => BusError::SchemaMismatch {
+            theirs: theirs(),
+            service,
+            ours: fingerprint_hex(SCHEMA_FINGERPRINT),
+        },
+        PublishSubscribeOpenOrCreateError::PublishSubscribeOpenError(
+            PublishSubscribeOpenError::IncompatibleTypes,
+        ) => BusError::TypeMismatch { service },
+        e => BusError::Service {
+            service,
+            detail: format!("{e:?}"),
+        },
+    }
 }

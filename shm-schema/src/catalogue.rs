@@ -114,6 +114,51 @@ pub const OBJECT_ESTIMATES: ServiceSpec = ServiceSpec {
     max_subscribers: 4,
 };
 
+/// `FrameReport`, perception → supervisor: what each frame held, once it is read.
+pub const FRAME_REPORTS: ServiceSpec = ServiceSpec {
+    name: "perception/frames",
+    history: 0,
+    subscriber_buffer: 64,
+    max_publishers: 1,
+    max_subscribers: 4,
+};
+
+/// `PerceptionCommand`, supervisor → perception.
+pub const PERCEPTION_COMMANDS: ServiceSpec = ServiceSpec {
+    name: "perception/commands",
+    history: 0,
+    subscriber_buffer: 16,
+    max_publishers: 2,
+    max_subscribers: 2,
+};
+
+/// `CaptureRequest`, supervisor → camera.
+pub const CAPTURE_REQUESTS: ServiceSpec = ServiceSpec {
+    name: "camera/captures",
+    history: 0,
+    subscriber_buffer: 16,
+    max_publishers: 2,
+    max_subscribers: 2,
+};
+
+/// `SimTruth`, virtual cell → reports and tests (never the planner).
+pub const SIM_TRUTH: ServiceSpec = ServiceSpec {
+    name: "sim/truth",
+    history: 1,
+    subscriber_buffer: 8,
+    max_publishers: 1,
+    max_subscribers: 4,
+};
+
+/// `Heartbeat` of the virtual cell.
+pub const SIM_HEARTBEAT: ServiceSpec = ServiceSpec {
+    name: "heartbeat/sim",
+    history: 1,
+    subscriber_buffer: 8,
+    max_publishers: 1,
+    max_subscribers: 8,
+};
+
 /// Quality of service of every virtual CAN bus (`vcan/<bus>`, named at run time): each
 /// node publishes and subscribes raw `CanWireFrame`s, like sockets on one CAN interface.
 pub const VIRTUAL_CAN_BUS: ServiceSpec = ServiceSpec {
@@ -135,6 +180,11 @@ pub const ALL: &[ServiceSpec] = &[
     CAMERA_FRAMES,
     MARK_OBSERVATIONS,
     OBJECT_ESTIMATES,
+    FRAME_REPORTS,
+    PERCEPTION_COMMANDS,
+    CAPTURE_REQUESTS,
+    SIM_TRUTH,
+    SIM_HEARTBEAT,
 ];
 
 #[cfg(test)]

@@ -5,6 +5,8 @@
 //! * [`messages`]: the `#[repr(C)]`, fixed-capacity, pointer-free message types that travel
 //!   through iceoryx2 zero-copy memory. Each carries a [`Stamp`] (time of validity and a
 //!   sequence number).
+//! * [`cell_messages`]: the task-level messages (camera captures, frame reports, perception
+//!   commands, the virtual cell's ground truth), same rules.
 //! * [`catalogue`]: every service the cell uses, with its name, history, buffer sizes and
 //!   port limits, in one table.
 //! * [`fingerprint`]: the schema fingerprint. Services are created with it as an attribute
@@ -16,11 +18,13 @@
 
 pub mod bus;
 pub mod catalogue;
+pub mod cell_messages;
 pub mod fingerprint;
 pub mod messages;
 pub mod time;
 
 pub use bus::{BusError, CellBus};
 pub use catalogue::ServiceSpec;
+pub use cell_messages::*;
 pub use fingerprint::{SCHEMA_FINGERPRINT, SCHEMA_VERSION};
 pub use messages::*;

@@ -36,6 +36,24 @@ fn same_sources_connect_and_exchange_a_message() {
 }
 
 #[test]
+fn camera_frames_travel_as_a_slice_with_their_header() {
+    let instance = unique_instance("frames");
+    let a = CellBus::open(&instance, "camera").unwrap();
+    let b = CellBus::open(&instance, "perception").unwrap();
+    let publisher = a.frame_publisher(640 * 480 * 3).unwrap();
+    let subscriber = b.frame_subscriber().unwrap();
+    let mut sample = publisher.loan_slice_uninit(12).unwrap();
+    sample.user_header_mut().capture_id = 7;
+    sample.user_header_mut().width_px = 2;
+    let sample = sample.write_from_fn(|i| i as u8);
+    sample.send().unwrap();
+    let got = subscriber.receive().unwrap().expect("a frame");
+    assert_eq!(got.user_header().capture_id, 7);
+    assert_eq!(got.payload().len(), 12);
+    assert_eq!(got.payload()[11], 11);
+}
+
+#[test]
 fn a_service_with_another_fingerprint_is_refused_by_name() {
     let instance = unique_instance("fp");
     let node = NodeBuilder::new()
