@@ -16,6 +16,7 @@ pub mod pose;
 pub mod qr;
 pub mod reader;
 pub mod reliability;
+pub mod service;
 
 pub use camera::Camera;
 pub use description::ObjectDescription;
@@ -23,6 +24,12 @@ pub use geometry::Pose;
 pub use mark::MarkDesign;
 pub use payload::MarkPayload;
 pub use reader::{FrameResult, MarkObservation, MarkReader, ReaderConfig, RejectReason, Rejection};
+
+/// The camera calibrations shipped with the project (perception/cameras/*.toml).
+pub mod cameras {
+    /// The virtual cell's hand camera.
+    pub const HAND_CAMERA: &str = include_str!("../cameras/hand_camera.toml");
+}
 
 /// The object descriptions shipped with the project (perception/objects/*.toml).
 pub mod objects {

@@ -117,6 +117,9 @@ pub struct Rejection {
 pub struct FrameResult {
     pub marks: Vec<MarkObservation>,
     pub rejected: Vec<Rejection>,
+    /// Wall time spent decoding QR codes (part of the reading time; the paper reports it
+    /// apart).
+    pub qr_time: std::time::Duration,
 }
 
 /// The reader.
@@ -171,7 +174,7 @@ impl MarkReader {
         }
         for cand in find_candidates(img, self.config.min_component_px) {
             let corners = cand.quad.map(|p| [p.x, p.y]);
-            match self.read_candidate(img, &cand) {
+            match self.read_candidate(img, &cand, &mut res.qr_time) {
                 Ok(obs) => res.marks.push(obs),
                 Err(reason) => res.rejected.push(Rejection {
                     centre_px: [cand.centre.x, cand.centre.y],
@@ -235,6 +238,7 @@ impl MarkReader {
         &self,
         img: &RgbImage,
         cand: &Candidate,
+        qr_time: &mut std::time::Duration,
     ) -> Result<MarkObservation, RejectReason> {
         if !(0.12..=0.75).contains(&cand.fill_ratio) {
             return Err(RejectReason::NotABand(cand.fill_ratio));
@@ -403,7 +407,9 @@ impl MarkReader {
             });
         }
         tracing::debug!("before qr {:?} ({} fits)", t0.elapsed(), fits.len());
+        let t_qr = std::time::Instant::now();
         let read = qr::read(g, cam, &best.pose, best.kappa);
+        *qr_time += t_qr.elapsed();
         tracing::debug!("after qr {:?}", t0.elapsed());
         let read = read?;
         let payload = MarkPayload::decode(&read.bytes)?;

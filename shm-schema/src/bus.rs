@@ -159,19 +159,7 @@ impl CellBus {
     }
 
     /// The camera-frame service: `[u8]` pixels with a [`CameraFrameHeader`] user header.
-    fn frame_service(
-        &self,
-    ) -> Result<
-        (
-            String,
-            iceoryx2::service::port_factory::publish_subscribe::PortFactory<
-                ipc::Service,
-                [u8],
-                CameraFrameHeader,
-            >,
-        ),
-        BusError,
-    > {
+    fn frame_service(&self) -> Result<(String, FrameFactory), BusError> {
         let spec = &crate::catalogue::CAMERA_FRAMES;
         let full = self.service_name(spec.name, None);
         let service_err = |detail: String| BusError::Service {
@@ -390,6 +378,13 @@ pub fn remove_stale_nodes(config: &Config) -> usize {
         .filter(|view| view.clone().try_remove_stale_resources().is_ok())
         .count()
 }
+
+/// The port factory of the camera-frame service.
+type FrameFactory = iceoryx2::service::port_factory::publish_subscribe::PortFactory<
+    ipc::Service,
+    [u8],
+    CameraFrameHeader,
+>;
 
 /// The error of opening or creating a service, with the schema and type mismatches named.
 fn open_error(

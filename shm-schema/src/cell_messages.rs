@@ -98,10 +98,10 @@ pub struct FrameReport {
     pub frame_seq: u64,
     pub frame_index: u32,
     pub frames_in_capture: u32,
-    /// Reading time of this frame (detection, pose, QR decoding), thread CPU ns.
-    pub read_cpu_ns: u64,
+    /// Reading time of this frame (detection, pose, QR decoding), wall ns.
+    pub read_ns: u64,
     /// Of that, QR decoding.
-    pub qr_cpu_ns: u64,
+    pub qr_ns: u64,
     /// `T_robot_camera` at exposure (copied from the frame).
     pub robot_from_camera: Pose,
     /// Zoom at exposure.

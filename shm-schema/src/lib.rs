@@ -21,6 +21,7 @@ pub mod catalogue;
 pub mod cell_messages;
 pub mod fingerprint;
 pub mod messages;
+pub mod process;
 pub mod time;
 
 pub use bus::{BusError, CellBus};

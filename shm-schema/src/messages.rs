@@ -236,8 +236,15 @@ pub enum MotionKind {
     Approach = 2,
     /// Decelerate to standstill and hold.
     Stop = 3,
-    /// Acknowledge an abort or a fault and return to holding (arm stays still).
+    /// Acknowledge an abort or a fault and return to holding (arm stays still). After a
+    /// gripper fault it also re-activates the gripper (which opens its jaws).
     Reset = 4,
+    /// Move the gripper's jaws to `jaw_opening_m` at `speed_m_s` (0 = the configured
+    /// default), squeezing with `grip_force_n` (0 = the configured default) if they meet an
+    /// object. Accepted only while the arm holds still (mode `Holding`) and the gripper is
+    /// ready; completes when the jaws stop, at the requested opening or on an object (see
+    /// [`GripperState::object_status`]). `target` and the sensor fields are ignored.
+    Gripper = 5,
 }
 
 impl MotionKind {
@@ -247,13 +254,14 @@ impl MotionKind {
             2 => Some(Self::Approach),
             3 => Some(Self::Stop),
             4 => Some(Self::Reset),
+            5 => Some(Self::Gripper),
             _ => None,
         }
     }
 }
 
 /// Supervisor → controller.
-#[derive(Debug, Clone, Copy, ZeroCopySend)]
+#[derive(Debug, Clone, Copy, Default, ZeroCopySend)]
 #[repr(C)]
 #[type_name("markcell.v1.MotionRequest")]
 pub struct MotionRequest {
@@ -264,12 +272,18 @@ pub struct MotionRequest {
     pub kind: u32,
     /// `T_robot_hand` to reach.
     pub target: Pose,
-    /// Cruise speed of the TCP; 0 = the controller's limit.
+    /// Cruise speed of the TCP; 0 = the controller's limit. For a `Gripper` request: the
+    /// jaw speed, 0 = the gripper's configured default.
     pub speed_m_s: f64,
     /// Bit i set = watch proximity sensor i during an approach.
     pub watched_sensors: u32,
     /// A watched sensor reading below this distance trips the approach.
     pub trip_distance_m: f64,
+    /// `Gripper` request: the jaw opening to go to (0 = fully closed), metres.
+    pub jaw_opening_m: f64,
+    /// `Gripper` request: the force to squeeze with when the jaws meet an object, newtons;
+    /// 0 = the gripper's configured default.
+    pub grip_force_n: f64,
 }
 
 /// The controller's mode (the `mode` field of [`ControllerState`]).
@@ -286,7 +300,8 @@ pub enum ControllerMode {
     Aborted = 5,
     /// The supervisor heartbeat was lost: motion stopped, waits for heartbeat and Reset.
     SupervisorLost = 6,
-    /// The arm reported a fault or stopped answering.
+    /// The arm reported a fault or stopped answering, or the gripper did (see
+    /// [`GripperState::fault_cause`]); waits for a Reset.
     Fault = 7,
 }
 
@@ -341,8 +356,130 @@ pub struct LoopStats {
     pub realtime_flags: u32,
 }
 
+/// Object detection of the gripper (the `object_status` field of [`GripperState`]): the raw
+/// `gOBJ` bits of the Robotiq-style status register.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[repr(u32)]
+pub enum GripperObjectStatus {
+    /// 0: jaws moving towards the requested opening.
+    Moving = 0,
+    /// 1: jaws stopped by contact while opening (an object inside the grip).
+    ContactOpening = 1,
+    /// 2: jaws stopped by contact while closing (an object grasped).
+    ContactClosing = 2,
+    /// 3: jaws at the requested opening, no object met (or the object was lost).
+    AtPosition = 3,
+}
+
+impl GripperObjectStatus {
+    pub fn from_raw(raw: u32) -> Option<Self> {
+        match raw {
+            0 => Some(Self::Moving),
+            1 => Some(Self::ContactOpening),
+            2 => Some(Self::ContactClosing),
+            3 => Some(Self::AtPosition),
+            _ => None,
+        }
+    }
+}
+
+/// Where the last `Gripper` request stands (the `request_state` field of [`GripperState`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[repr(u32)]
+pub enum GripperRequestState {
+    /// No `Gripper` request accepted since start.
+    None = 0,
+    /// `request_id` is executing: jaws commanded, not yet stopped.
+    Executing = 1,
+    /// `request_id` completed: the jaws stopped (see `object_status` for where).
+    Completed = 2,
+    /// `request_id` failed after it was accepted (gripper fault, timeout, command ignored);
+    /// the controller's `refused_request_id` / `refusal` name it and why.
+    Failed = 3,
+    /// `request_id` was cut short by a Stop request or a lost supervisor heartbeat (the jaws
+    /// were told to stop where they are).
+    Cancelled = 4,
+}
+
+impl GripperRequestState {
+    pub fn from_raw(raw: u32) -> Option<Self> {
+        match raw {
+            0 => Some(Self::None),
+            1 => Some(Self::Executing),
+            2 => Some(Self::Completed),
+            3 => Some(Self::Failed),
+            4 => Some(Self::Cancelled),
+            _ => None,
+        }
+    }
+}
+
+/// Why the controller latched a gripper fault (the `fault_cause` field of [`GripperState`]).
+/// Any cause but `None` puts the controller in mode `Fault` (arm stopped) until a Reset.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[repr(u32)]
+pub enum GripperFaultCause {
+    None = 0,
+    /// The gripper reported a major fault (`fault_code` ≥ 0x08).
+    Device = 1,
+    /// A transaction got no valid response after every retry.
+    NoResponse = 2,
+    /// The gripper answered with a Modbus exception.
+    Exception = 3,
+    /// The serial port failed.
+    Serial = 4,
+    /// A `Gripper` request's jaws did not stop within `gripper.move_timeout_ms`.
+    MoveTimeout = 5,
+    /// Activation did not complete within `gripper.activation_timeout_ms`.
+    ActivationTimeout = 6,
+}
+
+impl GripperFaultCause {
+    pub fn from_raw(raw: u32) -> Option<Self> {
+        match raw {
+            0 => Some(Self::None),
+            1 => Some(Self::Device),
+            2 => Some(Self::NoResponse),
+            3 => Some(Self::Exception),
+            4 => Some(Self::Serial),
+            5 => Some(Self::MoveTimeout),
+            6 => Some(Self::ActivationTimeout),
+            _ => None,
+        }
+    }
+}
+
+/// The gripper as the controller sees it (part of [`ControllerState`]).
+#[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
+#[repr(C)]
+#[type_name("markcell.v1.GripperState")]
+pub struct GripperState {
+    /// 1 = a gripper is configured; 0 = none (every other field is then 0).
+    pub present: u32,
+    /// 1 = activated, no fault: `Gripper` requests are accepted (while the arm holds still).
+    pub ready: u32,
+    /// A [`GripperObjectStatus`] as `u32` (the raw `gOBJ` bits of the last status read).
+    pub object_status: u32,
+    /// The gripper's own fault code (`gFLT`) of the last status read; 0 = none.
+    pub fault_code: u32,
+    /// A [`GripperFaultCause`] as `u32`: why the controller latched a gripper fault.
+    pub fault_cause: u32,
+    /// A [`GripperRequestState`] as `u32`, of `request_id`.
+    pub request_state: u32,
+    /// The last `Gripper` request accepted; 0 = none.
+    pub request_id: u64,
+    /// The jaw opening of the last status read, metres.
+    pub opening_m: f64,
+    /// The opening the gripper was last asked for (its echo of the request), metres.
+    pub requested_opening_m: f64,
+    /// Motor current of the last status read, amperes.
+    pub current_a: f64,
+    /// When the last status read was answered; 0 = never.
+    pub status_ns: u64,
+}
+
 /// Controller → everyone, every loop iteration.
-#[derive(Debug, Clone, Copy, ZeroCopySend)]
+#[derive(Debug, Clone, Copy, Default, ZeroCopySend)]
 #[repr(C)]
 #[type_name("markcell.v1.ControllerState")]
 pub struct ControllerState {
@@ -370,6 +507,11 @@ pub struct ControllerState {
     /// is meaningless).
     pub arm_report_ns: u64,
     pub stats: LoopStats,
+    /// The gripper (all zero when none is configured).
+    pub gripper: GripperState,
+    /// Cell time per wall time of the motion generator (`motion.time_scale`); 1 on a real
+    /// cell, > 1 only on a virtual one.
+    pub time_scale: f64,
 }
 
 /// Why an approach was aborted (the `cause` field of [`AbortEvent`]).
@@ -386,6 +528,8 @@ pub enum AbortCause {
     SupervisorLost = 4,
     /// The arm reported a fault or stopped sending feedback.
     ArmFault = 5,
+    /// The gripper faulted or stopped answering (see [`GripperState::fault_cause`]).
+    GripperFault = 6,
 }
 
 impl AbortCause {
@@ -396,6 +540,7 @@ impl AbortCause {
             3 => Some(Self::SensorSilent),
             4 => Some(Self::SupervisorLost),
             5 => Some(Self::ArmFault),
+            6 => Some(Self::GripperFault),
             _ => None,
         }
     }
@@ -481,7 +626,11 @@ mod tests {
         assert_eq!(size_of::<Stamp>(), 16);
         assert_eq!(size_of::<Pose>(), 56);
         assert_eq!(size_of::<Name>(), 36);
-        assert_eq!(size_of::<MotionRequest>(), 16 + 8 + 8 + 56 + 8 + 8 + 8);
+        assert_eq!(
+            size_of::<MotionRequest>(),
+            16 + 8 + 8 + 56 + 8 + 8 + 8 + 8 + 8
+        );
+        assert_eq!(size_of::<GripperState>(), 6 * 4 + 5 * 8);
         assert_eq!(size_of::<Heartbeat>(), 16 + 4 + 4 + 8);
         assert_eq!(size_of::<SensorReading>(), 24);
         assert_eq!(align_of::<ControllerState>(), 8);
@@ -492,6 +641,19 @@ mod tests {
     fn enums_reject_unknown_raw_values() {
         assert_eq!(MotionKind::from_raw(0), None);
         assert_eq!(MotionKind::from_raw(2), Some(MotionKind::Approach));
+        assert_eq!(MotionKind::from_raw(5), Some(MotionKind::Gripper));
+        assert_eq!(MotionKind::from_raw(6), None);
+        assert_eq!(AbortCause::from_raw(6), Some(AbortCause::GripperFault));
+        assert_eq!(
+            GripperObjectStatus::from_raw(2),
+            Some(GripperObjectStatus::ContactClosing)
+        );
+        assert_eq!(GripperObjectStatus::from_raw(4), None);
+        assert_eq!(GripperRequestState::from_raw(5), None);
+        assert_eq!(
+            GripperFaultCause::from_raw(2),
+            Some(GripperFaultCause::NoResponse)
+        );
         assert_eq!(ControllerMode::from_raw(99), None);
         assert_eq!(AbortCause::from_raw(3), Some(AbortCause::SensorSilent));
         assert_eq!(PixelFormat::from_raw(7), None);
