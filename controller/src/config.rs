@@ -4,6 +4,7 @@
 //! validates every field and converts to SI in [`Resolved`], which is all the loop sees.
 //! Unknown fields are errors, so a typo never silently falls back to a default.
 
+use drivers::protocol::gripper::{GripperConfig, GripperSpec};
 use serde::Deserialize;
 use std::path::Path;
 
@@ -190,6 +191,89 @@ impl Default for SafetySection {
     }
 }
 
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct MotionSection {
+    /// Cell time per wall time of the motion generator: each iteration advances the motion
+    /// by `period × time_scale` of cell time, so a virtual cell runs this many times faster
+    /// than real time while every motion keeps its profile in cell time. Safety timeouts stay
+    /// in wall time. 1 to 1000; above 1 only when both CAN buses are `virtual:` buses.
+    pub time_scale: f64,
+}
+
+impl Default for MotionSection {
+    fn default() -> Self {
+        Self { time_scale: 1.0 }
+    }
+}
+
+/// Gripper model: the ranges that map SI to the wire's bytes.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize, Default)]
+#[serde(rename_all = "kebab-case")]
+pub enum GripperModel {
+    /// 85 mm stroke, 20–150 mm/s, 20–235 N.
+    #[default]
+    #[serde(rename = "2f-85")]
+    TwoF85,
+    /// 140 mm stroke, 30–250 mm/s, 10–125 N.
+    #[serde(rename = "2f-140")]
+    TwoF140,
+}
+
+impl GripperModel {
+    pub fn spec(self) -> GripperSpec {
+        match self {
+            Self::TwoF85 => GripperSpec::TWO_F_85,
+            Self::TwoF140 => GripperSpec::TWO_F_140,
+        }
+    }
+}
+
+/// The Robotiq-style Modbus RTU gripper on a serial line (`serial_port = ""`: none).
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct GripperSection {
+    /// Serial device of the gripper, e.g. `/dev/ttyUSB1`; empty = no gripper.
+    pub serial_port: String,
+    pub baud: u32,
+    /// Modbus unit address, 1–247.
+    pub unit: u8,
+    pub model: GripperModel,
+    /// How long to wait for a response before resending a request.
+    pub response_timeout_ms: f64,
+    /// Resends of an unanswered request before the gripper counts as not answering.
+    pub retries: u8,
+    /// Period of the status reads.
+    pub status_period_ms: f64,
+    /// Activation (at start, and after a Reset of a gripper fault) must complete within this.
+    pub activation_timeout_ms: f64,
+    /// A Gripper request's jaws must stop within this.
+    pub move_timeout_ms: f64,
+    /// Jaw speed of a Gripper request that asks for 0.
+    pub default_speed_mm_s: f64,
+    /// Grip force of a Gripper request that asks for 0.
+    pub default_force_n: f64,
+}
+
+impl Default for GripperSection {
+    fn default() -> Self {
+        let d = GripperConfig::default();
+        Self {
+            serial_port: String::new(),
+            baud: d.baud,
+            unit: d.unit,
+            model: GripperModel::TwoF85,
+            response_timeout_ms: d.response_timeout_ns as f64 / 1e6,
+            retries: d.retries,
+            status_period_ms: d.status_period_ns as f64 / 1e6,
+            activation_timeout_ms: 10_000.0,
+            move_timeout_ms: 10_000.0,
+            default_speed_mm_s: 50.0,
+            default_force_n: 50.0,
+        }
+    }
+}
+
 /// The file as written.
 #[derive(Debug, Clone, Default, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -201,6 +285,20 @@ pub struct ControllerConfig {
     pub arm: ArmSection,
     pub limits: LimitsSection,
     pub safety: SafetySection,
+    pub motion: MotionSection,
+    pub gripper: GripperSection,
+}
+
+/// Validated gripper settings (SI).
+#[derive(Debug, Clone)]
+pub struct GripperResolved {
+    pub serial_port: String,
+    /// What the driver needs: unit, baud, ranges, response timeout, retries, status period.
+    pub driver: GripperConfig,
+    pub activation_timeout_ns: u64,
+    pub move_timeout_ns: u64,
+    pub default_speed_m_s: f64,
+    pub default_force_n: f64,
 }
 
 /// Validated, SI configuration.
@@ -235,6 +333,15 @@ pub struct Resolved {
     pub workspace_max_m: [f64; 3],
     pub max_trip_distance_m: f64,
     pub heartbeat_timeout_ns: u64,
+    /// Cell time per wall time of the motion generator (1 on a real cell).
+    pub time_scale: f64,
+    /// `None`: no gripper configured.
+    pub gripper: Option<GripperResolved>,
+}
+
+/// Whether a bus name is a shared-memory virtual bus (`virtual:<name>`).
+pub fn is_virtual_bus(name: &str) -> bool {
+    name.starts_with("virtual:")
 }
 
 fn positive(field: &'static str, v: f64, max: f64) -> Result<f64, ConfigError> {
@@ -367,6 +474,29 @@ impl ControllerConfig {
                 ));
             }
         }
+        let time_scale = self.motion.time_scale;
+        if !time_scale.is_finite() || !(1.0..=1000.0).contains(&time_scale) {
+            return Err(invalid(
+                "motion.time_scale",
+                format!("{time_scale} is not in [1, 1000]"),
+            ));
+        }
+        if time_scale > 1.0 {
+            let virtual_sensors =
+                s.transport == SensorTransport::Can && is_virtual_bus(&self.bus.sensor_bus);
+            if !virtual_sensors || !is_virtual_bus(&self.bus.arm_bus) {
+                return Err(invalid(
+                    "motion.time_scale",
+                    format!(
+                        "{time_scale} > 1 runs motions faster than real time: allowed only on a \
+                         virtual cell (bus.sensor_bus and bus.arm_bus both `virtual:...`, CAN \
+                         sensors); sensor bus {:?} ({:?}), arm bus {:?}",
+                        self.bus.sensor_bus, s.transport, self.bus.arm_bus
+                    ),
+                ));
+            }
+        }
+        let gripper = self.gripper.resolve()?;
         Ok(Resolved {
             period_ns: (1e9 / rate).round() as u64,
             wait: self.loop_.wait,
@@ -414,7 +544,84 @@ impl ControllerConfig {
                 "safety.supervisor_heartbeat_timeout_ms",
                 self.safety.supervisor_heartbeat_timeout_ms,
             )?,
+            time_scale,
+            gripper,
         })
+    }
+}
+
+impl GripperSection {
+    /// `None` when no serial port is configured.
+    pub fn resolve(&self) -> Result<Option<GripperResolved>, ConfigError> {
+        if self.serial_port.is_empty() {
+            return Ok(None);
+        }
+        if self.serial_port.len() > 256 || self.serial_port.contains('\0') {
+            return Err(invalid(
+                "gripper.serial_port",
+                format!("{:?} is not a device path", self.serial_port),
+            ));
+        }
+        if !(1_200..=4_000_000).contains(&self.baud) {
+            return Err(invalid(
+                "gripper.baud",
+                format!("{} is not in 1200..=4000000", self.baud),
+            ));
+        }
+        if !(1..=247).contains(&self.unit) {
+            return Err(invalid(
+                "gripper.unit",
+                format!("{} is not a Modbus unit address (1..=247)", self.unit),
+            ));
+        }
+        if self.retries > 10 {
+            return Err(invalid(
+                "gripper.retries",
+                format!("{} is not in 0..=10", self.retries),
+            ));
+        }
+        let spec = self.model.spec();
+        let response_timeout_ns =
+            ms_to_ns("gripper.response_timeout_ms", self.response_timeout_ms)?;
+        let status_period_ns = ms_to_ns("gripper.status_period_ms", self.status_period_ms)?;
+        let speed = self.default_speed_mm_s;
+        let (lo, hi) = (
+            f64::from(spec.min_speed_m_s) * 1e3,
+            f64::from(spec.max_speed_m_s) * 1e3,
+        );
+        if !speed.is_finite() || speed < lo - 1e-9 || speed > hi + 1e-9 {
+            return Err(invalid(
+                "gripper.default_speed_mm_s",
+                format!("{speed} is outside the model's {lo:.0}–{hi:.0} mm/s"),
+            ));
+        }
+        let force = self.default_force_n;
+        let (lo, hi) = (f64::from(spec.min_force_n), f64::from(spec.max_force_n));
+        if !force.is_finite() || force < lo || force > hi {
+            return Err(invalid(
+                "gripper.default_force_n",
+                format!("{force} is outside the model's {lo:.0}–{hi:.0} N"),
+            ));
+        }
+        Ok(Some(GripperResolved {
+            serial_port: self.serial_port.clone(),
+            driver: GripperConfig {
+                unit: self.unit,
+                baud: self.baud,
+                spec,
+                response_timeout_ns,
+                retries: self.retries,
+                status_period_ns,
+            },
+            activation_timeout_ns: ms_to_ns(
+                "gripper.activation_timeout_ms",
+                self.activation_timeout_ms,
+            )?,
+            move_timeout_ns: ms_to_ns("gripper.move_timeout_ms", self.move_timeout_ms)?,
+            default_speed_m_s: (speed * 1e-3)
+                .clamp(f64::from(spec.min_speed_m_s), f64::from(spec.max_speed_m_s)),
+            default_force_n: force,
+        }))
     }
 }
 
@@ -461,5 +668,99 @@ mod tests {
         assert!(c.resolve().unwrap_err().to_string().contains("serial_port"));
         let c = ControllerConfig::parse("[limits]\nmax_speed_mm_s = nan\n", "t").unwrap();
         assert!(c.resolve().is_err());
+    }
+
+    fn resolve_err(text: &str) -> String {
+        ControllerConfig::parse(text, "t")
+            .unwrap()
+            .resolve()
+            .unwrap_err()
+            .to_string()
+    }
+
+    #[test]
+    fn time_scale_is_bounded_and_refused_on_a_real_bus() {
+        let r = ControllerConfig::default().resolve().unwrap();
+        assert_eq!(r.time_scale, 1.0);
+        // The defaults are virtual buses: a scaled virtual cell is fine.
+        let c = ControllerConfig::parse("[motion]\ntime_scale = 20\n", "t").unwrap();
+        assert_eq!(c.resolve().unwrap().time_scale, 20.0);
+        for bad in ["0.5", "1001", "nan", "inf", "-3"] {
+            let err = resolve_err(&format!("[motion]\ntime_scale = {bad}\n"));
+            assert!(err.contains("motion.time_scale"), "{bad}: {err}");
+        }
+        // A real arm, a real sensor bus, or serial sensors: never scaled.
+        for bus in [
+            "[bus]\narm_bus = \"can0\"\n",
+            "[bus]\nsensor_bus = \"vcan0\"\n",
+            "[sensors]\ntransport = \"serial\"\nserial_port = \"/dev/ttyUSB0\"\n",
+        ] {
+            let err = resolve_err(&format!("{bus}[motion]\ntime_scale = 2\n"));
+            assert!(
+                err.contains("motion.time_scale") && err.contains("virtual"),
+                "{bus}: {err}"
+            );
+            // Unscaled, the same buses are fine.
+            assert!(ControllerConfig::parse(bus, "t").unwrap().resolve().is_ok());
+        }
+        let err = ControllerConfig::parse("[motion]\ntime_scal = 2\n", "t").unwrap_err();
+        assert!(err.to_string().contains("time_scal"), "{err}");
+    }
+
+    #[test]
+    fn gripper_section_resolves_and_errors_name_the_field() {
+        assert!(
+            ControllerConfig::default()
+                .resolve()
+                .unwrap()
+                .gripper
+                .is_none()
+        );
+        let c = ControllerConfig::parse(
+            "[gripper]\nserial_port = \"/dev/ttyUSB1\"\nunit = 3\nmodel = \"2f-140\"\nmove_timeout_ms = 4000\n",
+            "t",
+        )
+        .unwrap();
+        let g = c.resolve().unwrap().gripper.unwrap();
+        assert_eq!(g.serial_port, "/dev/ttyUSB1");
+        assert_eq!(g.driver.unit, 3);
+        assert_eq!(g.driver.spec, GripperSpec::TWO_F_140);
+        assert_eq!(g.move_timeout_ns, 4_000_000_000);
+        assert_eq!(g.driver.response_timeout_ns, 50_000_000);
+        // Errors only count with a port: an empty port is "no gripper".
+        assert!(
+            ControllerConfig::parse("[gripper]\nunit = 0\n", "t")
+                .unwrap()
+                .resolve()
+                .unwrap()
+                .gripper
+                .is_none()
+        );
+        let port = "[gripper]\nserial_port = \"/dev/ttyUSB1\"\n";
+        for (line, field) in [
+            ("unit = 0", "gripper.unit"),
+            ("unit = 248", "gripper.unit"),
+            ("baud = 0", "gripper.baud"),
+            ("retries = 11", "gripper.retries"),
+            ("response_timeout_ms = 0", "gripper.response_timeout_ms"),
+            ("status_period_ms = -1", "gripper.status_period_ms"),
+            (
+                "activation_timeout_ms = nan",
+                "gripper.activation_timeout_ms",
+            ),
+            ("move_timeout_ms = 0", "gripper.move_timeout_ms"),
+            ("default_speed_mm_s = 5", "gripper.default_speed_mm_s"),
+            ("default_speed_mm_s = 151", "gripper.default_speed_mm_s"),
+            ("default_force_n = 300", "gripper.default_force_n"),
+        ] {
+            let err = resolve_err(&format!("{port}{line}\n"));
+            assert!(err.contains(field), "{line}: {err}");
+        }
+        for bad in ["model = \"2f-99\"", "speed = 3", "unit = \"nine\""] {
+            let err = ControllerConfig::parse(&format!("{port}{bad}\n"), "t").unwrap_err();
+            assert!(matches!(err, ConfigError::Parse { .. }), "{bad}: {err}");
+        }
+        let err = ControllerConfig::parse(&format!("{port}speed = 3\n"), "t").unwrap_err();
+        assert!(err.to_string().contains("speed"), "{err}");
     }
 }

@@ -9,21 +9,45 @@
 //! * a lost supervisor heartbeat stops any motion; no motion is accepted without one;
 //! * missing arm feedback or an arm fault during motion stops the arm;
 //! * a malformed or out-of-workspace request is refused with a reason;
-//! * the controller starts in `Holding` with the arm told to halt.
+//! * the controller starts in `Holding` with the arm told to halt (and a configured gripper
+//!   told to activate);
+//! * a gripper that stops answering, reports a major fault, does not finish activating or
+//!   does not stop its jaws in time latches mode `Fault`: an arm motion is aborted with a
+//!   quick-stop (`AbortCause::GripperFault`), a holding arm leaves streaming mode, a running
+//!   Gripper request fails with the reason, and nothing moves until a Reset (which
+//!   re-activates the gripper).
+//!
+//! Time: `now_ns` is wall time (`CLOCK_MONOTONIC`) and every timeout is in wall time; only
+//! the motion generator advances in cell time, `dt × time_scale` per tick (1 on a real cell).
 
-use crate::config::Resolved;
+use crate::config::{GripperResolved, Resolved};
 use crate::geometry::{from_isometry, to_isometry};
 use crate::motion::{Segment, SegmentLimits, SegmentStatus};
 use drivers::protocol::arm_can::{ArmReport, ArmState, ControlCommand, StopReason};
+use drivers::protocol::gripper::{GripperError, GripperFault, GripperStatus, ObjectStatus};
 use drivers::protocol::proximity::{ProximityReading, SensorStatus};
 use nalgebra::Isometry3;
 use shm_schema::{
-    AbortCause, AbortEvent, ControllerMode, MAX_SENSORS, MotionKind, MotionRequest, Pose, Reason,
-    SensorReading, Stamp,
+    AbortCause, AbortEvent, ControllerMode, GripperFaultCause, GripperRequestState, GripperState,
+    MAX_SENSORS, MotionKind, MotionRequest, Pose, Reason, SensorReading, Stamp,
 };
 
 /// Marker for "no sensor involved" in an abort.
 pub const NO_SENSOR: u32 = u32::MAX;
+
+/// A command for the gripper driver (SI, already validated against the model's ranges).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum GripperCommand {
+    /// Reset, then activate (the family opens its jaws fully while activating).
+    Activate,
+    MoveTo {
+        opening_m: f32,
+        speed_m_s: f32,
+        force_n: f32,
+    },
+    /// Stop the jaws where they are.
+    Stop,
+}
 
 /// What the loop must send after a call into the core.
 #[derive(Debug, Clone, Copy, Default)]
@@ -33,6 +57,8 @@ pub struct Outbox {
     pub control: Option<ControlCommand>,
     pub setpoint: Option<Pose>,
     pub abort: Option<AbortEvent>,
+    /// Hand to the gripper driver.
+    pub gripper: Option<GripperCommand>,
     /// A request finished or was refused: wake the supervisor.
     pub request_done: bool,
 }
@@ -43,7 +69,52 @@ impl Outbox {
             && self.control.is_none()
             && self.setpoint.is_none()
             && self.abort.is_none()
+            && self.gripper.is_none()
             && !self.request_done
+    }
+}
+
+/// A Gripper request being executed.
+#[derive(Debug, Clone, Copy)]
+struct GripperMove {
+    request_id: u64,
+    /// The opening asked for, as the wire will carry it (rounded to a count).
+    opening_m: f32,
+    started_ns: u64,
+}
+
+/// What the core knows of the gripper.
+#[derive(Debug, Clone, Copy)]
+struct GripperSlot {
+    /// The driver says activation completed (a status read after it, no major fault).
+    driver_ready: bool,
+    /// An activation was queued and has not completed yet.
+    activating: bool,
+    /// When the activation's deadline started (the first tick after it was queued).
+    activation_started_ns: Option<u64>,
+    status: Option<GripperStatus>,
+    fault_cause: GripperFaultCause,
+    executing: Option<GripperMove>,
+    request_id: u64,
+    request_state: GripperRequestState,
+}
+
+impl GripperSlot {
+    fn new() -> Self {
+        Self {
+            driver_ready: false,
+            activating: true,
+            activation_started_ns: None,
+            status: None,
+            fault_cause: GripperFaultCause::None,
+            executing: None,
+            request_id: 0,
+            request_state: GripperRequestState::None,
+        }
+    }
+
+    fn ready(&self) -> bool {
+        self.driver_ready && !self.activating && self.fault_cause == GripperFaultCause::None
     }
 }
 
@@ -81,6 +152,8 @@ pub struct ControllerCore {
     refused_request_id: u64,
     refusal: Reason,
     aborts: u64,
+    /// `None` when no gripper is configured.
+    gripper: Option<GripperSlot>,
     outbox: Outbox,
 }
 
@@ -92,8 +165,10 @@ fn refusal(text: core::fmt::Arguments<'_>) -> Reason {
 }
 
 impl ControllerCore {
-    /// A controller that comes up stopped: mode `Holding`, a halt queued for the arm.
+    /// A controller that comes up stopped: mode `Holding`, a halt queued for the arm, and an
+    /// activation queued for the gripper if one is configured.
     pub fn new(cfg: Resolved) -> Self {
+        let gripper = cfg.gripper.is_some().then(GripperSlot::new);
         Self {
             cfg,
             mode: ControllerMode::Holding,
@@ -110,8 +185,10 @@ impl ControllerCore {
             refused_request_id: 0,
             refusal: Reason::EMPTY,
             aborts: 0,
+            gripper,
             outbox: Outbox {
                 control: Some(ControlCommand::Halt),
+                gripper: gripper.map(|_| GripperCommand::Activate),
                 ..Outbox::default()
             },
         }
@@ -220,6 +297,7 @@ impl ControllerCore {
         match kind {
             MotionKind::Stop => {
                 self.active_request_id = req.request_id;
+                self.cancel_gripper_move();
                 if let Some(m) = self.motion.as_mut() {
                     m.segment.brake(self.cfg.stop_decel_m_s2);
                     self.mode = ControllerMode::Stopping;
@@ -239,6 +317,24 @@ impl ControllerCore {
                 if self.arm_state == Some(ArmState::Stopping) {
                     return Err(refusal(format_args!("arm still decelerating")));
                 }
+                if let Some(g) = self.gripper.as_ref()
+                    && let Some(e) = g.executing
+                {
+                    return Err(refusal(format_args!(
+                        "gripper request {} is executing: stop first",
+                        e.request_id
+                    )));
+                }
+                if let Some(g) = self.gripper.as_mut()
+                    && g.fault_cause != GripperFaultCause::None
+                {
+                    // A gripper fault needs the family's reset + activation; the jaws open.
+                    g.fault_cause = GripperFaultCause::None;
+                    g.driver_ready = false;
+                    g.activating = true;
+                    g.activation_started_ns = None;
+                    self.outbox.gripper = Some(GripperCommand::Activate);
+                }
                 if self.arm_state == Some(ArmState::Fault) {
                     self.outbox.control = Some(ControlCommand::ResetFault);
                 }
@@ -252,7 +348,64 @@ impl ControllerCore {
                 Ok(())
             }
             MotionKind::MoveTo | MotionKind::Approach => self.start_motion(req, kind, now_ns),
+            MotionKind::Gripper => self.start_gripper(req, now_ns),
         }
+    }
+
+    fn start_gripper(&mut self, req: &MotionRequest, now_ns: u64) -> Result<(), Reason> {
+        let (Some(g), Some(gcfg)) = (self.gripper, self.cfg.gripper.as_ref()) else {
+            return Err(refusal(format_args!(
+                "no gripper configured (gripper.serial_port)"
+            )));
+        };
+        if !self.heartbeat_alive(now_ns) {
+            return Err(refusal(format_args!("no supervisor heartbeat")));
+        }
+        if self.mode != ControllerMode::Holding || self.is_moving() {
+            return Err(refusal(format_args!(
+                "the arm must hold still for the gripper: mode {:?}",
+                self.mode
+            )));
+        }
+        if let Some(e) = g.executing {
+            return Err(refusal(format_args!(
+                "gripper request {} is still executing",
+                e.request_id
+            )));
+        }
+        if g.activating {
+            return Err(refusal(format_args!(
+                "gripper not ready: activation in progress"
+            )));
+        }
+        if !g.ready() {
+            return Err(refusal(format_args!(
+                "gripper not ready (not activated or faulted)"
+            )));
+        }
+        let (opening_m, speed_m_s, force_n) = gripper_values(req, gcfg)?;
+        let spec = gcfg.driver.spec;
+        // What the wire will carry, for matching the gripper's echo of the request.
+        let wire_opening_m = spec
+            .opening_to_raw(opening_m)
+            .map(|raw| spec.opening_from_raw(raw))
+            .unwrap_or(opening_m);
+        self.outbox.gripper = Some(GripperCommand::MoveTo {
+            opening_m,
+            speed_m_s,
+            force_n,
+        });
+        if let Some(slot) = self.gripper.as_mut() {
+            slot.executing = Some(GripperMove {
+                request_id: req.request_id,
+                opening_m: wire_opening_m,
+                started_ns: now_ns,
+            });
+            slot.request_id = req.request_id;
+            slot.request_state = GripperRequestState::Executing;
+        }
+        self.active_request_id = req.request_id;
+        Ok(())
     }
 
     fn start_motion(
@@ -269,6 +422,14 @@ impl ControllerCore {
         }
         if !self.heartbeat_alive(now_ns) {
             return Err(refusal(format_args!("no supervisor heartbeat")));
+        }
+        if let Some(g) = self.gripper.as_ref()
+            && let Some(e) = g.executing
+        {
+            return Err(refusal(format_args!(
+                "gripper request {} is still executing",
+                e.request_id
+            )));
         }
         let Some(measured) = self.measured else {
             return Err(refusal(format_args!("no arm feedback yet")));
@@ -405,11 +566,184 @@ impl ControllerCore {
         Ok(())
     }
 
+    // ---- the gripper --------------------------------------------------------------------
+
+    /// A status read of the gripper was answered. `driver_ready` is the driver's
+    /// [`drivers::protocol::gripper::Gripper::is_ready`]; `settled` says the read was issued
+    /// after the last command was acknowledged (so it shows that command's effect).
+    pub fn on_gripper_status(
+        &mut self,
+        status: &GripperStatus,
+        driver_ready: bool,
+        settled: bool,
+        now_ns: u64,
+    ) {
+        let Some(g) = self.gripper.as_mut() else {
+            return;
+        };
+        g.status = Some(*status);
+        g.driver_ready = driver_ready;
+        if g.activating {
+            // Reads issued during an activation still show the state before it (a major
+            // fault included); the activation deadline covers a gripper that never gets ready.
+            if driver_ready {
+                g.activating = false;
+                g.activation_started_ns = None;
+            }
+            return;
+        }
+        if status.fault.is_major() {
+            return self.gripper_fault(
+                GripperFaultCause::Device,
+                refusal(format_args!("gripper {}", status.fault)),
+                now_ns,
+            );
+        }
+        let Some(e) = g.executing else {
+            return;
+        };
+        if !settled || status.object == ObjectStatus::Moving {
+            return;
+        }
+        if matches!(
+            status.fault,
+            GripperFault::ActivationIncomplete | GripperFault::NotActivated
+        ) {
+            // The gripper ignored the command: it lost its activation (power cycle?).
+            g.driver_ready = false;
+            return self.fail_gripper_move(refusal(format_args!(
+                "gripper ignored the move: {}",
+                status.fault
+            )));
+        }
+        let spec = self
+            .cfg
+            .gripper
+            .as_ref()
+            .map_or(drivers::protocol::gripper::GripperSpec::TWO_F_85, |c| {
+                c.driver.spec
+            });
+        let half_count = spec.stroke_m / 510.0;
+        if (status.requested_opening_m - e.opening_m).abs() > half_count {
+            // Not (yet) this request's status.
+            return;
+        }
+        g.executing = None;
+        g.request_state = GripperRequestState::Completed;
+        self.completed_request_id = e.request_id;
+        self.outbox.request_done = true;
+    }
+
+    /// The gripper driver reported an error: a command it refused (the running request
+    /// fails), or a transaction that failed (a fault: see [`Self::gripper_fault`]).
+    pub fn on_gripper_error(&mut self, error: &GripperError, now_ns: u64) {
+        if self.gripper.is_none() {
+            return;
+        }
+        let reason = refusal(format_args!("{error}"));
+        let cause = match error {
+            GripperError::OutOfRange { .. }
+            | GripperError::NotActivated { .. }
+            | GripperError::Busy { .. } => return self.fail_gripper_move(reason),
+            GripperError::Timeout { .. } => GripperFaultCause::NoResponse,
+            GripperError::Exception { .. } => GripperFaultCause::Exception,
+            GripperError::Serial { .. } | GripperError::Encode { .. } | GripperError::Config(_) => {
+                GripperFaultCause::Serial
+            }
+        };
+        self.gripper_fault(cause, reason, now_ns);
+    }
+
+    /// Ends the running Gripper request as failed (refused after acceptance, with `reason`).
+    fn fail_gripper_move(&mut self, reason: Reason) {
+        let Some(g) = self.gripper.as_mut() else {
+            return;
+        };
+        let Some(e) = g.executing.take() else {
+            return;
+        };
+        g.request_state = GripperRequestState::Failed;
+        self.refused_request_id = e.request_id;
+        self.refusal = reason;
+        self.outbox.request_done = true;
+    }
+
+    /// A Stop request or a lost heartbeat: stop the jaws, the running request is cancelled.
+    fn cancel_gripper_move(&mut self) {
+        let Some(g) = self.gripper.as_mut() else {
+            return;
+        };
+        if g.executing.take().is_some() {
+            g.request_state = GripperRequestState::Cancelled;
+            self.outbox.gripper = Some(GripperCommand::Stop);
+            self.outbox.request_done = true;
+        }
+    }
+
+    /// Latches a gripper fault (fail safe): mode `Fault`, the arm stopped (a motion aborted
+    /// with a quick-stop, a holding arm out of streaming), a running Gripper request failed.
+    /// Nothing moves until a Reset, which re-activates the gripper.
+    fn gripper_fault(&mut self, cause: GripperFaultCause, reason: Reason, now_ns: u64) {
+        let Some(g) = self.gripper.as_mut() else {
+            return;
+        };
+        if g.fault_cause != GripperFaultCause::None {
+            return;
+        }
+        g.fault_cause = cause;
+        g.activating = false;
+        g.activation_started_ns = None;
+        if cause == GripperFaultCause::MoveTimeout {
+            self.outbox.gripper = Some(GripperCommand::Stop);
+        }
+        self.fail_gripper_move(reason);
+        if self.is_moving() {
+            self.abort(AbortCause::GripperFault, NO_SENSOR, f64::NAN, now_ns);
+        } else if self.arm_streaming_requested {
+            self.outbox.control = Some(ControlCommand::Halt);
+            self.arm_streaming_requested = false;
+        }
+        self.mode = ControllerMode::Fault;
+    }
+
+    fn check_gripper_timeouts(&mut self, now_ns: u64) {
+        let (Some(g), Some(gcfg)) = (self.gripper.as_mut(), self.cfg.gripper.as_ref()) else {
+            return;
+        };
+        if g.activating {
+            let started = *g.activation_started_ns.get_or_insert(now_ns);
+            if now_ns.saturating_sub(started) > gcfg.activation_timeout_ns {
+                let ms = gcfg.activation_timeout_ns / 1_000_000;
+                return self.gripper_fault(
+                    GripperFaultCause::ActivationTimeout,
+                    refusal(format_args!(
+                        "gripper activation did not complete within {ms} ms"
+                    )),
+                    now_ns,
+                );
+            }
+        }
+        if let Some(e) = g.executing
+            && now_ns.saturating_sub(e.started_ns) > gcfg.move_timeout_ns
+        {
+            let ms = gcfg.move_timeout_ns / 1_000_000;
+            self.gripper_fault(
+                GripperFaultCause::MoveTimeout,
+                refusal(format_args!(
+                    "gripper jaws did not stop within {ms} ms (gripper.move_timeout_ms)"
+                )),
+                now_ns,
+            );
+        }
+    }
+
     // ---- the cyclic update -------------------------------------------------------------
 
-    /// Checks every watchdog, then advances the motion by `dt_s`, queuing the setpoint.
+    /// Checks every watchdog (wall time), then advances the motion by `dt_s × time_scale` of
+    /// cell time (`dt_s` is the wall time since the last tick), queuing the setpoint.
     pub fn tick(&mut self, now_ns: u64, dt_s: f64) {
         self.check_watchdogs(now_ns);
+        self.check_gripper_timeouts(now_ns);
         let Some(mut m) = self.motion else {
             // Holding while the arm streams: keep sending the held pose, as external-control
             // interfaces expect a setpoint every cycle (their watchdog faults otherwise).
@@ -418,7 +752,7 @@ impl ControllerCore {
             }
             return;
         };
-        let status = m.segment.step(dt_s);
+        let status = m.segment.step(dt_s * self.cfg.time_scale);
         self.commanded = m.segment.pose();
         self.outbox.setpoint = Some(from_isometry(&self.commanded));
         match status {
@@ -447,6 +781,8 @@ impl ControllerCore {
                 self.outbox.control = Some(ControlCommand::Halt);
                 self.arm_streaming_requested = false;
             }
+            // Nobody watches the jaws either: stop them where they are.
+            self.cancel_gripper_move();
             if self.mode != ControllerMode::Fault {
                 self.mode = ControllerMode::SupervisorLost;
             }
@@ -483,7 +819,7 @@ impl ControllerCore {
             AbortCause::Proximity => StopReason::ProximityTrip,
             AbortCause::SensorFault | AbortCause::SensorSilent => StopReason::SensorFault,
             AbortCause::SupervisorLost => StopReason::SupervisorLost,
-            AbortCause::ArmFault => StopReason::Requested,
+            AbortCause::ArmFault | AbortCause::GripperFault => StopReason::Requested,
         });
         // A quick-stop overrides any setpoint or control queued in the same call.
         self.outbox.setpoint = None;
@@ -536,5 +872,43 @@ impl ControllerCore {
         state.aborts = self.aborts;
         state.supervisor_heartbeat_ns = self.heartbeat_ns.unwrap_or(0);
         state.arm_report_ns = self.arm_report_ns.unwrap_or(0);
+        state.time_scale = self.cfg.time_scale;
+        state.gripper = match self.gripper {
+            None => GripperState::default(),
+            Some(g) => {
+                let status = g.status;
+                GripperState {
+                    present: 1,
+                    ready: g.ready() as u32,
+                    object_status: status.map_or(0, |s| s.object.raw() as u32),
+                    fault_code: status.map_or(0, |s| s.fault.raw() as u32),
+                    fault_cause: g.fault_cause as u32,
+                    request_state: g.request_state as u32,
+                    request_id: g.request_id,
+                    opening_m: status.map_or(0.0, |s| s.opening_m as f64),
+                    requested_opening_m: status.map_or(0.0, |s| s.requested_opening_m as f64),
+                    current_a: status.map_or(0.0, |s| s.current_a as f64),
+                    status_ns: status.map_or(0, |s| s.received_ns),
+                }
+            }
+        };
     }
+}
+
+/// The values of a Gripper request checked against the model's ranges (0 speed or force =
+/// the configured default), as the driver takes them.
+fn gripper_values(req: &MotionRequest, cfg: &GripperResolved) -> Result<(f32, f32, f32), Reason> {
+    let spec = cfg.driver.spec;
+    let pick = |v: f64, default: f64| -> f32 {
+        let chosen = if v == 0.0 { default } else { v };
+        chosen as f32
+    };
+    let opening = req.jaw_opening_m as f32;
+    let speed = pick(req.speed_m_s, cfg.default_speed_m_s);
+    let force = pick(req.grip_force_n, cfg.default_force_n);
+    spec.opening_to_raw(opening)
+        .and_then(|_| spec.speed_to_raw(speed))
+        .and_then(|_| spec.force_to_raw(force))
+        .map_err(|e| refusal(format_args!("gripper: {e}")))?;
+    Ok((opening, speed, force))
 }

@@ -2,7 +2,10 @@
 //!
 //! Each iteration drains every frame from the buses and the serial line, every heartbeat and
 //! motion request, runs [`ControllerCore::tick`], sends what the core queued, and publishes
-//! the state. Between iterations, with [`WaitStrategy::SpinPoll`], it keeps draining the
+//! the state. The gripper (optional, Modbus RTU on its own serial line) is polled once per
+//! iteration: its driver moves bytes, matches responses and reports statuses and errors to
+//! the core, and takes the commands the core queued. Between iterations, with
+//! [`WaitStrategy::SpinPoll`], it keeps draining the
 //! sensor inputs, so a trip is turned into a quick-stop within microseconds: that is the
 //! sensor-abort path ([`HardLoop::poll_sensors`]).
 //!
@@ -12,10 +15,11 @@
 
 use crate::clock::Clock;
 use crate::config::{Resolved, WaitStrategy};
-use crate::core::{ControllerCore, Outbox};
+use crate::core::{ControllerCore, GripperCommand, Outbox};
 use crate::stats::LoopStatistics;
 use drivers::can::{CanBus, CanFrame};
 use drivers::protocol::arm_can::{ArmCanLayout, ArmReportDecoder, StopReason};
+use drivers::protocol::gripper::Gripper;
 use drivers::protocol::proximity_can::ProximityCanLayout;
 use drivers::protocol::proximity_serial::SerialFrameDecoder;
 use drivers::serial::SerialLink;
@@ -45,6 +49,8 @@ pub enum LoopError {
     Can(#[from] drivers::can::CanError),
     #[error(transparent)]
     Serial(#[from] drivers::serial::SerialError),
+    #[error(transparent)]
+    Gripper(#[from] drivers::protocol::gripper::GripperError),
     #[error("configuration: {0}")]
     Config(String),
 }
@@ -99,6 +105,10 @@ pub struct HardLoop<B: CanBus, S: SerialLink> {
     arm_decoder: ArmReportDecoder,
     serial_decoder: SerialFrameDecoder,
     serial_buf: [u8; 64],
+    /// The gripper's driver, on its own serial line.
+    gripper: Option<Gripper<S>>,
+    /// A gripper command was handed to the driver and not yet acknowledged (or failed).
+    gripper_command_outstanding: bool,
     pending_quick_stop: Option<StopReason>,
     quick_stop_seq: u8,
     control_seq: u8,
@@ -113,10 +123,13 @@ pub struct HardLoop<B: CanBus, S: SerialLink> {
 
 impl<B: CanBus, S: SerialLink> HardLoop<B, S> {
     /// Builds the loop; `arm_bus = None` means the arm is on the sensor CAN bus.
+    /// `gripper_link` is the gripper's serial line: required when `cfg.gripper` is set,
+    /// refused otherwise.
     pub fn new(
         cfg: Resolved,
         sensors: SensorInputs<B, S>,
         arm_bus: Option<B>,
+        gripper_link: Option<S>,
         ports: ControllerPorts,
         realtime_flags: u32,
         now_ns: u64,
@@ -124,6 +137,21 @@ impl<B: CanBus, S: SerialLink> HardLoop<B, S> {
         if arm_bus.is_none() && sensors.can.is_none() {
             return Err(LoopError::Config("no CAN bus for the arm".into()));
         }
+        let gripper = match (cfg.gripper.as_ref(), gripper_link) {
+            (Some(g), Some(link)) => Some(Gripper::new(link, g.driver)?),
+            (None, None) => None,
+            (Some(g), None) => {
+                return Err(LoopError::Config(format!(
+                    "gripper configured on {:?} but no serial line given",
+                    g.serial_port
+                )));
+            }
+            (None, Some(_)) => {
+                return Err(LoopError::Config(
+                    "a gripper serial line given but no [gripper] configured".into(),
+                ));
+            }
+        };
         let proximity = ProximityCanLayout {
             base_id: cfg.sensor_can_base_id,
             count: cfg.sensor_count,
@@ -148,6 +176,8 @@ impl<B: CanBus, S: SerialLink> HardLoop<B, S> {
             arm_decoder: ArmReportDecoder::new(arm_layout),
             serial_decoder: SerialFrameDecoder::new(),
             serial_buf: [0; 64],
+            gripper,
+            gripper_command_outstanding: false,
             pending_quick_stop: None,
             quick_stop_seq: 0,
             control_seq: 0,
@@ -259,6 +289,7 @@ impl<B: CanBus, S: SerialLink> HardLoop<B, S> {
         self.drain_can(true, clock);
         self.drain_serial(clock);
         self.drain_supervisor(clock);
+        self.poll_gripper(clock);
         let dt_s = (now_ns.saturating_sub(self.last_tick_ns)) as f64 * 1e-9;
         self.last_tick_ns = now_ns;
         let dt_s = dt_s.clamp(0.0, 4.0 * self.core.config().period_ns as f64 * 1e-9);
@@ -277,6 +308,50 @@ impl<B: CanBus, S: SerialLink> HardLoop<B, S> {
             self.io.publish_errors += 1;
         }
         self.poll_sensors(clock);
+    }
+
+    /// One poll of the gripper driver: bytes in and out, a status or an error to the core.
+    fn poll_gripper(&mut self, clock: &impl Clock) {
+        let Some(g) = self.gripper.as_mut() else {
+            return;
+        };
+        let now = clock.now_ns();
+        // A status that arrives while a command is outstanding was read before the command
+        // took effect; only later ones show its outcome.
+        let settled = !self.gripper_command_outstanding;
+        match g.poll(now) {
+            Ok(Some(status)) => {
+                let ready = g.is_ready();
+                self.core.on_gripper_status(&status, ready, settled, now);
+            }
+            Ok(None) => {}
+            Err(e) => self.core.on_gripper_error(&e, now),
+        }
+        if self.gripper.as_ref().is_some_and(|g| g.is_idle()) {
+            self.gripper_command_outstanding = false;
+        }
+    }
+
+    fn send_gripper(&mut self, command: GripperCommand, clock: &impl Clock) {
+        let Some(g) = self.gripper.as_mut() else {
+            return;
+        };
+        let result = match command {
+            GripperCommand::Activate => g.activate(),
+            GripperCommand::MoveTo {
+                opening_m,
+                speed_m_s,
+                force_n,
+            } => g.move_to(opening_m, speed_m_s, force_n),
+            GripperCommand::Stop => g.stop(),
+        };
+        match result {
+            Ok(()) => self.gripper_command_outstanding = true,
+            Err(e) => {
+                let now = clock.now_ns();
+                self.core.on_gripper_error(&e, now);
+            }
+        }
     }
 
     fn drain_supervisor(&mut self, clock: &impl Clock) {
@@ -374,6 +449,10 @@ impl<B: CanBus, S: SerialLink> HardLoop<B, S> {
                 }
             }
         }
+        if let Some(command) = out.gripper {
+            // What the core queued in reply (a failed request) goes out with the next send.
+            self.send_gripper(command, clock);
+        }
         if let Some(mut event) = out.abort {
             event.stop_sent_ns = stop_sent_ns;
             self.abort_seq += 1;
@@ -438,6 +517,8 @@ impl<B: CanBus, S: SerialLink> HardLoop<B, S> {
             supervisor_heartbeat_ns: 0,
             arm_report_ns: 0,
             stats: self.stats.snapshot(),
+            gripper: Default::default(),
+            time_scale: 1.0,
         };
         self.core.fill_state(&mut state);
         if sample.write_payload(state).send().is_err() {
@@ -501,10 +582,17 @@ impl<B: CanBus, S: SerialLink> HardLoop<B, S> {
         self.shutdown(clock);
     }
 
-    /// Stops any motion and halts the arm (used on exit).
+    /// Stops any motion and halts the arm (used on exit); jaws in motion are told to stop
+    /// (best effort: one poll).
     pub fn shutdown(&mut self, clock: &impl Clock) {
         self.pending_quick_stop = Some(StopReason::Requested);
         self.send_quick_stop(clock);
+        if let Some(g) = self.gripper.as_mut() {
+            let now = clock.now_ns();
+            if g.stop().is_ok() {
+                let _ = g.poll(now);
+            }
+        }
         let now = clock.now_ns();
         self.publish_state(now);
     }

@@ -32,6 +32,8 @@ fn request(id: u64, kind: MotionKind, target: Pose) -> MotionRequest {
         speed_m_s: 0.0,
         watched_sensors: 0,
         trip_distance_m: 0.0,
+        jaw_opening_m: 0.0,
+        grip_force_n: 0.0,
     }
 }
 
@@ -104,23 +106,7 @@ impl Rig {
     }
 
     fn state(&self) -> ControllerState {
-        let mut s = ControllerState {
-            stamp: Stamp::default(),
-            mode: 0,
-            active_request_id: 0,
-            completed_request_id: 0,
-            refused_request_id: 0,
-            refusal: Default::default(),
-            commanded_tcp: Pose::IDENTITY,
-            measured_tcp: Pose::IDENTITY,
-            commanded_speed_m_s: 0.0,
-            sensors: Default::default(),
-            sensor_count: 0,
-            aborts: 0,
-            supervisor_heartbeat_ns: 0,
-            arm_report_ns: 0,
-            stats: Default::default(),
-        };
+        let mut s = ControllerState::default();
         self.core.fill_state(&mut s);
         s
     }

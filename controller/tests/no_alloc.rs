@@ -68,6 +68,7 @@ fn the_loop_allocates_nothing_from_the_system_heap() {
             serial: None,
         },
         Some(arm_bus),
+        None,
         ports,
         0,
         clock.now_ns(),
@@ -93,6 +94,8 @@ fn the_loop_allocates_nothing_from_the_system_heap() {
                 speed_m_s: 0.01,
                 watched_sensors: watched,
                 trip_distance_m: 0.02,
+                jaw_opening_m: 0.0,
+                grip_force_n: 0.0,
             })
             .unwrap();
     };

@@ -508,6 +508,8 @@ pub fn request(id: u64, kind: MotionKind, target: Pose) -> MotionRequest {
         speed_m_s: 0.0,
         watched_sensors: 0,
         trip_distance_m: 0.0,
+        jaw_opening_m: 0.0,
+        grip_force_n: 0.0,
     }
 }
 

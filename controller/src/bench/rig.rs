@@ -336,6 +336,8 @@ impl Rig {
             speed_m_s,
             watched_sensors: watched,
             trip_distance_m: trip_m,
+            jaw_opening_m: 0.0,
+            grip_force_n: 0.0,
         })?;
         Ok(self.request_id)
     }

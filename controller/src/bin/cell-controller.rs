@@ -56,6 +56,14 @@ struct Args {
     /// Override loop.realtime_priority (0 = no SCHED_FIFO).
     #[arg(long)]
     realtime_priority: Option<i32>,
+    /// Override gripper.serial_port: drive the Modbus RTU gripper on this serial port
+    /// ("" = no gripper).
+    #[arg(long, value_name = "PATH")]
+    gripper_serial: Option<String>,
+    /// Override motion.time_scale: cell time per wall time of the motion generator (1–1000;
+    /// above 1 only with virtual: sensor and arm buses).
+    #[arg(long, value_name = "K")]
+    time_scale: Option<f64>,
 }
 
 #[global_allocator]
@@ -121,6 +129,12 @@ fn main() -> anyhow::Result<()> {
     if let Some(v) = args.realtime_priority {
         file.loop_.realtime_priority = v;
     }
+    if let Some(v) = args.gripper_serial {
+        file.gripper.serial_port = v;
+    }
+    if let Some(v) = args.time_scale {
+        file.motion.time_scale = v;
+    }
     if let Some(v) = args.wait {
         file.loop_.wait = match v.as_str() {
             "spin-poll" => WaitStrategy::SpinPoll,
@@ -162,6 +176,13 @@ fn main() -> anyhow::Result<()> {
         )
     };
 
+    let gripper_link = match &cfg.gripper {
+        Some(g) => {
+            Some(TtySerial::open(&g.serial_port, g.driver.baud).context("gripper.serial_port")?)
+        }
+        None => None,
+    };
+
     // Real-time settings last, after every allocation of start-up.
     let rt = controller::rt::apply(cfg.realtime_priority, cfg.lock_memory, cfg.cpu);
     match &rt.fifo {
@@ -200,8 +221,17 @@ fn main() -> anyhow::Result<()> {
         rate_hz = 1e9 / cfg.period_ns as f64,
         wait = ?cfg.wait,
         sensors = cfg.sensor_count,
+        gripper = cfg.gripper.as_ref().map_or("none", |g| g.serial_port.as_str()),
+        time_scale = cfg.time_scale,
         "controller up, arm halted"
     );
+    if cfg.time_scale > 1.0 {
+        tracing::warn!(
+            time_scale = cfg.time_scale,
+            "virtual cell: motions run {}x faster than real time (safety timeouts stay in wall time)",
+            cfg.time_scale
+        );
+    }
 
     let clock = MonotonicClock;
     let mut hard_loop = HardLoop::new(
@@ -211,6 +241,7 @@ fn main() -> anyhow::Result<()> {
             serial,
         },
         arm_bus,
+        gripper_link,
         ports,
         rt.flags(),
         clock.now_ns(),

@@ -236,6 +236,8 @@ impl Approach {
             speed_m_s: 0.0,
             watched_sensors: 0,
             trip_distance_m: 0.0,
+            jaw_opening_m: 0.0,
+            grip_force_n: 0.0,
         }
     }
 
@@ -249,6 +251,8 @@ impl Approach {
             speed_m_s: self.speed_m_s,
             watched_sensors: self.watched_sensors,
             trip_distance_m: self.trip_distance_m,
+            jaw_opening_m: 0.0,
+            grip_force_n: 0.0,
         }
     }
 }
