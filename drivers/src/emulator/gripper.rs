@@ -33,6 +33,11 @@
 //!
 //! Requests for other units are ignored; broadcasts (unit 0) are served and not answered.
 //! `step` does not allocate.
+//!
+//! **Time scale.** A virtual cell that runs faster than real time steps the emulator with
+//! wall time and sets [`GripperEmulatorConfig::time_scale`] `K`: the jaws move, and
+//! activation completes, `K` times faster (the elapsed wall time is multiplied by `K` for
+//! them), while the Modbus framing (t3.5 silences) keeps wall time.
 
 use super::EmulatorError;
 use crate::protocol::gripper::{
@@ -66,18 +71,22 @@ pub struct GripperEmulatorConfig {
     pub baud: u32,
     /// The model's ranges.
     pub spec: GripperSpec,
-    /// How long activation takes.
+    /// How long activation takes (in cell time: divided by `time_scale` in wall time).
     pub activation_time_ns: u64,
+    /// Cell time per wall time of the jaws' motion and of activation (not of the Modbus
+    /// framing): 1 = real time. Finite, in (0, 1000].
+    pub time_scale: f64,
 }
 
 impl Default for GripperEmulatorConfig {
-    /// Unit 9 at 115200 baud, 2F-85 ranges, activation in 0.5 s.
+    /// Unit 9 at 115200 baud, 2F-85 ranges, activation in 0.5 s, real time.
     fn default() -> Self {
         Self {
             unit: DEFAULT_UNIT,
             baud: DEFAULT_BAUD,
             spec: GripperSpec::TWO_F_85,
             activation_time_ns: 500_000_000,
+            time_scale: 1.0,
         }
     }
 }
@@ -141,6 +150,12 @@ impl<L: SerialLink> GripperEmulator<L> {
             return Err(invalid(
                 "gripper spec ranges must be finite, non-negative and non-empty",
             ));
+        }
+        if !(config.time_scale.is_finite()
+            && config.time_scale > 0.0
+            && config.time_scale <= 1000.0)
+        {
+            return Err(invalid("time_scale must be finite and in (0, 1000]"));
         }
         Ok(Self {
             link,
@@ -315,10 +330,11 @@ impl<L: SerialLink> GripperEmulator<L> {
         self.link
     }
 
-    /// The jaw motion from the last step to `now_ns`.
+    /// The jaw motion from the last step to `now_ns` (wall time; the jaws move `time_scale`
+    /// times that).
     fn advance(&mut self, now_ns: u64) {
         let dt_s = match self.last_step_ns {
-            Some(last) => now_ns.saturating_sub(last) as f64 * 1e-9,
+            Some(last) => now_ns.saturating_sub(last) as f64 * 1e-9 * self.config.time_scale,
             None => 0.0,
         };
         self.last_step_ns = Some(self.last_step_ns.map_or(now_ns, |l| l.max(now_ns)));
@@ -513,7 +529,8 @@ impl<L: SerialLink> GripperEmulator<L> {
         }
         if !was_active {
             self.activation = Activation::InProgress;
-            self.activation_done_ns = now_ns.saturating_add(self.config.activation_time_ns);
+            let wall_ns = self.config.activation_time_ns as f64 / self.config.time_scale;
+            self.activation_done_ns = now_ns.saturating_add(wall_ns.round() as u64);
             self.fault = GripperFault::None;
             self.moving = false;
             self.object = ObjectStatus::Moving;
@@ -640,6 +657,44 @@ mod tests {
         assert_eq!(g.opening_m(), 0.0);
         assert_eq!(g.object_status(), ObjectStatus::AtPosition);
         assert!(!g.is_moving());
+    }
+
+    #[test]
+    fn time_scale_speeds_up_the_jaws_and_activation_in_wall_time() {
+        let config = GripperEmulatorConfig {
+            time_scale: 10.0,
+            ..Default::default()
+        };
+        let mut g = GripperEmulator::new(Sink, config).unwrap();
+        g.apply(
+            CommandRegisters {
+                action: R_ACT,
+                ..Default::default()
+            },
+            0,
+        );
+        // 0.5 s of cell time is 50 ms of wall time.
+        g.advance(49 * MS);
+        assert_eq!(g.activation(), Activation::InProgress);
+        g.advance(50 * MS);
+        assert_eq!(g.activation(), Activation::Complete);
+        // Close fully at 20 mm/s (raw speed 0): 85 mm in 4.25 s of cell time, 425 ms of wall.
+        go(&mut g, 255, 0, 50 * MS);
+        g.advance(150 * MS);
+        assert!((g.opening_m() - 0.065).abs() < 1e-5, "{}", g.opening_m());
+        g.advance(474 * MS);
+        assert!(g.is_moving());
+        g.advance(476 * MS);
+        assert_eq!(g.opening_m(), 0.0);
+        assert_eq!(g.object_status(), ObjectStatus::AtPosition);
+        for bad in [0.0, -1.0, f64::NAN, f64::INFINITY, 1001.0] {
+            let config = GripperEmulatorConfig {
+                time_scale: bad,
+                ..Default::default()
+            };
+            let err = GripperEmulator::new(Sink, config).unwrap_err().to_string();
+            assert!(err.contains("time_scale"), "{bad}: {err}");
+        }
     }
 
     #[test]
