@@ -5,3 +5,4 @@ pub mod bench_fusion;
 pub mod bench_perception;
 pub mod calibrate_stddev;
 pub mod camera;
+pub mod world;
