@@ -6,7 +6,8 @@
 //!   `PR_SET_PDEATHSIG`, when the test thread that started it dies), its stderr kept in a file.
 //! * [`Rig`]: this process playing supervisor (heartbeat + motion requests), proximity sensors
 //!   and the arm around the controller, over any [`CanBus`] (shared-memory virtual bus or
-//!   SocketCAN) or a pseudo-terminal for serial sensors.
+//!   SocketCAN) or a pseudo-terminal for serial sensors; optionally the gripper too
+//!   ([`Rig::gripper`], the Modbus RTU emulator on a pseudo-terminal: [`gripper_on_pty`]).
 //! * [`Watchdog`]: aborts the test binary when one test runs far too long, so nothing hangs.
 //!
 //! Rules the tests follow: every wait has a deadline ([`DEADLINE`]) and fails with a
@@ -21,13 +22,14 @@
 //! spurious "silent sensor" abort. The fail-safe logic is the same at any timeout.
 
 use drivers::can::{CanBus, CanError, CanFrame, CanId};
+use drivers::emulator::gripper::{GripperEmulator, GripperEmulatorConfig};
 use drivers::emulator::{
     ArmConfig, ArmEmulator, EmulatorError, ProximityCanConfig, ProximityCanNode,
     ProximitySerialNode,
 };
 use drivers::protocol::arm_can::{ArmCanLayout, ArmCommand, ArmCommandDecoder, ArmState};
 use drivers::protocol::proximity_can::ProximityCanLayout;
-use drivers::serial::SerialLink;
+use drivers::serial::{PtyLink, PtyPair, SerialLink};
 use iceoryx2::node::NodeView;
 use iceoryx2::port::publisher::Publisher;
 use iceoryx2::port::subscriber::Subscriber;
@@ -159,6 +161,9 @@ pub struct TestTimeouts {
     pub sensor_ms: f64,
     pub heartbeat_ms: f64,
     pub arm_feedback_ms: f64,
+    /// `gripper.response_timeout_ms` (2 retries: the gripper counts as not answering after
+    /// three times this).
+    pub gripper_response_ms: f64,
 }
 
 impl Default for TestTimeouts {
@@ -167,6 +172,7 @@ impl Default for TestTimeouts {
             sensor_ms: 400.0,
             heartbeat_ms: 400.0,
             arm_feedback_ms: 1000.0,
+            gripper_response_ms: 200.0,
         }
     }
 }
@@ -183,6 +189,10 @@ pub struct ControllerOptions {
     pub sensors: u8,
     pub rate_hz: f64,
     pub timeouts: TestTimeouts,
+    /// `--gripper-serial PATH` (the controller drives a gripper there).
+    pub gripper_serial: Option<String>,
+    /// `--time-scale K`.
+    pub time_scale: Option<f64>,
 }
 
 impl ControllerOptions {
@@ -196,6 +206,8 @@ impl ControllerOptions {
             sensors,
             rate_hz: TEST_RATE_HZ,
             timeouts: TestTimeouts::default(),
+            gripper_serial: None,
+            time_scale: None,
         }
     }
 
@@ -206,8 +218,9 @@ impl ControllerOptions {
              [loop]\nrealtime_priority = 0\nlock_memory = false\n\
              [sensors]\ntimeout_ms = {:.1}\n\
              [arm]\nfeedback_timeout_ms = {:.1}\n\
-             [safety]\nsupervisor_heartbeat_timeout_ms = {:.1}\n",
-            t.sensor_ms, t.arm_feedback_ms, t.heartbeat_ms
+             [safety]\nsupervisor_heartbeat_timeout_ms = {:.1}\n\
+             [gripper]\nresponse_timeout_ms = {:.1}\n",
+            t.sensor_ms, t.arm_feedback_ms, t.heartbeat_ms, t.gripper_response_ms
         )
     }
 }
@@ -272,6 +285,12 @@ impl ControllerProcess {
             Some(path) => cmd.args(["--sensor-serial", path]),
             None => cmd.args(["--sensor-bus", &opts.sensor_bus]),
         };
+        if let Some(path) = &opts.gripper_serial {
+            cmd.args(["--gripper-serial", path]);
+        }
+        if let Some(k) = opts.time_scale {
+            cmd.args(["--time-scale", &k.to_string()]);
+        }
         cmd.stdin(Stdio::null())
             .stdout(Stdio::null())
             .stderr(Stdio::from(stderr))
@@ -493,6 +512,27 @@ pub const TRIP_DISTANCE_M: f64 = 0.02;
 /// Approach speed: slow, so an approach lasts long enough for a fault to land in it.
 pub const APPROACH_SPEED_M_S: f64 = 0.01;
 
+// ---- the gripper ---------------------------------------------------------------------------
+
+/// The gripper emulator on the master end of a fresh pseudo-terminal, and the slave path to
+/// give the controller (`--gripper-serial`).
+pub fn gripper_on_pty(config: GripperEmulatorConfig) -> (GripperEmulator<PtyLink>, String) {
+    let pty = PtyPair::open().expect("pseudo-terminal for the gripper");
+    let path = pty.slave_path().to_owned();
+    let emulator =
+        GripperEmulator::new(pty.into_master(), config).expect("gripper emulator configuration");
+    (emulator, path)
+}
+
+/// A Gripper request: jaws to `opening_m`, squeezing with `force_n`, at the default speed.
+pub fn gripper_request(id: u64, opening_m: f64, force_n: f64) -> MotionRequest {
+    MotionRequest {
+        jaw_opening_m: opening_m,
+        grip_force_n: force_n,
+        ..request(id, MotionKind::Gripper, Pose::IDENTITY)
+    }
+}
+
 // ---- the supervisor side -------------------------------------------------------------------
 
 /// A motion request with the defaults of the tests.
@@ -574,6 +614,20 @@ pub fn describe_state(s: &ControllerState) -> String {
         let _ = write!(out, "{:.4} m/{} frames, ", r.distance_m, r.frames);
     }
     out.push(']');
+    let g = &s.gripper;
+    if g.present != 0 {
+        let _ = write!(
+            out,
+            " gripper [ready {} opening {:.4} m object {:?} fault 0x{:02X} cause {:?} request {} {:?}]",
+            g.ready,
+            g.opening_m,
+            shm_schema::GripperObjectStatus::from_raw(g.object_status),
+            g.fault_code,
+            shm_schema::GripperFaultCause::from_raw(g.fault_cause),
+            g.request_id,
+            shm_schema::GripperRequestState::from_raw(g.request_state),
+        );
+    }
     out
 }
 
@@ -588,6 +642,8 @@ pub struct Rig<S: SensorEmulator, A: CanBus> {
     pub arm: ArmEmulator<ArmTap<A>>,
     /// The controller under test, checked for an unexpected exit on every pump.
     pub controller: Option<ControllerProcess>,
+    /// The gripper, if the test has one ([`gripper_on_pty`]); stepped on every pump.
+    pub gripper: Option<GripperEmulator<PtyLink>>,
     heartbeats: Option<Publisher<ipc::Service, Heartbeat, ()>>,
     heartbeat_on: bool,
     heartbeat_seq: u64,
@@ -634,6 +690,7 @@ impl<S: SensorEmulator, A: CanBus> Rig<S, A> {
             sensors,
             arm,
             controller: None,
+            gripper: None,
             heartbeat_on: heartbeats.is_some(),
             heartbeats,
             heartbeat_seq: 0,
@@ -670,6 +727,11 @@ impl<S: SensorEmulator, A: CanBus> Rig<S, A> {
         }
         if let Err(e) = self.arm.step(now) {
             panic!("arm emulator: {e}");
+        }
+        if let Some(g) = self.gripper.as_mut()
+            && let Err(e) = g.step(now)
+        {
+            panic!("gripper emulator: {e}");
         }
         if self.heartbeat_on
             && now >= self.next_heartbeat_ns
@@ -717,6 +779,18 @@ impl<S: SensorEmulator, A: CanBus> Rig<S, A> {
             self.arm.tcp_pose().translation_m,
             self.arm.counters()
         );
+        if let Some(g) = &self.gripper {
+            let _ = writeln!(
+                out,
+                "gripper emulator: {:?}, opening {:.4} m, moving {}, object {:?}, fault {}, {:?}",
+                g.activation(),
+                g.opening_m(),
+                g.is_moving(),
+                g.object_status(),
+                g.fault(),
+                g.stats()
+            );
+        }
         let _ = writeln!(
             out,
             "abort events: {:?}",
