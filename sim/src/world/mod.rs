@@ -79,7 +79,6 @@ pub struct WorldObject {
 }
 
 /// The world.
-#[derive(Debug)]
 pub struct World {
     spec: SceneSpec,
     objects: Vec<WorldObject>,
@@ -96,6 +95,19 @@ pub struct World {
     designs: HashMap<(MarkOwner, usize), MarkDesign>,
     textures: HashMap<(MarkOwner, usize), Arc<MarkTexture>>,
     colours: Vec<[u8; 3]>,
+}
+
+impl std::fmt::Debug for World {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("World")
+            .field("scene", &self.spec.name)
+            .field("objects", &self.objects)
+            .field("hand_pose", &self.hand_pose)
+            .field("opening_m", &self.opening_m)
+            .field("held", &self.held)
+            .field("collisions", &self.collisions)
+            .finish_non_exhaustive()
+    }
 }
 
 impl World {
