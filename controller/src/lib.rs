@@ -17,3 +17,4 @@ pub mod planning;
 pub mod rt;
 pub mod rt_alloc;
 pub mod stats;
+pub mod supervisor;

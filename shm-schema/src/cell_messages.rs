@@ -119,6 +119,8 @@ pub enum TruthState {
     OnTable = 1,
     Grasped = 2,
     InContainer = 3,
+    /// Dropped anywhere else (the floor, a container's rim).
+    Elsewhere = 4,
 }
 
 impl TruthState {
@@ -127,6 +129,7 @@ impl TruthState {
             1 => Some(Self::OnTable),
             2 => Some(Self::Grasped),
             3 => Some(Self::InContainer),
+            4 => Some(Self::Elsewhere),
             _ => None,
         }
     }

@@ -5,4 +5,5 @@ pub mod bench_fusion;
 pub mod bench_perception;
 pub mod calibrate_stddev;
 pub mod camera;
+pub mod cell;
 pub mod world;

@@ -22,6 +22,8 @@ struct Cli {
 
 #[derive(Subcommand, Debug)]
 enum Command {
+    /// The paper's experiment end to end on the virtual cell, as separate processes.
+    Demo(controller::supervisor::demo::DemoArgs),
     /// Plan a scene file: conveyance order, grasp choice, sensor coverage.
     Plan(PlanArgs),
     /// Printable marks: make them from an object description, read them from an image.
@@ -68,9 +70,46 @@ enum Bench {
     EchoPeer(EchoPeerArgs),
 }
 
-fn main() -> anyhow::Result<()> {
+fn main() -> anyhow::Result<std::process::ExitCode> {
     let cli = Cli::parse();
-    match cli.command {
+    if let Command::Demo(args) = &cli.command {
+        return run_demo(args);
+    }
+    tracing_init();
+    run(cli.command).map(|()| std::process::ExitCode::SUCCESS)
+}
+
+/// `cell demo`: exit code 0 only when every trial succeeded.
+fn run_demo(
+    args: &controller::supervisor::demo::DemoArgs,
+) -> anyhow::Result<std::process::ExitCode> {
+    tracing_init();
+    let summary = controller::supervisor::demo::run_demo(args)?;
+    if args.json {
+        println!("{}", serde_json::to_string(&summary)?);
+    } else {
+        controller::supervisor::demo::print_summary(&summary, &args.report);
+    }
+    Ok(if summary.successes == summary.trials {
+        std::process::ExitCode::SUCCESS
+    } else {
+        std::process::ExitCode::FAILURE
+    })
+}
+
+fn tracing_init() {
+    let _ = tracing_subscriber::fmt()
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_default_env()
+                .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("warn")),
+        )
+        .with_writer(std::io::stderr)
+        .try_init();
+}
+
+fn run(command: Command) -> anyhow::Result<()> {
+    match command {
+        Command::Demo(_) => Ok(()),
         Command::Bench(Bench::Abort(args)) => abort::run(&args),
         Command::Bench(Bench::EchoPeer(args)) => abort::echo_peer(&args),
         Command::Bench(Bench::Loop(args)) => loop_rate::run(&args),

@@ -1,0 +1,371 @@
+//! The supervisor's ports on the cell bus, and the blocking steps it is built from: move,
+//! approach, grip, capture. Every wait polls with a deadline and keeps the supervisor's
+//! heartbeat going (the controller stops the arm when it stops), and every step ends with
+//! an outcome that says what happened — never a silent hang.
+
+use std::time::{Duration, Instant};
+
+use iceoryx2::port::publisher::Publisher;
+use iceoryx2::port::subscriber::Subscriber;
+use iceoryx2::prelude::*;
+use shm_schema::{
+    AbortCause, AbortEvent, CaptureRequest, CellBus, ControllerMode, ControllerState, FrameReport,
+    GripperObjectStatus, Heartbeat, MarkObservation, MotionKind, MotionRequest, Name,
+    ObjectEstimate, PerceptionCommand, PerceptionCommandKind, Pose, ProcessRole, SimTruth, Stamp,
+    catalogue,
+};
+
+/// Heartbeat period of the supervisor (the controller's timeout is 100 ms).
+const HEARTBEAT_PERIOD: Duration = Duration::from_millis(20);
+/// Poll interval of every wait.
+const POLL: Duration = Duration::from_micros(500);
+
+/// How a motion (or gripper) request ended.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Outcome {
+    Done,
+    /// The controller refused it, with its reason.
+    Refused(String),
+    /// An approach aborted: which sensor tripped at what distance (or another cause).
+    Aborted {
+        cause: Option<AbortCause>,
+        sensor: u32,
+        distance_m: f64,
+        tcp: Pose,
+    },
+    /// The controller went to a fault or lost the supervisor.
+    Fault(String),
+    /// No answer within the deadline (the request was then stopped).
+    Timeout,
+}
+
+/// Something that makes the current wait pointless (a process died): checked every poll.
+pub trait Watch {
+    /// `Some(reason)` to give up the wait.
+    fn check(&mut self) -> Option<String>;
+}
+
+/// No watch.
+#[derive(Debug, Default)]
+pub struct NoWatch;
+
+impl Watch for NoWatch {
+    fn check(&mut self) -> Option<String> {
+        None
+    }
+}
+
+/// Why a wait ended early.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum WaitError {
+    #[error("{0}")]
+    Interrupted(String),
+    #[error("bus: {0}")]
+    Bus(String),
+}
+
+fn bus_err(e: impl std::fmt::Debug) -> WaitError {
+    WaitError::Bus(format!("{e:?}"))
+}
+
+/// Everything the supervisor publishes and reads.
+pub struct SupervisorLink {
+    _bus: CellBus,
+    requests: Publisher<ipc::Service, MotionRequest, ()>,
+    heartbeat: Publisher<ipc::Service, Heartbeat, ()>,
+    captures: Publisher<ipc::Service, CaptureRequest, ()>,
+    commands: Publisher<ipc::Service, PerceptionCommand, ()>,
+    state: Subscriber<ipc::Service, ControllerState, ()>,
+    aborts: Subscriber<ipc::Service, AbortEvent, ()>,
+    reports: Subscriber<ipc::Service, FrameReport, ()>,
+    marks: Subscriber<ipc::Service, MarkObservation, ()>,
+    objects: Subscriber<ipc::Service, ObjectEstimate, ()>,
+    truth: Subscriber<ipc::Service, SimTruth, ()>,
+    seq: u64,
+    next_id: u64,
+    last_heartbeat: Option<Instant>,
+    /// The newest controller state.
+    pub last_state: Option<ControllerState>,
+    /// The newest truth of the virtual cell.
+    pub last_truth: Option<SimTruth>,
+    /// Mark observations received, in order (drained by the task).
+    pub mark_inbox: Vec<MarkObservation>,
+    /// Object estimates received, in order (drained by the task).
+    pub object_inbox: Vec<ObjectEstimate>,
+}
+
+impl std::fmt::Debug for SupervisorLink {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("SupervisorLink")
+            .field("next_id", &self.next_id)
+            .finish()
+    }
+}
+
+impl SupervisorLink {
+    pub fn open(instance: &str) -> anyhow::Result<Self> {
+        let bus = CellBus::open(instance, "supervisor")?;
+        Ok(Self {
+            requests: bus.publisher(&catalogue::MOTION_REQUESTS)?,
+            heartbeat: bus.publisher(&catalogue::SUPERVISOR_HEARTBEAT)?,
+            captures: bus.publisher(&catalogue::CAPTURE_REQUESTS)?,
+            commands: bus.publisher(&catalogue::PERCEPTION_COMMANDS)?,
+            state: bus.subscriber(&catalogue::CONTROLLER_STATE)?,
+            aborts: bus.subscriber(&catalogue::ABORT_EVENTS)?,
+            reports: bus.subscriber(&catalogue::FRAME_REPORTS)?,
+            marks: bus.subscriber(&catalogue::MARK_OBSERVATIONS)?,
+            objects: bus.subscriber(&catalogue::OBJECT_ESTIMATES)?,
+            truth: bus.subscriber(&catalogue::SIM_TRUTH)?,
+            _bus: bus,
+            seq: 0,
+            next_id: 1,
+            last_heartbeat: None,
+            last_state: None,
+            last_truth: None,
+            mark_inbox: Vec::new(),
+            object_inbox: Vec::new(),
+        })
+    }
+
+    fn stamp(&mut self) -> Stamp {
+        self.seq += 1;
+        Stamp {
+            tov_ns: shm_schema::time::monotonic_ns(),
+            seq: self.seq,
+        }
+    }
+
+    /// Heartbeat when due, and drain the state, marks, objects and truth.
+    pub fn tick(&mut self) -> Result<(), WaitError> {
+        if self
+            .last_heartbeat
+            .is_none_or(|t| t.elapsed() >= HEARTBEAT_PERIOD)
+        {
+            self.last_heartbeat = Some(Instant::now());
+            let stamp = self.stamp();
+            self.heartbeat
+                .send_copy(Heartbeat {
+                    stamp,
+                    role: ProcessRole::Supervisor as u32,
+                    pid: std::process::id(),
+                    schema_fingerprint: shm_schema::SCHEMA_FINGERPRINT,
+                })
+                .map_err(bus_err)?;
+        }
+        while let Some(s) = self.state.receive().map_err(bus_err)? {
+            self.last_state = Some(*s);
+        }
+        while let Some(s) = self.truth.receive().map_err(bus_err)? {
+            self.last_truth = Some(*s);
+        }
+        while let Some(m) = self.marks.receive().map_err(bus_err)? {
+            self.mark_inbox.push(*m);
+        }
+        while let Some(o) = self.objects.receive().map_err(bus_err)? {
+            self.object_inbox.push(*o);
+        }
+        Ok(())
+    }
+
+    /// Keeps ticking for `d` (heartbeat alive).
+    pub fn idle(&mut self, d: Duration, watch: &mut dyn Watch) -> Result<(), WaitError> {
+        let end = Instant::now() + d;
+        while Instant::now() < end {
+            self.tick()?;
+            if let Some(why) = watch.check() {
+                return Err(WaitError::Interrupted(why));
+            }
+            std::thread::sleep(POLL);
+        }
+        Ok(())
+    }
+
+    /// Waits until the controller state satisfies `f`.
+    pub fn wait_state(
+        &mut self,
+        timeout: Duration,
+        watch: &mut dyn Watch,
+        mut f: impl FnMut(&ControllerState) -> bool,
+    ) -> Result<bool, WaitError> {
+        let end = Instant::now() + timeout;
+        loop {
+            self.tick()?;
+            if self.last_state.as_ref().is_some_and(&mut f) {
+                return Ok(true);
+            }
+            if let Some(why) = watch.check() {
+                return Err(WaitError::Interrupted(why));
+            }
+            if Instant::now() >= end {
+                return Ok(false);
+            }
+            std::thread::sleep(POLL);
+        }
+    }
+
+    fn send(&mut self, mut req: MotionRequest) -> Result<u64, WaitError> {
+        let id = self.next_id;
+        self.next_id += 1;
+        req.request_id = id;
+        req.stamp = self.stamp();
+        self.requests.send_copy(req).map_err(bus_err)?;
+        Ok(id)
+    }
+
+    /// Sends a request and waits for its end.
+    pub fn execute(
+        &mut self,
+        req: MotionRequest,
+        timeout: Duration,
+        watch: &mut dyn Watch,
+    ) -> Result<Outcome, WaitError> {
+        // Drop stale abort events first.
+        while self.aborts.receive().map_err(bus_err)?.is_some() {}
+        let id = self.send(req)?;
+        let end = Instant::now() + timeout;
+        loop {
+            self.tick()?;
+            while let Some(a) = self.aborts.receive().map_err(bus_err)? {
+                if a.request_id == id {
+                    return Ok(Outcome::Aborted {
+                        cause: AbortCause::from_raw(a.cause),
+                        sensor: a.sensor,
+                        distance_m: a.distance_m,
+                        tcp: a.tcp,
+                    });
+                }
+            }
+            if let Some(s) = &self.last_state {
+                if s.completed_request_id == id {
+                    return Ok(Outcome::Done);
+                }
+                if s.refused_request_id == id {
+                    return Ok(Outcome::Refused(s.refusal.as_str().to_owned()));
+                }
+                match ControllerMode::from_raw(s.mode) {
+                    Some(ControllerMode::Fault) => {
+                        return Ok(Outcome::Fault(format!(
+                            "controller fault (gripper fault cause {})",
+                            s.gripper.fault_cause
+                        )));
+                    }
+                    Some(ControllerMode::SupervisorLost) => {
+                        return Ok(Outcome::Fault("the controller lost the supervisor".into()));
+                    }
+                    _ => {}
+                }
+            }
+            if let Some(why) = watch.check() {
+                self.stop()?;
+                return Err(WaitError::Interrupted(why));
+            }
+            if Instant::now() >= end {
+                self.stop()?;
+                return Ok(Outcome::Timeout);
+            }
+            std::thread::sleep(POLL);
+        }
+    }
+
+    /// Asks the controller to stop (fire and forget).
+    pub fn stop(&mut self) -> Result<(), WaitError> {
+        self.send(request(MotionKind::Stop, Pose::IDENTITY))?;
+        Ok(())
+    }
+
+    /// Acknowledges an abort or fault.
+    pub fn reset(&mut self, watch: &mut dyn Watch) -> Result<Outcome, WaitError> {
+        self.execute(
+            request(MotionKind::Reset, Pose::IDENTITY),
+            Duration::from_secs(2),
+            watch,
+        )
+    }
+
+    /// Asks for `frames` frames at the current pose and waits for perception's report of
+    /// each; returns the reports (fewer when frames were lost within the timeout).
+    pub fn capture(
+        &mut self,
+        frames: u32,
+        zoom: f64,
+        timeout: Duration,
+        watch: &mut dyn Watch,
+    ) -> Result<Vec<FrameReport>, WaitError> {
+        while self.reports.receive().map_err(bus_err)?.is_some() {}
+        let id = self.next_id;
+        self.next_id += 1;
+        let stamp = self.stamp();
+        self.captures
+            .send_copy(CaptureRequest {
+                stamp,
+                capture_id: id,
+                frames,
+                reserved: 0,
+                zoom,
+            })
+            .map_err(bus_err)?;
+        let mut got = Vec::new();
+        let end = Instant::now() + timeout;
+        loop {
+            self.tick()?;
+            while let Some(r) = self.reports.receive().map_err(bus_err)? {
+                if r.capture_id == id {
+                    got.push(*r);
+                }
+            }
+            if got.iter().any(|r| r.frame_index + 1 >= r.frames_in_capture) {
+                // The last frame's report comes after its observations were published:
+                // one more drain picks them up.
+                self.tick()?;
+                return Ok(got);
+            }
+            if let Some(why) = watch.check() {
+                return Err(WaitError::Interrupted(why));
+            }
+            if Instant::now() >= end {
+                return Ok(got);
+            }
+            std::thread::sleep(POLL);
+        }
+    }
+
+    /// Tells perception to forget one object or everything.
+    pub fn perception_command(
+        &mut self,
+        kind: PerceptionCommandKind,
+        object: &str,
+    ) -> Result<(), WaitError> {
+        let stamp = self.stamp();
+        self.commands
+            .send_copy(PerceptionCommand {
+                stamp,
+                kind: kind as u32,
+                reserved: 0,
+                object_name: Name::truncated(object),
+            })
+            .map(|_| ())
+            .map_err(bus_err)
+    }
+
+    /// The gripper's object status in the newest state.
+    pub fn gripper_object(&self) -> Option<GripperObjectStatus> {
+        self.last_state
+            .as_ref()
+            .and_then(|s| GripperObjectStatus::from_raw(s.gripper.object_status))
+    }
+}
+
+/// A request of `kind` to `target` with every other field neutral.
+pub fn request(kind: MotionKind, target: Pose) -> MotionRequest {
+    MotionRequest {
+        stamp: Stamp::default(),
+        request_id: 0,
+        kind: kind as u32,
+        target,
+        speed_m_s: 0.0,
+        watched_sensors: 0,
+        trip_distance_m: 0.0,
+        jaw_opening_m: 0.0,
+        grip_force_n: 0.0,
+    }
+}

@@ -1,0 +1,15 @@
+//! The supervisor: the task level of the cell, in the `cell` binary.
+//!
+//! | module | what |
+//! | --- | --- |
+//! | [`link`] | its ports on the bus and the blocking steps (move, approach, grip, capture) |
+//! | [`processes`] | starting, watching and restarting `cell-sim`, `cell-controller`, `cell-perception` |
+//! | [`task`] | the task sequence of one trial: search, centre, measure, fuse, plan, approach, grasp, convey, release |
+//! | [`demo`] | `cell demo`: trials, tables, `summary.json` |
+//! | [`report`] | the SVG top view of a trial |
+
+pub mod demo;
+pub mod link;
+pub mod processes;
+pub mod report;
+pub mod task;

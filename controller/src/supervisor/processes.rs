@@ -1,0 +1,132 @@
+//! Starting and watching the cell's other processes: `cell-sim`, `cell-controller`,
+//! `cell-perception`. Each is a child of the supervisor, killed when its handle drops; the
+//! binaries are looked up next to the running `cell` executable.
+
+use std::io::{BufRead, BufReader};
+use std::path::PathBuf;
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+
+use anyhow::Context;
+
+/// A binary of the cell next to the running executable.
+pub fn sibling_binary(name: &str) -> anyhow::Result<PathBuf> {
+    let exe = std::env::current_exe().context("where is this executable")?;
+    let dir = exe.parent().context("executable has no directory")?;
+    // Test binaries live in target/<profile>/deps; the cell's binaries one level up.
+    for d in [dir.to_path_buf(), dir.join("..")] {
+        let p = d.join(name);
+        if p.is_file() {
+            return Ok(p);
+        }
+    }
+    anyhow::bail!(
+        "cannot find the `{name}` binary next to {} (build the workspace's binaries: `cargo build --release --bins`)",
+        exe.display()
+    )
+}
+
+/// One child process.
+#[derive(Debug)]
+pub struct Managed {
+    pub name: &'static str,
+    child: Child,
+}
+
+impl Managed {
+    /// Starts `binary args…`, stderr passed through when `verbose`, else discarded.
+    pub fn spawn(
+        name: &'static str,
+        binary: &std::path::Path,
+        args: &[String],
+        verbose: bool,
+    ) -> anyhow::Result<Self> {
+        let child = Command::new(binary)
+            .args(args)
+            .stdin(Stdio::null())
+            .stdout(Stdio::piped())
+            .stderr(if verbose {
+                Stdio::inherit()
+            } else {
+                Stdio::null()
+            })
+            .spawn()
+            .with_context(|| format!("cannot start {}", binary.display()))?;
+        Ok(Self { name, child })
+    }
+
+    /// Reads stdout until a line starts with `prefix`; returns the rest of that line.
+    pub fn wait_for_line(&mut self, prefix: &str, timeout: Duration) -> anyhow::Result<String> {
+        let out = self
+            .child
+            .stdout
+            .take()
+            .with_context(|| format!("{}: no stdout", self.name))?;
+        let (tx, rx) = std::sync::mpsc::channel();
+        let prefix_owned = prefix.to_owned();
+        std::thread::spawn(move || {
+            for line in BufReader::new(out).lines().map_while(Result::ok) {
+                if let Some(rest) = line.strip_prefix(&prefix_owned) {
+                    let _ = tx.send(rest.to_owned());
+                }
+            }
+        });
+        let end = Instant::now() + timeout;
+        loop {
+            if let Ok(line) = rx.recv_timeout(Duration::from_millis(20)) {
+                return Ok(line);
+            }
+            if let Some(status) = self.child.try_wait()? {
+                anyhow::bail!("{} exited ({status}) before it was ready", self.name);
+            }
+            if Instant::now() >= end {
+                anyhow::bail!("{} did not get ready within {timeout:?}", self.name);
+            }
+        }
+    }
+
+    /// `Some(description)` once the process has exited.
+    pub fn exited(&mut self) -> Option<String> {
+        match self.child.try_wait() {
+            Ok(Some(status)) => Some(format!("{} exited ({status})", self.name)),
+            Ok(None) => None,
+            Err(e) => Some(format!("{}: {e}", self.name)),
+        }
+    }
+
+    pub fn pid(&self) -> u32 {
+        self.child.id()
+    }
+
+    /// SIGTERM, then SIGKILL after `grace`.
+    pub fn stop(&mut self, grace: Duration) {
+        if self.exited().is_some() {
+            return;
+        }
+        // SAFETY: plain kill(2) on our own child's pid.
+        unsafe {
+            libc::kill(self.child.id() as libc::pid_t, libc::SIGTERM);
+        }
+        let end = Instant::now() + grace;
+        while Instant::now() < end {
+            if self.exited().is_some() {
+                return;
+            }
+            std::thread::sleep(Duration::from_millis(2));
+        }
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+
+    /// SIGKILL now (fault injection).
+    pub fn kill(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+}
+
+impl Drop for Managed {
+    fn drop(&mut self) {
+        self.stop(Duration::from_millis(500));
+    }
+}

@@ -1,0 +1,809 @@
+//! The task sequence of one trial (the paper's §4): search the table from fixed viewpoints;
+//! centre on every mark seen and measure it repeatedly; let perception fuse; plan the
+//! conveyance order and the grasp; approach fingertips-first, and on a sensor trip back off
+//! and try the next candidate; grasp; convey to the container the payload names; release;
+//! search again until the table is empty.
+//!
+//! Every step has a deadline and ends with a reason. A process that dies (`CellWatch`)
+//! interrupts the wait it happens in; the arm is stopped first, then the step is retried
+//! after the process was restarted (perception) or the trial fails with that reason.
+
+use std::collections::BTreeMap;
+use std::time::{Duration, Instant};
+
+use nalgebra::{Matrix6, Point3, Rotation3, Translation3, UnitQuaternion, Vector3};
+use serde::Serialize;
+use shm_schema::{
+    ControllerMode, FrameReport, GripperObjectStatus, MotionKind, ObjectEstimate,
+    PerceptionCommandKind, SimTruth, TruthState,
+};
+
+use super::link::{Outcome, SupervisorLink, WaitError, Watch, request};
+use crate::planning::frames::{Transform, shm_pose_from_transform, transform_from_shm_pose};
+use crate::planning::{
+    Approach, BoxShape, GraspCandidate, HandModel, KnownObject, PlannerConfig, Scene, Table,
+    Workspace,
+};
+
+/// Fixed settings of the task (the cell's configuration, not the scene's truth).
+#[derive(Debug, Clone)]
+pub struct TaskConfig {
+    /// The hand-eye calibration `T_hand_camera`.
+    pub hand_from_camera: Transform,
+    /// The table (from its configuration; its marks could refine it).
+    pub table: Table,
+    /// Drop points: container name → `T_robot_hand` above its opening.
+    pub containers: BTreeMap<String, Transform>,
+    /// Where the hand starts and ends.
+    pub home: Transform,
+    /// Free-motion speed (m/s).
+    pub speed_m_s: f64,
+    /// Planner tunables (approach speeds).
+    pub planner: PlannerConfig,
+    /// Frames per measurement (paper §3.2).
+    pub frames_per_view: u32,
+    /// Distance of the camera from a mark when centred on it (m).
+    pub centre_distance_m: f64,
+    /// Height of every transit between poses (m).
+    pub safe_z_m: f64,
+    /// The camera model (to turn an unread mark's pixel into a direction).
+    pub camera: perception::Camera,
+    /// Cell time per wall time.
+    pub time_scale: f64,
+    /// Exposure and transfer time charged per frame in cell time (s).
+    pub frame_time_s: f64,
+    /// Most search rounds (search → pick) before the trial gives up.
+    pub max_rounds: usize,
+}
+
+/// Where cell time went, in the paper's Fig. 12 categories (seconds of cell time).
+#[derive(Debug, Clone, Copy, Default, Serialize)]
+pub struct TimeBreakdown {
+    pub search_and_measurement_s: f64,
+    pub qr_reading_s: f64,
+    pub motion_s: f64,
+    pub planning_s: f64,
+}
+
+impl TimeBreakdown {
+    pub fn total_s(&self) -> f64 {
+        self.search_and_measurement_s + self.qr_reading_s + self.motion_s + self.planning_s
+    }
+}
+
+/// One approach tried.
+#[derive(Debug, Clone, Serialize)]
+pub struct ApproachRecord {
+    pub object: String,
+    pub candidate: String,
+    pub from_m: [f64; 3],
+    pub to_m: [f64; 3],
+    /// "done", "aborted: sensor 2 at 31 mm", …
+    pub outcome: String,
+    /// Where the hand stopped on a trip.
+    pub trip_at_m: Option<[f64; 3]>,
+}
+
+/// What was believed of an object when it was picked, against the truth.
+#[derive(Debug, Clone, Serialize)]
+pub struct EstimateRecord {
+    pub object: String,
+    pub estimated_m: [f64; 3],
+    pub estimated_yaw_deg: f64,
+    /// 2x2 covariance of x, y (m²).
+    pub covariance_xy_m2: [[f64; 2]; 2],
+    pub true_m: [f64; 3],
+    pub true_yaw_deg: f64,
+    pub translation_error_mm: f64,
+    pub rotation_error_deg: f64,
+    pub marks_used: usize,
+    pub marks_rejected: usize,
+    /// Box half extents and centre in the object frame (for drawing).
+    pub half_extents_m: [f64; 3],
+    pub box_centre_m: [f64; 3],
+}
+
+/// One trial's account.
+#[derive(Debug, Clone, Default, Serialize)]
+pub struct TrialRecord {
+    pub success: bool,
+    pub failure: Option<String>,
+    pub picked: Vec<String>,
+    pub estimates: Vec<EstimateRecord>,
+    pub approaches: Vec<ApproachRecord>,
+    pub time: TimeBreakdown,
+    pub cell_time_s: f64,
+    pub wall_time_s: f64,
+    pub frames: u64,
+    pub marks_measured: u64,
+    pub perception_restarts: u32,
+    pub rounds: usize,
+    /// Objects' true final state: name → "in bin_a", "on table", …
+    pub final_state: BTreeMap<String, String>,
+    pub collisions: u32,
+    pub first_collision: Option<String>,
+}
+
+/// The processes the task depends on, as the task sees them.
+pub trait CellProcesses: Watch {
+    /// Restart the perception process (after it died); returns when it is up.
+    fn restart_perception(&mut self) -> anyhow::Result<()>;
+    /// Fault injection: SIGKILL perception at the next opportunity if armed.
+    fn maybe_kill_perception(&mut self, capture_index: u64);
+}
+
+/// Why the trial stopped early.
+#[derive(Debug)]
+struct Failure(String);
+
+impl From<WaitError> for Failure {
+    fn from(e: WaitError) -> Self {
+        Failure(e.to_string())
+    }
+}
+
+type Step<T> = Result<T, Failure>;
+
+/// A description of an object, from its payload.
+#[derive(Debug, Clone)]
+struct Described {
+    storage: String,
+    shape: perception::description::BoxShape,
+    grasps: Vec<perception::Pose>,
+}
+
+/// Runs one trial until the table is empty or a step fails.
+pub fn run_trial(
+    link: &mut SupervisorLink,
+    procs: &mut dyn CellProcesses,
+    cfg: &TaskConfig,
+) -> TrialRecord {
+    let wall = Instant::now();
+    let mut task = Task {
+        link,
+        procs,
+        cfg,
+        rec: TrialRecord::default(),
+        described: BTreeMap::new(),
+        estimates: BTreeMap::new(),
+        captures: 0,
+    };
+    let result = task.run();
+    let mut rec = std::mem::take(&mut task.rec);
+    if let Err(Failure(why)) = result {
+        rec.failure = Some(why);
+    }
+    // Leave the arm still whatever happened.
+    let _ = task.link.stop();
+    let _ = task
+        .link
+        .idle(Duration::from_millis(50), &mut super::link::NoWatch);
+    if let Some(truth) = task.link.last_truth {
+        judge(&mut rec, &truth, cfg);
+    }
+    rec.wall_time_s = wall.elapsed().as_secs_f64();
+    rec.cell_time_s = rec.time.total_s();
+    rec
+}
+
+/// Success: every object in the container its description names, no collision.
+fn judge(rec: &mut TrialRecord, truth: &SimTruth, _cfg: &TaskConfig) {
+    rec.collisions = truth.collisions;
+    if truth.collisions > 0 {
+        rec.first_collision = Some(truth.first_collision.as_str().to_owned());
+    }
+    let mut all_in = truth.objects_len > 0;
+    for o in truth.objects.iter().take(truth.objects_len as usize) {
+        let state = match TruthState::from_raw(o.state) {
+            Some(TruthState::InContainer) => format!("in {}", o.container.as_str()),
+            Some(TruthState::OnTable) => "on the table".into(),
+            Some(TruthState::Grasped) => "in the hand".into(),
+            Some(TruthState::Elsewhere) | None => "dropped elsewhere".into(),
+        };
+        if TruthState::from_raw(o.state) != Some(TruthState::InContainer) {
+            all_in = false;
+        }
+        rec.final_state.insert(o.name.as_str().to_owned(), state);
+    }
+    // The right container: the one the payload named (recorded at the pick).
+    rec.success = rec.failure.is_none() && all_in && truth.collisions == 0;
+    if rec.failure.is_none() && !rec.success {
+        rec.failure = Some(if truth.collisions > 0 {
+            format!("collision: {}", truth.first_collision.as_str())
+        } else {
+            "not every object ended in a container".into()
+        });
+    }
+}
+
+struct Task<'a> {
+    link: &'a mut SupervisorLink,
+    procs: &'a mut dyn CellProcesses,
+    cfg: &'a TaskConfig,
+    rec: TrialRecord,
+    described: BTreeMap<String, Described>,
+    estimates: BTreeMap<String, ObjectEstimate>,
+    captures: u64,
+}
+
+/// A watch that forwards to the processes.
+struct ProcWatch<'p>(&'p mut dyn CellProcesses);
+
+impl Watch for ProcWatch<'_> {
+    fn check(&mut self) -> Option<String> {
+        self.0.check()
+    }
+}
+
+fn vec3(p: &shm_schema::Pose) -> Vector3<f64> {
+    Vector3::from(p.translation_m)
+}
+
+fn arr(v: &Vector3<f64>) -> [f64; 3] {
+    [v.x, v.y, v.z]
+}
+
+/// Camera at `eye` looking at `target` (image x horizontal).
+fn look_at(eye: &Vector3<f64>, target: &Vector3<f64>) -> Transform {
+    let z = (target - eye).try_normalize(1e-12).unwrap_or(-Vector3::z());
+    let x = z
+        .cross(&Vector3::z())
+        .try_normalize(1e-9)
+        .unwrap_or_else(Vector3::x);
+    let y = z.cross(&x);
+    let r = Rotation3::from_basis_unchecked(&[x, y, z]);
+    Transform::from_parts(
+        Translation3::from(*eye),
+        UnitQuaternion::from_rotation_matrix(&r),
+    )
+}
+
+impl Task<'_> {
+    fn run(&mut self) -> Step<()> {
+        self.wait_ready()?;
+        self.link
+            .perception_command(PerceptionCommandKind::Reset, "")?;
+        let open = HandModel::paper_like().max_opening_m;
+        self.gripper(open, "open the gripper")?;
+        for round in 0..self.cfg.max_rounds {
+            self.rec.rounds = round + 1;
+            self.search()?;
+            self.absorb_perception();
+            if self.estimates.is_empty() {
+                self.go_home()?;
+                return Ok(());
+            }
+            let t = Instant::now();
+            let scene = self.scene()?;
+            let plan =
+                crate::planning::plan(&scene).map_err(|e| Failure(format!("planning: {e}")))?;
+            self.rec.time.planning_s += t.elapsed().as_secs_f64();
+            let Some(next) = plan.next_pick else {
+                let names: Vec<_> = plan.objects.iter().map(|o| o.name.clone()).collect();
+                return Err(Failure(format!(
+                    "no collision-free grasp candidate for any of {names:?}"
+                )));
+            };
+            let object = plan.objects[next].clone();
+            let mut candidates: Vec<Approach> = object.chosen.iter().cloned().collect();
+            candidates.extend(object.fallbacks.iter().cloned());
+            self.record_estimate(&object.name);
+            if !self.pick(&object.name, &object.storage, &candidates)? {
+                return Err(Failure(format!(
+                    "every grasp candidate of {} aborted",
+                    object.name
+                )));
+            }
+        }
+        Err(Failure(format!(
+            "the table was not empty after {} rounds",
+            self.cfg.max_rounds
+        )))
+    }
+
+    fn wait_ready(&mut self) -> Step<()> {
+        let procs = &mut *self.procs;
+        let ok = self
+            .link
+            .wait_state(Duration::from_secs(15), &mut ProcWatch(procs), |s| {
+                s.gripper.ready == 1
+                    && ControllerMode::from_raw(s.mode) == Some(ControllerMode::Holding)
+                    && s.arm_report_ns > 0
+            })?;
+        if !ok {
+            return Err(Failure(
+                "the controller did not report holding with a ready gripper within 15 s".into(),
+            ));
+        }
+        Ok(())
+    }
+
+    /// Cell time of a motion that took `wall` (the virtual cell runs scaled).
+    fn cell_s(&self, wall: Duration) -> f64 {
+        wall.as_secs_f64() * self.cfg.time_scale
+    }
+
+    fn motion_timeout(&self, distance_m: f64, speed_m_s: f64) -> Duration {
+        let cell = distance_m / speed_m_s.max(1e-3) * 2.0 + 3.0;
+        Duration::from_secs_f64(cell / self.cfg.time_scale + 3.0)
+    }
+
+    fn hand_pose(&self) -> Option<Transform> {
+        self.link
+            .last_state
+            .as_ref()
+            .and_then(|s| transform_from_shm_pose(&s.measured_tcp))
+    }
+
+    /// One MoveTo, the time charged to `search` or motion.
+    fn move_to(&mut self, target: &Transform, search: bool, what: &str) -> Step<()> {
+        let from = self.hand_pose().unwrap_or(*target);
+        let d = (target.translation.vector - from.translation.vector).norm()
+            + 0.2 * from.rotation.angle_to(&target.rotation);
+        let mut req = request(MotionKind::MoveTo, shm_pose_from_transform(target));
+        req.speed_m_s = self.cfg.speed_m_s;
+        let t = Instant::now();
+        let timeout = self.motion_timeout(d, self.cfg.speed_m_s);
+        let procs = &mut *self.procs;
+        let outcome = self.link.execute(req, timeout, &mut ProcWatch(procs));
+        let cell = self.cell_s(t.elapsed());
+        if search {
+            self.rec.time.search_and_measurement_s += cell;
+        } else {
+            self.rec.time.motion_s += cell;
+        }
+        match outcome? {
+            Outcome::Done => Ok(()),
+            other => Err(Failure(format!("{what}: {other:?}"))),
+        }
+    }
+
+    /// Up to the safe height, across, down: nothing is below the safe height on the way.
+    fn transit(&mut self, target: &Transform, search: bool, what: &str) -> Step<()> {
+        let Some(now) = self.hand_pose() else {
+            return Err(Failure("no controller state".into()));
+        };
+        let safe = self.cfg.safe_z_m.max(target.translation.z);
+        if now.translation.z < safe - 0.01 {
+            let mut up = now;
+            up.translation.z = safe;
+            self.move_to(&up, search, what)?;
+        }
+        let mut over = *target;
+        over.translation.z = safe;
+        if (over.translation.vector - now.translation.vector).norm() > 0.005 {
+            self.move_to(&over, search, what)?;
+        }
+        self.move_to(target, search, what)
+    }
+
+    fn gripper(&mut self, opening_m: f64, what: &str) -> Step<GripperObjectStatus> {
+        let mut req = request(MotionKind::Gripper, shm_schema::Pose::IDENTITY);
+        req.jaw_opening_m = opening_m;
+        let t = Instant::now();
+        let procs = &mut *self.procs;
+        let outcome = self
+            .link
+            .execute(req, Duration::from_secs(10), &mut ProcWatch(procs))?;
+        self.rec.time.motion_s += self.cell_s(t.elapsed());
+        match outcome {
+            Outcome::Done => Ok(self
+                .link
+                .gripper_object()
+                .unwrap_or(GripperObjectStatus::AtPosition)),
+            other => Err(Failure(format!("{what}: {other:?}"))),
+        }
+    }
+
+    fn go_home(&mut self) -> Step<()> {
+        let home = self.cfg.home;
+        self.transit(&home, false, "return home")
+    }
+
+    /// Puts the camera at `robot_from_camera` (through the hand-eye calibration).
+    fn camera_to(&mut self, robot_from_camera: &Transform) -> Step<()> {
+        let hand = robot_from_camera * self.cfg.hand_from_camera.inverse();
+        self.transit(&hand, true, "move the camera")
+    }
+
+    /// A capture at the current pose; a perception crash is survived by restarting it and
+    /// capturing again (its fused state is lost: the search starts over).
+    fn capture(&mut self, frames: u32) -> Step<Vec<FrameReport>> {
+        for attempt in 0..3 {
+            self.captures += 1;
+            self.procs.maybe_kill_perception(self.captures);
+            let timeout = Duration::from_secs(3 + u64::from(frames));
+            let procs = &mut *self.procs;
+            match self
+                .link
+                .capture(frames, 1.0, timeout, &mut ProcWatch(procs))
+            {
+                Ok(reports) if !reports.is_empty() => {
+                    self.rec.frames += reports.len() as u64;
+                    for r in &reports {
+                        let read = r.read_ns as f64 * 1e-9;
+                        let qr = (r.qr_ns as f64 * 1e-9).min(read);
+                        self.rec.time.search_and_measurement_s +=
+                            self.cfg.frame_time_s + (read - qr);
+                        self.rec.time.qr_reading_s += qr;
+                    }
+                    return Ok(reports);
+                }
+                Ok(_) => {
+                    if let Some(why) = self.procs.check() {
+                        self.recover_perception(&why)?;
+                    } else if attempt == 2 {
+                        return Err(Failure("no frame report within the timeout".into()));
+                    }
+                }
+                Err(WaitError::Interrupted(why)) => self.recover_perception(&why)?,
+                Err(e) => return Err(e.into()),
+            }
+        }
+        Err(Failure("capture failed three times".into()))
+    }
+
+    fn recover_perception(&mut self, why: &str) -> Step<()> {
+        tracing::warn!("{why}: restarting perception");
+        self.link.stop()?;
+        self.procs
+            .restart_perception()
+            .map_err(|e| Failure(format!("{why}; restarting perception failed: {e:#}")))?;
+        self.rec.perception_restarts += 1;
+        // Its fusion state is gone: what it knew must be measured again.
+        self.estimates.clear();
+        self.link.object_inbox.clear();
+        if self.rec.perception_restarts > MAX_PERCEPTION_RESTARTS {
+            return Err(Failure(format!(
+                "{why}: perception restarted {} times in one trial",
+                self.rec.perception_restarts
+            )));
+        }
+        Ok(())
+    }
+
+    /// Search: every viewpoint, then centre on and measure every mark seen.
+    fn search(&mut self) -> Step<()> {
+        let restarts = self.rec.perception_restarts;
+        let views = search_views(&self.cfg.table);
+        let mut targets: Vec<(Vector3<f64>, Vector3<f64>)> = Vec::new();
+        for view in &views {
+            self.camera_to(view)?;
+            let reports = self.capture(1)?;
+            for r in &reports {
+                collect_targets(r, &self.cfg.camera, &mut targets);
+            }
+        }
+        // Centre on each target, nearest first along the sweep, merging duplicates.
+        let mut measured: Vec<Vector3<f64>> = Vec::new();
+        for (point, towards_camera) in targets {
+            if measured.iter().any(|m| (m - point).norm() < 0.03) {
+                continue;
+            }
+            measured.push(point);
+            let eye = point + towards_camera * self.cfg.centre_distance_m;
+            if eye.z < 0.05 {
+                continue;
+            }
+            let cam = look_at(&eye, &point);
+            if self.camera_to(&cam).is_err() {
+                continue;
+            }
+            let reports = self.capture(self.cfg.frames_per_view)?;
+            self.rec.marks_measured += reports.last().map_or(0, |r| {
+                r.sightings
+                    .iter()
+                    .take(r.sightings_len as usize)
+                    .filter(|s| s.read == 1)
+                    .count() as u64
+            });
+        }
+        if self.rec.perception_restarts != restarts {
+            // Perception restarted mid-search: search again with a fresh fusion.
+            return self.search();
+        }
+        Ok(())
+    }
+
+    fn absorb_perception(&mut self) {
+        let _ = self.link.tick();
+        for m in self.link.mark_inbox.drain(..) {
+            let name = m.object_name.as_str().to_owned();
+            if self.described.contains_key(&name) {
+                continue;
+            }
+            let len = (m.payload_len as usize).min(m.payload.len());
+            if let Ok(p) = perception::MarkPayload::decode(&m.payload[..len])
+                && p.kind == perception::description::Kind::Object
+            {
+                self.described.insert(
+                    name,
+                    Described {
+                        storage: p.container.clone(),
+                        shape: p.shape,
+                        grasps: p.grasps.clone(),
+                    },
+                );
+            }
+        }
+        for e in self.link.object_inbox.drain(..) {
+            let name = e.object_name.as_str().to_owned();
+            if self.described.contains_key(&name) {
+                self.estimates.insert(name, e);
+            }
+        }
+    }
+
+    fn scene(&self) -> Step<Scene> {
+        let hand = HandModel::paper_like();
+        let mut objects = Vec::new();
+        for (name, e) in &self.estimates {
+            let Some(d) = self.described.get(name) else {
+                continue;
+            };
+            let Some((pose, cov)) = crate::planning::scene::pose_from_estimate(e) else {
+                continue;
+            };
+            let min = Vector3::from(d.shape.min);
+            let max = Vector3::from(d.shape.max);
+            let shape = BoxShape {
+                center_m: (min + max) / 2.0,
+                half_extents_m: (max - min) / 2.0,
+            };
+            let candidates = d
+                .grasps
+                .iter()
+                .enumerate()
+                .map(|(k, g)| GraspCandidate {
+                    name: format!("grasp {k}"),
+                    object_from_hand: *g,
+                    jaw_opening_m: jaw_opening(&shape, g, hand.max_opening_m),
+                })
+                .collect();
+            objects.push(KnownObject {
+                name: name.clone(),
+                storage: d.storage.clone(),
+                shape,
+                robot_from_object: pose,
+                covariance: symmetric(&cov),
+                candidates,
+            });
+        }
+        Ok(Scene {
+            name: "cell".into(),
+            table: self.cfg.table,
+            objects,
+            unseen: Vec::new(),
+            hand,
+            workspace: Workspace::default(),
+            config: self.cfg.planner,
+        })
+    }
+
+    fn record_estimate(&mut self, name: &str) {
+        let (Some(e), Some(truth)) = (self.estimates.get(name), self.link.last_truth) else {
+            return;
+        };
+        let Some(t) = truth
+            .objects
+            .iter()
+            .take(truth.objects_len as usize)
+            .find(|o| o.name.as_str() == name)
+        else {
+            return;
+        };
+        let (Some(est), Some(tru)) = (
+            transform_from_shm_pose(&e.robot_from_object),
+            transform_from_shm_pose(&t.robot_from_object),
+        ) else {
+            return;
+        };
+        let d = self.described.get(name);
+        let c = Matrix6::from_row_slice(&e.covariance);
+        let yaw = |p: &Transform| p.rotation.euler_angles().2.to_degrees();
+        let (half, centre) = d.map_or(([0.02; 3], [0.0; 3]), |d| {
+            let mut h = [0.0; 3];
+            let mut c = [0.0; 3];
+            for k in 0..3 {
+                h[k] = (d.shape.max[k] - d.shape.min[k]) / 2.0;
+                c[k] = (d.shape.max[k] + d.shape.min[k]) / 2.0;
+            }
+            (h, c)
+        });
+        self.rec.estimates.push(EstimateRecord {
+            object: name.to_owned(),
+            estimated_m: arr(&est.translation.vector),
+            estimated_yaw_deg: yaw(&est),
+            covariance_xy_m2: [[c[(0, 0)], c[(0, 1)]], [c[(1, 0)], c[(1, 1)]]],
+            true_m: arr(&tru.translation.vector),
+            true_yaw_deg: yaw(&tru),
+            translation_error_mm: (est.translation.vector - tru.translation.vector).norm() * 1e3,
+            rotation_error_deg: est.rotation.angle_to(&tru.rotation).to_degrees(),
+            marks_used: e.marks_used_len as usize,
+            marks_rejected: e.marks_rejected_len as usize,
+            half_extents_m: half,
+            box_centre_m: centre,
+        });
+    }
+
+    /// Tries the candidates in order; true when the object was conveyed.
+    fn pick(&mut self, name: &str, storage: &str, candidates: &[Approach]) -> Step<bool> {
+        for a in candidates {
+            let (Some(standoff), Some(grasp)) = (
+                a.robot_from_hand_standoff.to_transform(),
+                a.robot_from_hand_grasp.to_transform(),
+            ) else {
+                continue;
+            };
+            self.gripper(a.jaw_opening_m, "set the jaw opening")?;
+            self.transit(&standoff, false, "move to the standoff")?;
+            let req = a.approach_request(0, shm_schema::Stamp::default());
+            let t = Instant::now();
+            let timeout = self.motion_timeout(a.approach_length_m, a.speed_m_s);
+            let procs = &mut *self.procs;
+            let outcome = self.link.execute(req, timeout, &mut ProcWatch(procs))?;
+            self.rec.time.motion_s += self.cell_s(t.elapsed());
+            let mut record = ApproachRecord {
+                object: name.to_owned(),
+                candidate: a.candidate_name.clone(),
+                from_m: arr(&standoff.translation.vector),
+                to_m: arr(&grasp.translation.vector),
+                outcome: String::new(),
+                trip_at_m: None,
+            };
+            match outcome {
+                Outcome::Done => {
+                    record.outcome = "done".into();
+                    self.rec.approaches.push(record);
+                }
+                Outcome::Aborted {
+                    cause,
+                    sensor,
+                    distance_m,
+                    tcp,
+                } => {
+                    record.outcome = format!(
+                        "aborted ({cause:?}): sensor {sensor} at {:.0} mm",
+                        distance_m * 1e3
+                    );
+                    record.trip_at_m = Some(arr(&vec3(&tcp)));
+                    self.rec.approaches.push(record);
+                    let procs = &mut *self.procs;
+                    match self.link.reset(&mut ProcWatch(procs))? {
+                        Outcome::Done => {}
+                        other => return Err(Failure(format!("reset after abort: {other:?}"))),
+                    }
+                    self.move_to(&standoff, false, "back off after the abort")?;
+                    continue;
+                }
+                other => {
+                    record.outcome = format!("{other:?}");
+                    self.rec.approaches.push(record);
+                    return Err(Failure(format!("approach to {name}: {other:?}")));
+                }
+            }
+            let status = self.gripper(0.0, "close the gripper")?;
+            if status != GripperObjectStatus::ContactClosing {
+                return Err(Failure(format!(
+                    "grasp of {name} missed: the jaws closed on nothing ({status:?})"
+                )));
+            }
+            // Lift straight up first, then convey.
+            let mut lift = grasp;
+            lift.translation.z = self.cfg.safe_z_m;
+            self.move_to(&lift, false, "lift")?;
+            let Some(drop) = self.cfg.containers.get(storage).copied() else {
+                return Err(Failure(format!(
+                    "no container named {storage:?} in this cell"
+                )));
+            };
+            self.transit(&drop, false, "convey")?;
+            self.gripper(HandModel::paper_like().max_opening_m, "release")?;
+            self.link
+                .perception_command(PerceptionCommandKind::Forget, name)?;
+            self.estimates.remove(name);
+            self.rec.picked.push(name.to_owned());
+            return Ok(true);
+        }
+        Ok(false)
+    }
+}
+
+/// Restarts of perception within one trial before it fails.
+const MAX_PERCEPTION_RESTARTS: u32 = 3;
+
+/// The search viewpoints: the camera 420 mm from the table's centre, 45° down, from six
+/// directions around it, and one from above.
+pub fn search_views(table: &Table) -> Vec<Transform> {
+    let c =
+        table.robot_from_table * Point3::new(table.size_m[0] / 2.0, table.size_m[1] / 2.0, 0.06);
+    let c = c.coords;
+    let mut views = Vec::new();
+    for az in [180.0f64, 135.0, 225.0, 90.0, 270.0, 0.0] {
+        let (s, e) = (az.to_radians(), 45f64.to_radians());
+        let dir = Vector3::new(s.cos() * e.cos(), s.sin() * e.cos(), e.sin());
+        views.push(look_at(&(c + dir * 0.42), &c));
+    }
+    views.push(look_at(&(c + Vector3::new(-0.05, 0.0, 0.45)), &c));
+    views
+}
+
+/// Mark points to centre on, with the direction back to the camera that saw them.
+fn collect_targets(
+    r: &FrameReport,
+    camera: &perception::Camera,
+    out: &mut Vec<(Vector3<f64>, Vector3<f64>)>,
+) {
+    let Some(cam) = transform_from_shm_pose(&r.robot_from_camera) else {
+        return;
+    };
+    let eye = cam.translation.vector;
+    for s in r.sightings.iter().take(r.sightings_len as usize) {
+        let point = if s.read == 1 {
+            vec3(&s.robot_from_mark)
+        } else {
+            // Unread: along its pixel's ray, at the depth a 55 mm mark of that size has.
+            if s.size_px < 8.0 {
+                continue;
+            }
+            let ray = camera.ray(s.centre_px[0], s.centre_px[1]).normalize();
+            let depth = camera.fx_px * r.zoom * 0.055 / s.size_px;
+            cam * (ray * depth.clamp(0.1, 1.0))
+        };
+        let Some(back) = (eye - point).try_normalize(1e-9) else {
+            continue;
+        };
+        out.push((point, back));
+    }
+}
+
+/// The jaw opening for a candidate: the box's width across the jaw plus 30 mm, at most the
+/// hand's.
+fn jaw_opening(shape: &BoxShape, object_from_hand: &Transform, max_m: f64) -> f64 {
+    let jaw = object_from_hand.rotation * Vector3::y();
+    let width = 2.0
+        * (0..3)
+            .map(|k| jaw[k].abs() * shape.half_extents_m[k])
+            .sum::<f64>();
+    (width + 0.030).min(max_m)
+}
+
+fn symmetric(c: &Matrix6<f64>) -> Matrix6<f64> {
+    (c + c.transpose()) / 2.0
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn jaw_opening_is_the_width_across_the_jaw_plus_margin() {
+        let shape = BoxShape {
+            center_m: Vector3::zeros(),
+            half_extents_m: Vector3::new(0.03, 0.02, 0.1),
+        };
+        let straight = Transform::identity();
+        assert!((jaw_opening(&shape, &straight, 0.1) - 0.07).abs() < 1e-9);
+        let turned = Transform::from_parts(
+            Translation3::identity(),
+            UnitQuaternion::from_euler_angles(0.0, 0.0, std::f64::consts::FRAC_PI_2),
+        );
+        assert!((jaw_opening(&shape, &turned, 0.1) - 0.09).abs() < 1e-9);
+        assert!((jaw_opening(&shape, &turned, 0.08) - 0.08).abs() < 1e-9);
+    }
+
+    #[test]
+    fn search_views_look_at_the_table() {
+        let table = Table {
+            robot_from_table: Transform::translation(0.3, -0.2, 0.0),
+            size_m: [0.6, 0.4],
+            thickness_m: 0.02,
+            sigma_m: 0.001,
+        };
+        for v in search_views(&table) {
+            let axis = v.rotation * Vector3::z();
+            assert!(axis.z < -0.5, "looks down");
+            assert!(v.translation.z > 0.3);
+        }
+    }
+}
