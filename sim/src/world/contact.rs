@@ -261,9 +261,10 @@ impl World {
     /// always arrives (the world is kinematic); every new contact on the way is recorded
     /// (see [`World::collisions`]) and the first is returned: a hand part with an object
     /// that is not held, with the table or a container, or the held object with anything.
-    /// A contact that already existed before the move is not new. While the jaw closes at
-    /// a standing pose (≤ 0.5 mm, 0.5°), the fingers meeting the object between them is not
-    /// a collision. A non-finite pose is ignored (the hand stays, `None`).
+    /// A contact that already existed before the move is not new. While the jaw closes, the
+    /// fingers meeting the object that was between them when the move began
+    /// ([`World::object_between_fingers`]) is not a collision (the palm meeting it is).
+    /// A non-finite pose is ignored (the hand stays, `None`).
     pub fn move_hand(&mut self, robot_from_hand: &Pose, opening_m: f64) -> Option<Collision> {
         if !pose_is_finite(robot_from_hand) {
             return None;
@@ -287,7 +288,7 @@ impl World {
         .into_iter()
         .fold(1.0f64, f64::max)
         .min(MAX_STEPS as f64) as usize;
-        let closing_on = if dt <= 0.0005 && dr <= 0.5f64.to_radians() && open1 < open0 {
+        let closing_on = if open1 < open0 {
             self.object_between_fingers().map(|(i, _)| i)
         } else {
             None
@@ -353,7 +354,11 @@ impl World {
 
     fn width_between_fingers(&self, i: usize) -> Option<f64> {
         let b = self.object_bodies.get(i)?;
-        let (_, half_channel) = self.spec.hand.channel(self.opening_m);
+        let (c, half_channel) = self.spec.hand.channel(self.opening_m);
+        let channel_center = self.hand_pose * Point3::from(c);
+        if (channel_center.coords - b.center()).norm() > b.radius_m + half_channel.norm() {
+            return None;
+        }
         let hand_from_center = self.hand_pose.inverse() * b.robot_from_center;
         let fz = self.spec.hand.finger_size_m.z;
         let (lo, hi) = y_range_in_slab(
@@ -365,6 +370,48 @@ impl World {
         )?;
         let lim = half_channel.y + BETWEEN_TOLERANCE_M;
         (lo >= -lim && hi <= lim && hi - lo > 1e-4).then_some(hi - lo)
+    }
+
+    /// Put the hand at `robot_from_hand` with `opening_m` without sweeping the way there
+    /// (a start, a reset). Contacts at the new pose that did not exist are recorded and the
+    /// first is returned, as by [`World::move_hand`]; the held object comes along.
+    pub fn place_hand(&mut self, robot_from_hand: &Pose, opening_m: f64) -> Option<Collision> {
+        if !pose_is_finite(robot_from_hand) {
+            return None;
+        }
+        let here = Pose::from_parts(
+            robot_from_hand.translation,
+            UnitQuaternion::new_normalize(robot_from_hand.rotation.into_inner()),
+        );
+        // A one-step move.
+        self.hand_pose = here;
+        self.opening_m = self.spec.hand.clamp_opening(opening_m);
+        self.moves += 1;
+        self.place_held();
+        let now = self.contacts_now();
+        let mut first = None;
+        for &(m, o, depth, point) in &now {
+            if self.contacts.contains(&(m, o)) {
+                continue;
+            }
+            let c = Collision {
+                mover: m,
+                obstacle: o,
+                what: self.describe(m, o),
+                point_m: point,
+                depth_m: depth,
+                robot_from_hand: self.hand_pose,
+                opening_m: self.opening_m,
+                move_count: self.moves,
+                step: 1,
+            };
+            if first.is_none() {
+                first = Some(c.clone());
+            }
+            self.collisions.push(c);
+        }
+        self.contacts = now.iter().map(|c| (c.0, c.1)).collect();
+        first
     }
 
     /// Attach object `object` to the hand: from now on it moves rigidly with it. It must be

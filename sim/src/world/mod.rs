@@ -95,6 +95,8 @@ pub struct World {
     designs: HashMap<(MarkOwner, usize), MarkDesign>,
     textures: HashMap<(MarkOwner, usize), Arc<MarkTexture>>,
     colours: Vec<[u8; 3]>,
+    /// Each sensor's ray bundle, hand axes.
+    sensor_rays: Vec<Vec<nalgebra::Vector3<f64>>>,
 }
 
 impl std::fmt::Debug for World {
@@ -184,6 +186,12 @@ impl World {
             designs,
             textures: HashMap::new(),
             colours,
+            sensor_rays: spec
+                .hand
+                .sensors
+                .iter()
+                .map(|s| sensing::ray_directions(&s.direction, s.half_angle_rad))
+                .collect(),
         };
         if let Some((m, o, _, _)) = w.contacts_now().first() {
             return Err(error::invalid(

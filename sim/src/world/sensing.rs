@@ -43,10 +43,10 @@ impl World {
     pub fn sense_exact(&self, index: usize) -> Option<f64> {
         let cone = self.spec.hand.cone(index, self.opening_m)?;
         let apex = (self.hand_pose * nalgebra::Point3::from(cone.apex_m)).coords;
-        let axis = Unit::new_normalize(self.hand_pose.rotation * cone.direction.into_inner());
+        let rays = self.sensor_rays.get(index)?;
         let held = self.grasped();
         let mut best: Option<f64> = None;
-        for d in ray_directions(&axis, cone.half_angle_rad) {
+        for d in rays.iter().map(|d| self.hand_pose.rotation * d) {
             let max = best.unwrap_or(cone.range_m);
             let bodies = self
                 .object_bodies

@@ -212,7 +212,7 @@ impl SceneSpec {
         for (name, xy, yaw, hidden) in [
             ("bottle_500ml", [0.50, 0.11], 0.0, vec![]),
             ("juice_250ml", [0.54, 0.0], 90.0, vec![]),
-            ("flashlight", [0.63, 0.0], 90.0, vec![0, 2]),
+            ("flashlight", [0.65, 0.0], 90.0, vec![0, 2]),
         ] {
             if let Ok(d) = builtin(name) {
                 objects.push(ObjectSpec {

@@ -399,8 +399,8 @@ fn the_front_view_sees_the_juice_pack_not_the_flashlight_behind_it() {
     assert!(seen.contains(&(MarkOwner::Object(1), 1)), "{seen:?}");
     // Hidden marks never are: from above, the flashlight's top mark would face the camera.
     let above = look_at(
-        &Vector3::new(0.63, 0.0, 0.35),
-        &Vector3::new(0.63, 0.0, 0.0),
+        &Vector3::new(0.65, 0.0, 0.35),
+        &Vector3::new(0.65, 0.0, 0.0),
     );
     assert!(
         !w.visible_marks(&above)
@@ -481,4 +481,38 @@ fn bad_scenes_are_refused() {
     let mut s = SceneSpec::paper();
     s.objects[0].hidden_marks = vec![9];
     assert!(World::new(&s, 1).is_err());
+}
+
+#[test]
+fn place_hand_jumps_and_reports_what_it_lands_in() {
+    let mut w = World::new(&SceneSpec::paper(), 1).unwrap();
+    let c = w
+        .place_hand(&down_at([0.54, 0.0, 0.06]), 0.02)
+        .expect("in the pack");
+    assert_eq!(c.obstacle, Obstacle::Object(1));
+    assert_eq!(c.step, 1);
+    assert!((w.hand_pose().translation.z - 0.06).abs() < 1e-12);
+    assert_eq!(w.place_hand(&down_at([0.54, 0.0, 0.30]), 0.02), None);
+    // Closing while the arm still creeps is fine too.
+    let o = w.objects()[1].clone();
+    let grasp = o.robot_from_object * o.description.grasps[5];
+    assert_eq!(w.place_hand(&grasp, 0.065), None);
+    let creep = grasp * nalgebra::Translation3::new(0.0, 0.0, 0.002);
+    assert_eq!(w.move_hand(&creep, 0.044), None);
+    assert!(w.collisions().len() == 2, "{:?}", w.collisions());
+}
+
+#[test]
+fn random_worlds_build_and_are_seen() {
+    for seed in 0..30 {
+        let s = SceneSpec::random(seed);
+        let w = World::new(&s, seed).unwrap_or_else(|e| panic!("seed {seed}: {e}"));
+        let seen = w.visible_marks(&front_camera());
+        assert!(!seen.is_empty(), "seed {seed}");
+        for v in &seen {
+            if let MarkOwner::Object(i) = v.owner {
+                assert!(!w.objects()[i].hidden_marks.contains(&v.mark));
+            }
+        }
+    }
 }
