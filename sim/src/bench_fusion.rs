@@ -275,6 +275,30 @@ pub struct TrialOutcome {
     pub readings_attempted: usize,
     /// See `readings_attempted`.
     pub readings_ok: usize,
+    /// Per observation: prediction against truth (for the diagnostics).
+    #[serde(skip)]
+    pub diag: Vec<ObsDiag>,
+}
+
+/// One observation's predicted uncertainty against its actual error (diagnostics).
+#[derive(Debug, Clone, Copy)]
+pub struct ObsDiag {
+    /// Object index in scene order.
+    pub object: usize,
+    /// Mark index.
+    pub mark: u32,
+    /// Wrapped on a cylinder.
+    pub cylinder: bool,
+    /// Distance, m, and the facing angles rx, ry, rz, rad.
+    pub view: [f64; 4],
+    /// Camera-frame error (read ⊟ truth) in facing axes, m / rad.
+    pub cam_err: [f64; 6],
+    /// Camera-frame predicted σ in facing axes (diagonal), m / rad.
+    pub cam_sigma: [f64; 6],
+    /// Object error in robot axes: translation (m) and roll-pitch-yaw difference (rad).
+    pub obj_err: [f64; 6],
+    /// Predicted σ of the same components (diagonal of the propagated covariance).
+    pub obj_sigma: [f64; 6],
 }
 
 struct Context {
@@ -283,6 +307,68 @@ struct Context {
     vc: VirtualCamera,
     reader: MarkReader,
     args: BenchFusionArgs,
+}
+
+fn diagnose(
+    object: usize,
+    m: &BenchMark,
+    truth_cfm: &Pose,
+    read_cfm: &Pose,
+    prop: &perception::reliability::PropagatedMark,
+    truth_object: &Pose,
+) -> ObsDiag {
+    use perception::reliability::propagation::{
+        covariance_to_rpy, difference, rotate_covariance, rpy,
+    };
+    let view = &prop.camera.view;
+    let f = UnitQuaternion::from_rotation_matrix(&view.facing_from_camera);
+    let e = difference(read_cfm, truth_cfm);
+    let et = f * Vector3::new(e[0], e[1], e[2]);
+    let er = f * Vector3::new(e[3], e[4], e[5]);
+    let c = rotate_covariance(&f, &prop.camera.camera_covariance);
+    let o = &prop.observation;
+    let dt = o.robot_from_object.translation.vector - truth_object.translation.vector;
+    let a = rpy(&o.robot_from_object.rotation);
+    let b = rpy(&truth_object.rotation);
+    let w = perception::reliability::fusion::wrap_angle;
+    let co = covariance_to_rpy(&o.robot_from_object, &o.covariance).unwrap_or(o.covariance);
+    ObsDiag {
+        object,
+        mark: m.index,
+        cylinder: matches!(m.shape, Shape::Cylinder { .. }),
+        view: [view.distance_m, view.rx_rad, view.ry_rad, view.rz_rad],
+        cam_err: [et.x, et.y, et.z, er.x, er.y, er.z],
+        cam_sigma: std::array::from_fn(|k| c[(k, k)].sqrt()),
+        obj_err: [dt.x, dt.y, dt.z, w(a.x - b.x), w(a.y - b.y), w(a.z - b.z)],
+        obj_sigma: std::array::from_fn(|k| co[(k, k)].sqrt()),
+    }
+}
+
+/// Write the per-observation diagnostics as CSV (one row per observation).
+pub fn write_diag_csv(outcomes: &[TrialOutcome], path: &std::path::Path) -> std::io::Result<()> {
+    use std::io::Write;
+    let mut f = std::io::BufWriter::new(std::fs::File::create(path)?);
+    writeln!(
+        f,
+        "trial,object,mark,cylinder,d,rx,ry,rz,ce0,ce1,ce2,ce3,ce4,ce5,cs0,cs1,cs2,cs3,cs4,cs5,oe0,oe1,oe2,oe3,oe4,oe5,os0,os1,os2,os3,os4,os5"
+    )?;
+    for (t, o) in outcomes.iter().enumerate() {
+        for d in &o.diag {
+            let mut row = format!("{t},{},{},{}", d.object, d.mark, u8::from(d.cylinder));
+            for v in d
+                .view
+                .iter()
+                .chain(&d.cam_err)
+                .chain(&d.cam_sigma)
+                .chain(&d.obj_err)
+                .chain(&d.obj_sigma)
+            {
+                row.push_str(&format!(",{v:.6e}"));
+            }
+            writeln!(f, "{row}")?;
+        }
+    }
+    Ok(())
 }
 
 fn err_of(est: &Pose, truth: &Pose) -> (f64, f64) {
@@ -454,7 +540,16 @@ fn run_trial(ctx: &Context, trial: usize) -> TrialOutcome {
                     scatter_of_mean: (avg.samples > 2).then_some(avg.covariance_of_mean),
                     fit_covariance,
                 };
-                per_object[oi].push(propagate_mark(&ctx.maps, &camera, &meas).observation);
+                let prop = propagate_mark(&ctx.maps, &camera, &meas);
+                out.diag.push(diagnose(
+                    oi,
+                    m,
+                    &camera_from_mark,
+                    &avg.pose,
+                    &prop,
+                    &truths[oi],
+                ));
+                per_object[oi].push(prop.observation);
             }
         }
     }
@@ -771,6 +866,7 @@ fn print_report(
         let mut nobs: Vec<f64> = objs.iter().map(|o| o.observations as f64).collect();
         let mut se3: Vec<f64> = objs.iter().filter_map(|o| o.se3.map(|e| e.0)).collect();
         let mut wls: Vec<f64> = objs.iter().filter_map(|o| o.wls.map(|e| e.0)).collect();
+        let mut mean: Vec<f64> = objs.iter().filter_map(|o| o.mean.map(|e| e.0)).collect();
         let worst_deg = objs
             .iter()
             .filter_map(|o| o.se3.map(|e| e.1))
@@ -780,9 +876,10 @@ fn print_report(
         let fr: usize = objs.iter().map(|o| o.frames_read).sum();
         println!("{name:<14} frames read {fr}/{fa}");
         println!(
-            "{name:<14} seen in {seen}/{} trials, median {} observations; median (a) {:.3} mm, (b) {:.3} mm; worst (b) {:.3} mm / {:.3}°; good observations rejected by the gate: {false_rej}",
+            "{name:<14} seen in {seen}/{} trials, median {} observations; median mean {:.3} mm, (a) {:.3} mm, (b) {:.3} mm; worst (b) {:.3} mm / {:.3}°; good observations rejected by the gate: {false_rej}",
             objs.len(),
             median(&mut nobs),
+            median(&mut mean),
             median(&mut wls),
             median(&mut se3),
             se3.iter().copied().fold(0.0, f64::max),
@@ -844,6 +941,9 @@ mod tests {
             ..d
         };
         let (outcomes, names) = run_trials(&args).expect("bench");
+        if let Ok(p) = std::env::var("BENCH_DIAG_CSV") {
+            write_diag_csv(&outcomes, std::path::Path::new(&p)).expect("diag csv");
+        }
         let s = summarise(&args, &outcomes);
         if !json {
             print_report(&args, &outcomes, &names, &s);
@@ -870,6 +970,40 @@ mod tests {
             a.iter()
                 .all(|t| t.objects.iter().all(|o| o.observations > 0))
         );
+    }
+
+    #[test]
+    fn diagnostics_cover_every_observation_and_are_consistent() {
+        let args = BenchFusionArgs {
+            trials: 3,
+            source: Source::Synthetic,
+            threads: 1,
+            ..BenchFusionArgs::default()
+        };
+        let (outcomes, _) = run_trials(&args).expect("run");
+        for t in &outcomes {
+            let n: usize = t.objects.iter().map(|o| o.observations).sum();
+            assert_eq!(t.diag.len(), n);
+            for d in &t.diag {
+                assert!(d.cam_sigma.iter().chain(&d.obj_sigma).all(|s| *s > 0.0));
+                // Synthetic readings are drawn from the maps: errors of a few σ at most.
+                assert!(
+                    d.cam_err
+                        .iter()
+                        .zip(&d.cam_sigma)
+                        .all(|(e, s)| e.abs() < 8.0 * s)
+                );
+                assert!(d.view[0] > 0.15 && d.view[0] < 0.35);
+            }
+        }
+        let path =
+            std::env::temp_dir().join(format!("bench-fusion-diag-{}.csv", std::process::id()));
+        write_diag_csv(&outcomes, &path).expect("csv");
+        let text = std::fs::read_to_string(&path).expect("read");
+        let _ = std::fs::remove_file(&path);
+        let rows: usize = outcomes.iter().map(|t| t.diag.len()).sum();
+        assert_eq!(text.lines().count(), rows + 1);
+        assert!(text.starts_with("trial,object,mark,cylinder,d,"));
     }
 
     #[test]

@@ -260,9 +260,10 @@ pub fn run_calibrate_stddev(args: CalibrateStddevArgs) -> anyhow::Result<()> {
     std::fs::create_dir_all(&args.out)?;
     let maps_path = args.out.join("stddev_maps.toml");
     let header = "# StdDev maps (markcell), written by `cell calibrate stddev`.\n\
-                  # Rows: distances_mm; columns: angles_deg. position: σ per axis in mm, indexed by\n\
-                  # max(|rx|,|ry|); rx/ry/rz: σ in degrees about the facing frame's axes, indexed by\n\
-                  # |rx|, |ry|, |rz|. samples = 0: not measurable there (filled in conservatively).\n";
+                  # Rows: distances_mm; columns: angles_deg. position: σ per axis in mm; rx/ry/rz: σ in\n\
+                  # degrees about the facing frame's axes. position, rx, ry are indexed by the tilt\n\
+                  # (angle between the mark normal and the line of sight), rz by |rz|.\n\
+                  # samples = 0: not measurable there (filled in conservatively).\n";
     std::fs::write(
         &maps_path,
         format!("{header}{}", result.maps.to_toml_string()?),
@@ -313,6 +314,92 @@ mod tests {
             quiet: false,
         })
         .expect("calibration");
+    }
+
+    /// Probe (diagnostic tool): RMS error per facing-frame component at compound tilts.
+    #[test]
+    #[ignore]
+    fn probe_compound_tilts() {
+        use perception::reliability::propagation::difference;
+        use perception::reliability::stddev_map::{camera_from_mark_on_axis, view_geometry};
+        let cam = bench_camera();
+        let vc = VirtualCamera::new(cam);
+        let reader = MarkReader::new(cam, ReaderConfig::default());
+        let which = std::env::var("PROBE_SHAPE").unwrap_or_default();
+        let (texture, shape) = match which.as_str() {
+            "bottle" => (
+                texture_of(perception::objects::BOTTLE_500ML, 0).unwrap().0,
+                Shape::Cylinder { radius_m: 0.033 },
+            ),
+            "flash" => (
+                texture_of(perception::objects::FLASHLIGHT, 0).unwrap().0,
+                Shape::Cylinder { radius_m: 0.030 },
+            ),
+            _ => (
+                texture_of(perception::objects::JUICE_250ML, 0).unwrap().0,
+                Shape::Plane,
+            ),
+        };
+        let d: f64 = std::env::var("PROBE_D")
+            .ok()
+            .and_then(|v| v.parse().ok())
+            .unwrap_or(0.25);
+        let mut rng = StdRng::seed_from_u64(7);
+        for rxd in [0.0f64, 20.0, 35.0, 50.0] {
+            for ryd in [0.0f64, 20.0, 35.0, 50.0] {
+                let mut acc = [0.0; 6];
+                let mut n = 0;
+                for v in 0..24 {
+                    let sx = if v % 2 == 0 { 1.0 } else { -1.0 };
+                    let sy = if (v / 2) % 2 == 0 { 1.0 } else { -1.0 };
+                    let mut t = camera_from_mark_on_axis(
+                        d,
+                        sx * rxd.to_radians(),
+                        sy * ryd.to_radians(),
+                        0.0,
+                    );
+                    t.translation.vector += nalgebra::Vector3::new(
+                        rng.random_range(-0.002..0.002),
+                        rng.random_range(-0.002..0.002),
+                        rng.random_range(-0.002..0.002),
+                    );
+                    let m = SceneMark {
+                        texture: texture.clone(),
+                        camera_from_mark: t,
+                        shape,
+                        body_colour: crate::camera::random_plain_colour(&mut rng),
+                        body_half_m: texture.size_m * 0.8,
+                    };
+                    let r = read_frames(&vc, &reader, &m, &[rng.random()], 1);
+                    if let Some(p) = r.first() {
+                        let e = difference(p, &t);
+                        let f = view_geometry(&t).facing_from_camera;
+                        let et = f * nalgebra::Vector3::new(e[0], e[1], e[2]);
+                        let er = f * nalgebra::Vector3::new(e[3], e[4], e[5]);
+                        for k in 0..3 {
+                            acc[k] += et[k] * et[k];
+                            acc[3 + k] += er[k] * er[k];
+                        }
+                        n += 1;
+                    }
+                }
+                let r: Vec<String> = (0..6)
+                    .map(|k| {
+                        let s = (acc[k] / f64::from(n.max(1))).sqrt();
+                        if k < 3 {
+                            format!("{:.3}", s * 1e3)
+                        } else {
+                            format!("{:.3}", s.to_degrees())
+                        }
+                    })
+                    .collect();
+                println!(
+                    "rx {rxd:>3} ry {ryd:>3} n {n:>2}: t mm {} | r deg {}",
+                    r[..3].join(" "),
+                    r[3..].join(" ")
+                );
+            }
+        }
     }
 
     #[test]

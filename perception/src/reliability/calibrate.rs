@@ -7,8 +7,11 @@
 //! the other components are 0, as in the paper; `views_per_cell` views are taken with the
 //! sign of the angle alternating and a small seeded jitter of the mark position (so the map
 //! holds the spread across nearby poses, not the bias of one exact pose), each view read
-//! `frames_per_view` times and averaged, as the cell does in operation. σ_d pools the rx and
-//! ry cells (it is indexed by max(|rx|, |ry|)). A cell with fewer than `min_views` readable
+//! `frames_per_view` times and averaged, as the cell does in operation. σ_d, σ_rx and σ_ry
+//! are indexed by the tilt (see [`super::stddev_map`]), which is |rx| in an rx cell and |ry|
+//! in an ry cell: each of the three pools both kinds of cells (σ_ry is measured in the rx
+//! cells too, where the paper has only σ_rx), `2 · min_views` readable views needed. A cell
+//! with fewer than the `min_views` needed readable
 //! views (edge-on, too far to decode) is filled conservatively: twice the σ of its
 //! neighbour towards the face-on side, per missing step; its `samples` count is 0.
 //!
@@ -292,12 +295,11 @@ pub fn calibrate<M: ReferenceMeasurer>(
             let er = facing * Vector3::new(e[3], e[4], e[5]);
             let et_sq = (e[0] * e[0] + e[1] * e[1] + e[2] * e[2]) / 3.0;
             match v.axis {
-                MapKind::Rx => {
+                // A tilt about x or about y: the tilt is |angle| either way, and the maps
+                // are indexed by the tilt, so both kinds of cells measure σ_d, σ_rx, σ_ry.
+                MapKind::Rx | MapKind::Ry => {
                     pos[v.i * nt + v.j].add(et_sq);
                     rx[v.i * nt + v.j].add(er.x * er.x);
-                }
-                MapKind::Ry => {
-                    pos[v.i * nt + v.j].add(et_sq);
                     ry[v.i * nt + v.j].add(er.y * er.y);
                 }
                 _ => rz[v.i * nz + v.j].add(er.z * er.z),
@@ -306,15 +308,15 @@ pub fn calibrate<M: ReferenceMeasurer>(
         progress(k + 1, total);
     }
     let min = plan.min_views;
-    let pos_min = 2 * min; // pooled from two axes
+    let tilt_min = 2 * min; // pooled from the rx and the ry cells
     let make = |acc: &[Acc], ncols: usize, angles: &[f64], min: u32, pos: bool| {
         let (sigma, samples) = fill_grid(acc, nd, ncols, min, &plan.distances_m, pos)?;
         StdDevMap::new(plan.distances_m.clone(), angles.to_vec(), sigma)?.with_samples(samples)
     };
     let maps = StdDevMaps {
-        position: make(&pos, nt, &plan.tilt_angles_rad, pos_min, true)?,
-        rx: make(&rx, nt, &plan.tilt_angles_rad, min, false)?,
-        ry: make(&ry, nt, &plan.tilt_angles_rad, min, false)?,
+        position: make(&pos, nt, &plan.tilt_angles_rad, tilt_min, true)?,
+        rx: make(&rx, nt, &plan.tilt_angles_rad, tilt_min, false)?,
+        ry: make(&ry, nt, &plan.tilt_angles_rad, tilt_min, false)?,
         rz: make(&rz, nz, &plan.rz_angles_rad, min, false)?,
         reference_mark_size_m: plan.reference_mark_size_m,
         frames_averaged: plan.frames_per_view,
@@ -404,9 +406,9 @@ fn fill_grid(
 /// (mm or degrees), unmeasured (filled) cells hatched.
 pub fn heat_map_svg(map: &StdDevMap, kind: MapKind) -> String {
     let (unit, scale, axis) = match kind {
-        MapKind::Position => ("mm", 1e3, "max(|rx|, |ry|)"),
-        MapKind::Rx => ("deg", 180.0 / std::f64::consts::PI, "|rx|"),
-        MapKind::Ry => ("deg", 180.0 / std::f64::consts::PI, "|ry|"),
+        MapKind::Position => ("mm", 1e3, "tilt"),
+        MapKind::Rx => ("deg", 180.0 / std::f64::consts::PI, "tilt"),
+        MapKind::Ry => ("deg", 180.0 / std::f64::consts::PI, "tilt"),
         MapKind::Rz => ("deg", 180.0 / std::f64::consts::PI, "|rz|"),
     };
     let nd = map.distances_m().len();
@@ -501,4 +503,62 @@ fn colour(t: f64) -> (u8, u8, u8) {
         (255.0, 230.0 - 170.0 * u, 80.0 - 30.0 * u)
     };
     (r as u8, g as u8, b as u8)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::reliability::propagation::perturb;
+    use nalgebra::Vector6;
+
+    /// Rotation noise about the facing x and y axes that depends only on the tilt (large
+    /// face-on, small tilted), position noise none.
+    struct TiltNoise {
+        rng: StdRng,
+    }
+
+    impl ReferenceMeasurer for TiltNoise {
+        fn measure(&mut self, target: &Pose, _: u32, _: u64) -> anyhow::Result<ViewReadings> {
+            let v = view_geometry(target);
+            let s = if v.tilt_rad < 0.1 { 0.01 } else { 0.001 };
+            let facing = v.facing_from_camera;
+            let mut draw = || -> f64 {
+                let u: f64 = self.rng.random_range(-1.0..1.0);
+                u * s * 3f64.sqrt()
+            };
+            let er = Vector3::new(draw(), draw(), 0.1 * draw());
+            let ec = facing.inverse() * er;
+            let d = Vector6::new(1e-7, 1e-7, 1e-7, ec.x, ec.y, ec.z);
+            Ok(ViewReadings {
+                truth: *target,
+                readings: vec![perturb(target, &d)],
+            })
+        }
+    }
+
+    #[test]
+    fn out_of_plane_maps_pool_the_rx_and_the_ry_cells() {
+        let plan = CalibrationPlan {
+            distances_m: vec![0.2, 0.3],
+            tilt_angles_rad: vec![0.0, 0.7],
+            rz_angles_rad: vec![0.0, 1.0],
+            views_per_cell: 200,
+            min_views: 2,
+            ..CalibrationPlan::default()
+        };
+        let mut m = TiltNoise {
+            rng: StdRng::seed_from_u64(3),
+        };
+        let r = calibrate(&mut m, &plan, "t", |_, _| {}).unwrap();
+        for map in [&r.maps.rx, &r.maps.ry] {
+            for i in 0..2 {
+                // Both rx and ry cells counted.
+                assert_eq!(map.samples_at(i, 1), Some(400));
+                let face_on = map.at(i, 0).unwrap();
+                let tilted = map.at(i, 1).unwrap();
+                assert!((face_on / 0.01 - 1.0).abs() < 0.15, "{face_on}");
+                assert!((tilted / 0.001 - 1.0).abs() < 0.15, "{tilted}");
+            }
+        }
+    }
 }

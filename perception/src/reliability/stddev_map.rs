@@ -3,9 +3,19 @@
 //! interpolated linearly in between.
 //!
 //! Four maps, as the paper has them:
-//! - `position`: σ_d, the position σ (per axis, isotropic), indexed by `max(|rx|, |ry|)`;
-//! - `rx`, `ry`, `rz`: the rotation σ about each axis of the *facing frame*, indexed by
-//!   `|rx|`, `|ry|`, `|rz|` respectively.
+//! - `position`: σ_d, the position σ (per axis, isotropic), indexed by the tilt;
+//! - `rx`, `ry`: the rotation σ about the *facing frame*'s x and y axes, indexed by the tilt;
+//! - `rz`: the rotation σ about the facing frame's z axis (in-plane), indexed by `|rz|`.
+//!
+//! The tilt is the angle between the mark's normal and the line of sight,
+//! `acos(cos rx · cos ry)`. The paper indexes σ_rx by |rx| and σ_ry by |ry|; measured on the
+//! virtual camera that is wrong where it matters: a mark tilted 35° about x is as well
+//! constrained about y (σ_ry ≈ 0.06°) as about x, not like a face-on mark (σ_ry ≈ 0.3° at
+//! 250 mm). Face-on is weak about *both* in-plane axes, and any tilt, whatever its
+//! direction, cures both. Indexed by |ry| alone, a mark seen at rx = 35°, ry = 0 got five
+//! times its real σ_ry, which through the lever arm to the object origin made its object
+//! position σ several times too large, and the weights of the per-component fusion
+//! uninformative (format version 1 had that indexing; version 2 has the tilt).
 //!
 //! The facing frame is the camera frame turned to look along the line of sight to the mark
 //! and flipped by π about x, so that a mark seen face-on and upright has the identity
@@ -17,8 +27,8 @@
 //!
 //! Outside the grid a look-up clamps to the edge and sets a flag; the caller decides whether
 //! a clamped σ is acceptable. The file format (TOML, units in the field names) is described
-//! in `perception/README-reliability.md`; the file is untrusted input and validated field by
-//! field.
+//! in the README (section "Reliability of mark poses and fusion"); the file is untrusted
+//! input and validated field by field.
 
 use super::propagation::Cov6;
 use crate::geometry::Pose;
@@ -29,7 +39,7 @@ use std::path::{Path, PathBuf};
 /// `format` field value of a maps file.
 pub const FORMAT: &str = "markcell-stddev-maps";
 /// The file format version this code reads and writes.
-pub const VERSION: u32 = 1;
+pub const VERSION: u32 = 2;
 /// Most grid points along one axis of a map.
 pub const MAX_GRID_POINTS: usize = 64;
 /// Largest maps file accepted, bytes.
@@ -92,7 +102,7 @@ fn field_err(field: impl Into<String>, reason: impl Into<String>) -> MapError {
 pub struct PositionMapFile {
     /// Grid distances, mm, strictly increasing.
     pub distances_mm: Vec<f64>,
-    /// Grid angles |max(|rx|,|ry|)|, degrees, strictly increasing, within 0–180.
+    /// Grid angles (the tilt), degrees, strictly increasing, within 0–180.
     pub angles_deg: Vec<f64>,
     /// σ per axis, mm: one row per distance, one column per angle.
     pub sigma_mm: Vec<Vec<f64>>,
@@ -108,7 +118,8 @@ pub struct PositionMapFile {
 pub struct AngleMapFile {
     /// Grid distances, mm, strictly increasing.
     pub distances_mm: Vec<f64>,
-    /// Grid angles (|rx|, |ry| or |rz|), degrees, strictly increasing, within 0–180.
+    /// Grid angles (the tilt for rx and ry, |rz| for rz), degrees, strictly increasing,
+    /// within 0–180.
     pub angles_deg: Vec<f64>,
     /// σ about the map's axis, degrees: one row per distance, one column per angle.
     pub sigma_deg: Vec<Vec<f64>>,
@@ -117,7 +128,7 @@ pub struct AngleMapFile {
     pub samples: Option<Vec<Vec<u32>>>,
 }
 
-/// A maps file as written on disk (see `README-reliability.md`).
+/// A maps file as written on disk (see the README).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct StdDevMapsFile {
@@ -322,11 +333,11 @@ fn check_axis(
 /// The four maps, SI inside, plus how they were measured.
 #[derive(Debug, Clone, PartialEq)]
 pub struct StdDevMaps {
-    /// σ_d (m), indexed by `max(|rx|, |ry|)`.
+    /// σ_d (m), indexed by the tilt.
     pub position: StdDevMap,
-    /// σ_rx (rad), indexed by `|rx|`.
+    /// σ_rx (rad), indexed by the tilt.
     pub rx: StdDevMap,
-    /// σ_ry (rad), indexed by `|ry|`.
+    /// σ_ry (rad), indexed by the tilt.
     pub ry: StdDevMap,
     /// σ_rz (rad), indexed by `|rz|`.
     pub rz: StdDevMap,
@@ -378,6 +389,9 @@ pub struct ViewGeometry {
     pub ry_rad: f64,
     /// See `rx_rad`.
     pub rz_rad: f64,
+    /// The tilt: angle between the mark's normal and the line of sight to the camera,
+    /// `acos(cos rx · cos ry)`, radians in [0, π].
+    pub tilt_rad: f64,
     /// `facing_from_camera`: turns camera-frame vectors into the facing frame.
     pub facing_from_camera: Rotation3<f64>,
 }
@@ -397,11 +411,14 @@ pub fn view_geometry(camera_from_mark: &Pose) -> ViewGeometry {
     let facing_from_camera = flip * sight_from_camera;
     let facing_from_mark = facing_from_camera * camera_from_mark.rotation.to_rotation_matrix();
     let (rx, ry, rz) = facing_from_mark.euler_angles();
+    // The mark's normal in the facing frame is (…, …, cos rx · cos ry).
+    let normal = facing_from_mark * Vector3::z();
     ViewGeometry {
         distance_m: d,
         rx_rad: rx,
         ry_rad: ry,
         rz_rad: rz,
+        tilt_rad: normal.z.clamp(-1.0, 1.0).acos(),
         facing_from_camera,
     }
 }
@@ -614,10 +631,12 @@ impl StdDevMaps {
             1.0
         };
         let d = view.distance_m / scale;
-        let tilt = view.rx_rad.abs().max(view.ry_rad.abs());
-        let p = self.position.lookup(d, tilt);
-        let x = self.rx.lookup(d, view.rx_rad);
-        let y = self.ry.lookup(d, view.ry_rad);
+        // Position and both out-of-plane rotations by the tilt, whatever its direction: a
+        // mark tilted about x is as well constrained about y as about x (the face-on
+        // weakness goes away with any tilt), which indexing σ_ry by |ry| alone misses.
+        let p = self.position.lookup(d, view.tilt_rad);
+        let x = self.rx.lookup(d, view.tilt_rad);
+        let y = self.ry.lookup(d, view.tilt_rad);
         let z = self.rz.lookup(d, view.rz_rad);
         Sigmas {
             position_m: p.sigma * scale,
@@ -812,6 +831,77 @@ fn map_from_file(
                 ));
             }
             map.with_samples(rows.iter().flatten().copied().collect())
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_tilt_is_the_angle_between_normal_and_line_of_sight() {
+        for (rx, ry) in [
+            (0.0f64, 0.0f64),
+            (0.6, 0.0),
+            (0.0, -0.5),
+            (0.6, 0.35),
+            (-0.4, 0.9),
+        ] {
+            let p = camera_from_mark_on_axis(0.25, rx, ry, 0.7);
+            let v = view_geometry(&p);
+            let expected = (rx.cos() * ry.cos()).acos();
+            assert!((v.tilt_rad - expected).abs() < 1e-9, "{rx} {ry}: {v:?}");
+            // The same thing from the vectors: mark normal against mark → camera.
+            let n = p.rotation * Vector3::z();
+            let to_cam = -p.translation.vector.normalize();
+            assert!((v.tilt_rad - n.dot(&to_cam).clamp(-1.0, 1.0).acos()).abs() < 1e-9);
+        }
+    }
+
+    #[test]
+    fn out_of_plane_sigmas_follow_the_tilt_not_their_own_angle() {
+        let maps = StdDevMaps::shipped().unwrap();
+        // Tilted 40° about x only: σ_ry is the map's 40° column, not its face-on column.
+        let v = view_geometry(&camera_from_mark_on_axis(
+            0.25,
+            40f64.to_radians(),
+            0.0,
+            0.0,
+        ));
+        let s = maps.sigmas(&v, 0.060);
+        let col40 = maps.ry.at(2, 2).unwrap();
+        assert!((s.rotation_rad[1] - col40).abs() < 1e-12);
+        assert!((s.rotation_rad[0] - maps.rx.at(2, 2).unwrap()).abs() < 1e-12);
+        assert!((s.position_m - maps.position.at(2, 2).unwrap()).abs() < 1e-12);
+        assert!(s.rotation_rad[1] < 0.5 * maps.ry.at(2, 0).unwrap());
+        // Tilted about y instead: the same σ (only the tilt counts).
+        let w = view_geometry(&camera_from_mark_on_axis(
+            0.25,
+            0.0,
+            -40f64.to_radians(),
+            0.0,
+        ));
+        let t = maps.sigmas(&w, 0.060);
+        assert!((t.rotation_rad[0] - s.rotation_rad[0]).abs() < 1e-12);
+        assert!((t.rotation_rad[1] - s.rotation_rad[1]).abs() < 1e-12);
+        assert!((t.position_m - s.position_m).abs() < 1e-12);
+        // A compound tilt of 28.3° + 28.3° is a 40° tilt.
+        let a = (40f64.to_radians().cos().sqrt()).acos();
+        let u = view_geometry(&camera_from_mark_on_axis(0.25, a, a, 0.0));
+        assert!((u.tilt_rad - 40f64.to_radians()).abs() < 1e-9);
+        let c = maps.sigmas(&u, 0.060);
+        assert!((c.rotation_rad[1] - s.rotation_rad[1]).abs() < 1e-12);
+    }
+
+    #[test]
+    fn version_1_files_are_refused() {
+        // Version 1 indexed σ_rx by |rx| and σ_ry by |ry|: the same numbers mean something
+        // else, so an old file must not load silently.
+        let text = DEFAULT_MAPS_TOML.replace("version = 2", "version = 1");
+        match StdDevMaps::from_toml_str(&text) {
+            Err(MapError::Field { field, .. }) => assert_eq!(field, "version"),
+            other => panic!("expected a version error, got {other:?}"),
         }
     }
 }
