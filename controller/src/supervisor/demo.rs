@@ -11,7 +11,7 @@ use std::time::{Duration, Instant};
 use anyhow::Context;
 use clap::Args;
 use indicatif::{ProgressBar, ProgressStyle};
-use nalgebra::{Translation3, UnitQuaternion};
+use nalgebra::Vector3;
 use serde::Serialize;
 use sim::world::SceneSpec;
 
@@ -19,7 +19,6 @@ use super::link::{SupervisorLink, Watch};
 use super::processes::{Managed, sibling_binary};
 use super::report;
 use super::task::{CellProcesses, TaskConfig, TrialRecord, run_trial};
-use crate::planning::frames::Transform;
 use crate::planning::{PlannerConfig, Table};
 
 /// Arguments of `cell demo`.
@@ -63,6 +62,9 @@ pub struct DemoArgs {
 
 /// The controller configuration of the virtual cell (written into the report folder).
 const DEMO_CONTROLLER_CONFIG: &str = "# cell demo: the controller of the virtual cell\n\
+# Three processes share two cores here: a sensor counts as silent after 20 ms, not 5.\n\
+[sensors]\n\
+timeout_ms = 20.0\n\
 [gripper]\n\
 model = \"2f-140\"\n\
 default_speed_mm_s = 100.0\n";
@@ -139,16 +141,12 @@ fn task_config(spec: &SceneSpec, args: &DemoArgs) -> anyhow::Result<TaskConfig> 
         thickness_m: t.thickness_m,
         sigma_m: 0.0005,
     };
-    let down = UnitQuaternion::from_euler_angles(std::f64::consts::PI, 0.0, 0.0);
-    let containers: BTreeMap<String, Transform> = spec
+    let containers: BTreeMap<String, Vector3<f64>> = spec
         .containers
         .iter()
         .map(|c| {
-            let p = c.robot_from_container * nalgebra::Point3::new(0.0, 0.0, c.height_m + 0.12);
-            (
-                c.name.clone(),
-                Transform::from_parts(Translation3::from(p.coords), down),
-            )
+            let p = c.robot_from_container * nalgebra::Point3::new(0.0, 0.0, c.height_m);
+            (c.name.clone(), p.coords)
         })
         .collect();
     let planner = PlannerConfig {
@@ -164,7 +162,7 @@ fn task_config(spec: &SceneSpec, args: &DemoArgs) -> anyhow::Result<TaskConfig> 
         speed_m_s: args.speed / 1000.0,
         planner,
         frames_per_view: args.frames,
-        centre_distance_m: 0.22,
+        centre_distance_m: 0.30,
         safe_z_m: 0.38,
         camera: perception::Camera::from_toml_str(perception::cameras::HAND_CAMERA)?,
         time_scale: args.time_scale,

@@ -165,7 +165,7 @@ pub fn trial_svg(trial: usize, spec: &SceneSpec, rec: &TrialRecord) -> String {
     }
     // Approaches: line from standoff to grasp; trips as a cross.
     for a in &rec.approaches {
-        let ok = a.outcome == "done";
+        let ok = a.outcome.starts_with("done");
         let (x1, y1) = v.px(a.from_m[0], a.from_m[1]);
         let (x2, y2) = v.px(a.to_m[0], a.to_m[1]);
         let colour = if ok { "#2a9d3a" } else { "#d62828" };

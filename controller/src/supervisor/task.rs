@@ -32,8 +32,8 @@ pub struct TaskConfig {
     pub hand_from_camera: Transform,
     /// The table (from its configuration; its marks could refine it).
     pub table: Table,
-    /// Drop points: container name → `T_robot_hand` above its opening.
-    pub containers: BTreeMap<String, Transform>,
+    /// Containers: name → centre of the rim (robot frame).
+    pub containers: BTreeMap<String, Vector3<f64>>,
     /// Where the hand starts and ends.
     pub home: Transform,
     /// Free-motion speed (m/s).
@@ -482,10 +482,12 @@ impl Task<'_> {
             }
             measured.push(point);
             let eye = point + towards_camera * self.cfg.centre_distance_m;
-            if eye.z < 0.05 {
+            let cam = look_at(&eye, &point);
+            // The fingertips lead the camera: keep them well above the table.
+            let hand = cam * self.cfg.hand_from_camera.inverse();
+            if hand.translation.z < MIN_VIEW_HAND_Z_M || eye.z < MIN_VIEW_HAND_Z_M {
                 continue;
             }
-            let cam = look_at(&eye, &point);
             if self.camera_to(&cam).is_err() {
                 continue;
             }
@@ -626,6 +628,37 @@ impl Task<'_> {
         });
     }
 
+    /// The hand over a container: the grasp's orientation kept, the object's centre over
+    /// the container's centre and its lowest point 40 mm above the rim.
+    fn drop_pose(&self, name: &str, grasp: &Transform, rim: &Vector3<f64>) -> Transform {
+        let object = self
+            .estimates
+            .get(name)
+            .and_then(|e| transform_from_shm_pose(&e.robot_from_object));
+        let (centre, lowest) = match (object, self.described.get(name)) {
+            (Some(o), Some(d)) => {
+                let (lo, hi) = (d.shape.min, d.shape.max);
+                let mut lowest = f64::INFINITY;
+                for k in 0..8 {
+                    let c = Point3::new(
+                        if k & 1 == 0 { lo[0] } else { hi[0] },
+                        if k & 2 == 0 { lo[1] } else { hi[1] },
+                        if k & 4 == 0 { lo[2] } else { hi[2] },
+                    );
+                    lowest = lowest.min((o * c).z);
+                }
+                let mid = Point3::from((Vector3::from(lo) + Vector3::from(hi)) / 2.0);
+                ((o * mid).coords, lowest)
+            }
+            _ => (grasp.translation.vector, grasp.translation.z - 0.1),
+        };
+        let mut t = *grasp;
+        t.translation.x = rim.x + (grasp.translation.x - centre.x);
+        t.translation.y = rim.y + (grasp.translation.y - centre.y);
+        t.translation.z = rim.z + 0.04 + (grasp.translation.z - lowest);
+        t
+    }
+
     /// Tries the candidates in order; true when the object was conveyed.
     fn pick(&mut self, name: &str, storage: &str, candidates: &[Approach]) -> Step<bool> {
         for a in candidates {
@@ -637,7 +670,21 @@ impl Task<'_> {
             };
             self.gripper(a.jaw_opening_m, "set the jaw opening")?;
             self.transit(&standoff, false, "move to the standoff")?;
-            let req = a.approach_request(0, shm_schema::Stamp::default());
+            let mut req = a.approach_request(0, shm_schema::Stamp::default());
+            // A watched sensor that already reads under the trip distance at the standoff
+            // sees a surface the planner's model placed just out of range (the table, the
+            // target's side): leave it out rather than have the controller refuse; the
+            // others still watch.
+            let mut unwatched = Vec::new();
+            if let Some(st) = &self.link.last_state {
+                for i in 0..(st.sensor_count as usize).min(st.sensors.len()) {
+                    let d = f64::from(st.sensors[i].distance_m);
+                    if req.watched_sensors & (1 << i) != 0 && d < req.trip_distance_m {
+                        req.watched_sensors &= !(1 << i);
+                        unwatched.push(format!("sensor {i} ({:.0} mm)", d * 1e3));
+                    }
+                }
+            }
             let t = Instant::now();
             let timeout = self.motion_timeout(a.approach_length_m, a.speed_m_s);
             let procs = &mut *self.procs;
@@ -653,7 +700,11 @@ impl Task<'_> {
             };
             match outcome {
                 Outcome::Done => {
-                    record.outcome = "done".into();
+                    record.outcome = if unwatched.is_empty() {
+                        "done".into()
+                    } else {
+                        format!("done (left out at the standoff: {})", unwatched.join(", "))
+                    };
                     self.rec.approaches.push(record);
                 }
                 Outcome::Aborted {
@@ -692,11 +743,12 @@ impl Task<'_> {
             let mut lift = grasp;
             lift.translation.z = self.cfg.safe_z_m;
             self.move_to(&lift, false, "lift")?;
-            let Some(drop) = self.cfg.containers.get(storage).copied() else {
+            let Some(rim) = self.cfg.containers.get(storage).copied() else {
                 return Err(Failure(format!(
                     "no container named {storage:?} in this cell"
                 )));
             };
+            let drop = self.drop_pose(name, &grasp, &rim);
             self.transit(&drop, false, "convey")?;
             self.gripper(HandModel::paper_like().max_opening_m, "release")?;
             self.link
@@ -708,6 +760,12 @@ impl Task<'_> {
         Ok(false)
     }
 }
+
+/// The name the table's marks carry.
+const TABLE_NAME: &str = "table";
+
+/// Lowest fingertip height of a measuring view (m).
+const MIN_VIEW_HAND_Z_M: f64 = 0.10;
 
 /// Restarts of perception within one trial before it fails.
 const MAX_PERCEPTION_RESTARTS: u32 = 3;
@@ -739,6 +797,9 @@ fn collect_targets(
     };
     let eye = cam.translation.vector;
     for s in r.sightings.iter().take(r.sightings_len as usize) {
+        if s.read == 1 && s.object_name.as_str() == TABLE_NAME {
+            continue; // the table's marks: its pose is configured
+        }
         let point = if s.read == 1 {
             vec3(&s.robot_from_mark)
         } else {

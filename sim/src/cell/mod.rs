@@ -145,7 +145,8 @@ impl VirtualCell {
     /// Builds the world and opens every device on its transport.
     pub fn open(options: CellOptions) -> anyhow::Result<Self> {
         validate_options(&options)?;
-        let world = World::new(&options.scene, options.seed).context("scene")?;
+        let mut world = World::new(&options.scene, options.seed).context("scene")?;
+        world.prepare_textures();
         let bus = CellBus::open(&options.instance, "sim")?;
         let open_can = |spec: &str| -> anyhow::Result<AnyCanBus> {
             let spec = CanBusSpec::parse(spec)?;
@@ -247,7 +248,14 @@ impl VirtualCell {
         let hand = from_shm_pose(&self.arm.tcp_pose()).unwrap_or_else(|| self.world.hand_pose());
         let opening = f64::from(self.gripper.opening_m());
         if let Some(c) = self.world.move_hand(&hand, opening) {
-            tracing::warn!("collision: {}", c.what);
+            tracing::warn!(
+                "collision: {} (hand at {:?} rpy {:?}, opening {:.3} m, depth {:.4} m)",
+                c.what,
+                c.robot_from_hand.translation.vector.as_slice(),
+                c.robot_from_hand.rotation.euler_angles(),
+                c.opening_m,
+                c.depth_m
+            );
         }
         self.update_grasp(opening);
         self.world.sense(&mut self.readings);
@@ -299,7 +307,14 @@ impl VirtualCell {
                     self.gripper.set_object_width(None);
                     if let Some(r) = self.world.release() {
                         self.stats.releases += 1;
-                        tracing::info!("{} released: {:?}", r.name, r.state);
+                        tracing::info!(
+                            "{} released: {:?} on {:?} at {:?} after a {:.3} m drop",
+                            r.name,
+                            r.state,
+                            r.support,
+                            r.robot_from_object.translation.vector.as_slice(),
+                            r.drop_m
+                        );
                     }
                 }
             }

@@ -135,6 +135,15 @@ impl World {
         out
     }
 
+    /// Draws every mark's texture now (otherwise each is drawn the first time it is seen,
+    /// which takes long enough to stall a device loop).
+    pub fn prepare_textures(&mut self) {
+        let keys: Vec<(MarkOwner, usize)> = self.designs.keys().copied().collect();
+        for (owner, mark) in keys {
+            let _ = self.texture(owner, mark);
+        }
+    }
+
     fn texture(&mut self, owner: MarkOwner, mark: usize) -> Option<Arc<MarkTexture>> {
         if let Some(t) = self.textures.get(&(owner, mark)) {
             return Some(t.clone());
