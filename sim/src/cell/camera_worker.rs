@@ -5,7 +5,7 @@
 //! this thread renders it and publishes it on the `camera/frames` slice service. It has its
 //! own iceoryx2 node (ports stay on the thread that made them).
 
-use std::sync::mpsc::{Receiver, SyncSender, TrySendError};
+use std::sync::mpsc::{Receiver, SyncSender};
 use std::thread::JoinHandle;
 
 use shm_schema::{CameraFrameHeader, CellBus, PixelFormat};
@@ -56,12 +56,11 @@ impl CameraWorker {
 
     /// Queues a frame; refuses (returns false) when the queue is full.
     pub fn submit(&self, job: FrameJob) -> bool {
-        match self.jobs.as_ref().map(|j| j.try_send(job)) {
-            Some(Ok(())) => true,
-            Some(Err(TrySendError::Full(_))) | Some(Err(TrySendError::Disconnected(_))) | None => {
-                false
-            }
-        }
+        let Some(jobs) = self.jobs.as_ref() else {
+            return false;
+        };
+        // The job comes back in the error; a full queue drops it.
+        jobs.try_send(job).is_ok()
     }
 }
 
