@@ -20,6 +20,24 @@ pub fn sibling_binary(name: &str) -> anyhow::Result<PathBuf> {
             return Ok(p);
         }
     }
+    // Started through `cargo run --bin cell`: cargo built only `cell`; build the others
+    // (same profile) once, so the README's first command works from a fresh clone.
+    if let Some(cargo) = std::env::var_os("CARGO") {
+        let release = dir.ends_with("release");
+        eprintln!("building the cell's other processes (cargo build --bins) ...");
+        let mut cmd = Command::new(cargo);
+        cmd.args(["build", "--bins", "--quiet"])
+            .current_dir(concat!(env!("CARGO_MANIFEST_DIR"), "/.."));
+        if release {
+            cmd.arg("--release");
+        }
+        let status = cmd.status().context("cargo build --bins")?;
+        anyhow::ensure!(status.success(), "cargo build --bins failed ({status})");
+        let p = dir.join(name);
+        if p.is_file() {
+            return Ok(p);
+        }
+    }
     anyhow::bail!(
         "cannot find the `{name}` binary next to {} (build the workspace's binaries: `cargo build --release --bins`)",
         exe.display()
