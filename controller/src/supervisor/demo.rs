@@ -158,6 +158,17 @@ fn task_config(spec: &SceneSpec, args: &DemoArgs) -> anyhow::Result<TaskConfig> 
         hand_from_camera: spec.hand_from_camera,
         table,
         containers,
+        container_depth_m: spec
+            .containers
+            .iter()
+            .map(|c| c.height_m)
+            .fold(f64::INFINITY, f64::min)
+            .min(1.0),
+        container_half_m: spec
+            .containers
+            .iter()
+            .map(|c| c.inner_size_m[0].max(c.inner_size_m[1]) / 2.0)
+            .fold(0.0, f64::max),
         home: spec.robot_from_hand_home,
         speed_m_s: args.speed / 1000.0,
         planner,

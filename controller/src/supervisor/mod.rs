@@ -8,6 +8,7 @@
 //! | [`demo`] | `cell demo`: trials, tables, `summary.json` |
 //! | [`report`] | the SVG top view of a trial |
 
+pub mod clearance;
 pub mod demo;
 pub mod link;
 pub mod processes;

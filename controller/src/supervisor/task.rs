@@ -18,6 +18,7 @@ use shm_schema::{
     PerceptionCommandKind, SimTruth, TruthState,
 };
 
+use super::clearance;
 use super::link::{Outcome, SupervisorLink, WaitError, Watch, request};
 use crate::planning::frames::{Transform, shm_pose_from_transform, transform_from_shm_pose};
 use crate::planning::{
@@ -34,6 +35,10 @@ pub struct TaskConfig {
     pub table: Table,
     /// Containers: name → centre of the rim (robot frame).
     pub containers: BTreeMap<String, Vector3<f64>>,
+    /// Depth of the containers, rim to floor (m).
+    pub container_depth_m: f64,
+    /// Half of the containers' inner width (m).
+    pub container_half_m: f64,
     /// Where the hand starts and ends.
     pub home: Transform,
     /// Free-motion speed (m/s).
@@ -167,6 +172,8 @@ pub fn run_trial(
         described: BTreeMap::new(),
         estimates: BTreeMap::new(),
         captures: 0,
+        unreadable: 0,
+        container_fill: BTreeMap::new(),
     };
     let result = task.run();
     let mut rec = std::mem::take(&mut task.rec);
@@ -224,6 +231,10 @@ struct Task<'a> {
     described: BTreeMap<String, Described>,
     estimates: BTreeMap<String, ObjectEstimate>,
     captures: u64,
+    /// Centring views of the last search that saw a mark but read none.
+    unreadable: usize,
+    /// Highest top of what was dropped into each container (robot z, m).
+    container_fill: BTreeMap<String, f64>,
 }
 
 /// A watch that forwards to the processes.
@@ -267,9 +278,21 @@ impl Task<'_> {
         self.gripper(open, "open the gripper")?;
         for round in 0..self.cfg.max_rounds {
             self.rec.rounds = round + 1;
-            self.search()?;
+            self.search(SEARCH_ELEVATION_DEG)?;
             self.absorb_perception();
             if self.estimates.is_empty() {
+                // Nothing found: look once more, lower (an object may lie flat and low, or
+                // its mark face sideways), before calling the table empty.
+                self.search(LOW_SEARCH_ELEVATION_DEG)?;
+                self.absorb_perception();
+            }
+            if self.estimates.is_empty() {
+                if self.unreadable > 0 {
+                    return Err(Failure(format!(
+                        "{} marks are still seen on the table but none could be read",
+                        self.unreadable
+                    )));
+                }
                 self.go_home()?;
                 return Ok(());
             }
@@ -359,22 +382,105 @@ impl Task<'_> {
     }
 
     /// Up to the safe height, across, down: nothing is below the safe height on the way.
-    fn transit(&mut self, target: &Transform, search: bool, what: &str) -> Step<()> {
+    /// The way down is checked against the known boxes (with the jaw at `opening_m`): first
+    /// straight down onto the target, else down behind it and forwards along its approach
+    /// axis. `Ok(false)` when neither is clear (nothing moved below the safe height).
+    fn transit_checked(
+        &mut self,
+        target: &Transform,
+        opening_m: f64,
+        search: bool,
+        what: &str,
+    ) -> Step<bool> {
         let Some(now) = self.hand_pose() else {
             return Err(Failure("no controller state".into()));
         };
         let safe = self.cfg.safe_z_m.max(target.translation.z);
+        let obstacles = self.known_boxes();
+        let hand = HandModel::paper_like();
+        let clear = |a: &Transform, b: &Transform| {
+            clearance::path_clear(&hand, opening_m, a, b, &obstacles, CLEARANCE_M, 0.005)
+        };
+        let mut over = *target;
+        over.translation.z = safe;
+        let behind_point = target.translation.vector - target.rotation * Vector3::z() * 0.15;
+        let mut behind = *target;
+        behind.translation.vector = behind_point;
+        let mut over_behind = behind;
+        over_behind.translation.z = safe;
+        let route: Vec<Transform> = if clear(&over, target) {
+            vec![over, *target]
+        } else if behind.translation.z > MIN_VIEW_HAND_Z_M
+            && clear(&over_behind, &behind)
+            && clear(&behind, target)
+        {
+            vec![over_behind, behind, *target]
+        } else {
+            return Ok(false);
+        };
         if now.translation.z < safe - 0.01 {
             let mut up = now;
             up.translation.z = safe;
             self.move_to(&up, search, what)?;
         }
-        let mut over = *target;
-        over.translation.z = safe;
-        if (over.translation.vector - now.translation.vector).norm() > 0.005 {
-            self.move_to(&over, search, what)?;
+        for (k, p) in route.iter().enumerate() {
+            let here = self.hand_pose().unwrap_or(*p);
+            if k > 0 || (p.translation.vector - here.translation.vector).norm() > 0.005 {
+                self.move_to(p, search, what)?;
+            }
         }
-        self.move_to(target, search, what)
+        Ok(true)
+    }
+
+    /// [`Self::transit_checked`] that must get there.
+    fn transit(&mut self, target: &Transform, search: bool, what: &str) -> Step<()> {
+        let opening = self
+            .link
+            .last_state
+            .as_ref()
+            .map_or(HandModel::paper_like().max_opening_m, |s| s.gripper.opening_m);
+        if self.transit_checked(target, opening, search, what)? {
+            Ok(())
+        } else {
+            Err(Failure(format!("{what}: no clear way down to the target")))
+        }
+    }
+
+    /// The boxes of every object perception has an estimate of, and of what sticks out of
+    /// the containers.
+    fn known_boxes(&self) -> Vec<clearance::KnownBox> {
+        let filled = self.container_fill.iter().filter_map(|(name, top)| {
+            let rim = self.cfg.containers.get(name)?;
+            let floor = rim.z - self.cfg.container_depth_m;
+            let half_z = ((top - floor) / 2.0).max(0.001);
+            Some(clearance::KnownBox {
+                robot_from_object: Transform::translation(rim.x, rim.y, floor),
+                shape: BoxShape {
+                    center_m: Vector3::new(0.0, 0.0, half_z),
+                    half_extents_m: Vector3::new(
+                        self.cfg.container_half_m,
+                        self.cfg.container_half_m,
+                        half_z,
+                    ),
+                },
+            })
+        });
+        let mut boxes: Vec<clearance::KnownBox> = filled.collect();
+        boxes.extend(self.estimates
+            .iter()
+            .filter_map(|(name, e)| {
+                let d = self.described.get(name)?;
+                let pose = transform_from_shm_pose(&e.robot_from_object)?;
+                let (lo, hi) = (Vector3::from(d.shape.min), Vector3::from(d.shape.max));
+                Some(clearance::KnownBox {
+                    robot_from_object: pose,
+                    shape: BoxShape {
+                        center_m: (lo + hi) / 2.0,
+                        half_extents_m: (hi - lo) / 2.0,
+                    },
+                })
+            }));
+        boxes
     }
 
     fn gripper(&mut self, opening_m: f64, what: &str) -> Step<GripperObjectStatus> {
@@ -400,10 +506,25 @@ impl Task<'_> {
         self.transit(&home, false, "return home")
     }
 
-    /// Puts the camera at `robot_from_camera` (through the hand-eye calibration).
-    fn camera_to(&mut self, robot_from_camera: &Transform) -> Step<()> {
+    /// Puts the camera at `robot_from_camera` (through the hand-eye calibration) if the way
+    /// there is clear of the known objects; `Ok(false)` when it is not.
+    fn camera_to(&mut self, robot_from_camera: &Transform) -> Step<bool> {
         let hand = robot_from_camera * self.cfg.hand_from_camera.inverse();
-        self.transit(&hand, true, "move the camera")
+        let opening = self
+            .link
+            .last_state
+            .as_ref()
+            .map_or(HandModel::paper_like().max_opening_m, |s| s.gripper.opening_m);
+        if !clearance::hand_clear(
+            &HandModel::paper_like(),
+            opening,
+            &hand,
+            &self.known_boxes(),
+            CLEARANCE_M,
+        ) {
+            return Ok(false);
+        }
+        self.transit_checked(&hand, opening, true, "move the camera")
     }
 
     /// A capture at the current pose; a perception crash is survived by restarting it and
@@ -463,13 +584,17 @@ impl Task<'_> {
     }
 
     /// Search: every viewpoint, then centre on and measure every mark seen.
-    fn search(&mut self) -> Step<()> {
+    fn search(&mut self, elevation_deg: f64) -> Step<()> {
         let restarts = self.rec.perception_restarts;
-        let views = search_views(&self.cfg.table);
+        self.unreadable = 0;
+        let views = search_views(&self.cfg.table, elevation_deg);
         let mut targets: Vec<(Vector3<f64>, Vector3<f64>)> = Vec::new();
         for view in &views {
-            self.camera_to(view)?;
+            if !self.camera_to(view)? {
+                continue;
+            }
             let reports = self.capture(1)?;
+            self.absorb_perception();
             for r in &reports {
                 collect_targets(r, &self.cfg.camera, &mut targets);
             }
@@ -481,28 +606,39 @@ impl Task<'_> {
                 continue;
             }
             measured.push(point);
-            let eye = point + towards_camera * self.cfg.centre_distance_m;
-            let cam = look_at(&eye, &point);
-            // The fingertips lead the camera: keep them well above the table.
-            let hand = cam * self.cfg.hand_from_camera.inverse();
-            if hand.translation.z < MIN_VIEW_HAND_Z_M || eye.z < MIN_VIEW_HAND_Z_M {
-                continue;
+            // From the side the mark was seen from, flatter than the search view (marks on
+            // the objects' sides read badly from steeply above); steeper when the flat view
+            // would bring the fingertips near the table.
+            let mut arrived = false;
+            for e in CENTRE_ELEVATIONS_DEG {
+                let cam = centring_view(&point, &towards_camera, e, self.cfg.centre_distance_m);
+                let hand = cam * self.cfg.hand_from_camera.inverse();
+                if hand.translation.z < MIN_VIEW_HAND_Z_M || cam.translation.z < MIN_VIEW_HAND_Z_M
+                {
+                    continue;
+                }
+                if self.camera_to(&cam)? {
+                    arrived = true;
+                    break;
+                }
             }
-            if self.camera_to(&cam).is_err() {
+            if !arrived {
                 continue;
             }
             let reports = self.capture(self.cfg.frames_per_view)?;
-            self.rec.marks_measured += reports.last().map_or(0, |r| {
-                r.sightings
-                    .iter()
-                    .take(r.sightings_len as usize)
-                    .filter(|s| s.read == 1)
-                    .count() as u64
-            });
+            self.absorb_perception();
+            if let Some(r) = reports.last() {
+                let seen = &r.sightings[..(r.sightings_len as usize).min(r.sightings.len())];
+                let read = seen.iter().filter(|s| s.read == 1).count();
+                self.rec.marks_measured += read as u64;
+                if read == 0 && !seen.is_empty() {
+                    self.unreadable += 1;
+                }
+            }
         }
         if self.rec.perception_restarts != restarts {
             // Perception restarted mid-search: search again with a fresh fusion.
-            return self.search();
+            return self.search(elevation_deg);
         }
         Ok(())
     }
@@ -629,16 +765,24 @@ impl Task<'_> {
     }
 
     /// The hand over a container: the grasp's orientation kept, the object's centre over
-    /// the container's centre and its lowest point 40 mm above the rim.
-    fn drop_pose(&self, name: &str, grasp: &Transform, rim: &Vector3<f64>) -> Transform {
+    /// the container's centre and its lowest point 40 mm above `clear_z` (the rim, or the top
+    /// of what is already in it). Also returns the object's height.
+    fn drop_pose(
+        &self,
+        name: &str,
+        grasp: &Transform,
+        rim: &Vector3<f64>,
+        clear_z: f64,
+    ) -> (Transform, f64) {
         let object = self
             .estimates
             .get(name)
             .and_then(|e| transform_from_shm_pose(&e.robot_from_object));
-        let (centre, lowest) = match (object, self.described.get(name)) {
+        let (centre, lowest, highest) = match (object, self.described.get(name)) {
             (Some(o), Some(d)) => {
                 let (lo, hi) = (d.shape.min, d.shape.max);
                 let mut lowest = f64::INFINITY;
+                let mut highest = f64::NEG_INFINITY;
                 for k in 0..8 {
                     let c = Point3::new(
                         if k & 1 == 0 { lo[0] } else { hi[0] },
@@ -646,17 +790,22 @@ impl Task<'_> {
                         if k & 4 == 0 { lo[2] } else { hi[2] },
                     );
                     lowest = lowest.min((o * c).z);
+                    highest = highest.max((o * c).z);
                 }
                 let mid = Point3::from((Vector3::from(lo) + Vector3::from(hi)) / 2.0);
-                ((o * mid).coords, lowest)
+                ((o * mid).coords, lowest, highest)
             }
-            _ => (grasp.translation.vector, grasp.translation.z - 0.1),
+            _ => (
+                grasp.translation.vector,
+                grasp.translation.z - 0.2,
+                grasp.translation.z + 0.1,
+            ),
         };
         let mut t = *grasp;
         t.translation.x = rim.x + (grasp.translation.x - centre.x);
         t.translation.y = rim.y + (grasp.translation.y - centre.y);
-        t.translation.z = rim.z + 0.04 + (grasp.translation.z - lowest);
-        t
+        t.translation.z = clear_z + 0.04 + (grasp.translation.z - lowest);
+        (t, highest - lowest)
     }
 
     /// Tries the candidates in order; true when the object was conveyed.
@@ -669,7 +818,17 @@ impl Task<'_> {
                 continue;
             };
             self.gripper(a.jaw_opening_m, "set the jaw opening")?;
-            self.transit(&standoff, false, "move to the standoff")?;
+            if !self.transit_checked(&standoff, a.jaw_opening_m, false, "move to the standoff")? {
+                self.rec.approaches.push(ApproachRecord {
+                    object: name.to_owned(),
+                    candidate: a.candidate_name.clone(),
+                    from_m: arr(&standoff.translation.vector),
+                    to_m: arr(&grasp.translation.vector),
+                    outcome: "skipped: no clear way down to the standoff".into(),
+                    trip_at_m: None,
+                });
+                continue;
+            }
             let mut req = a.approach_request(0, shm_schema::Stamp::default());
             // A watched sensor that already reads under the trip distance at the standoff
             // sees a surface the planner's model placed just out of range (the table, the
@@ -748,9 +907,13 @@ impl Task<'_> {
                     "no container named {storage:?} in this cell"
                 )));
             };
-            let drop = self.drop_pose(name, &grasp, &rim);
+            let fill = self.container_fill.get(storage).copied().unwrap_or(rim.z);
+            let (drop, height) = self.drop_pose(name, &grasp, &rim, fill.max(rim.z));
             self.transit(&drop, false, "convey")?;
             self.gripper(HandModel::paper_like().max_opening_m, "release")?;
+            // It fell to the floor or onto what is there; its top is at most this high.
+            let top = fill.max(rim.z - self.cfg.container_depth_m) + height;
+            self.container_fill.insert(storage.to_owned(), top.max(fill));
             self.link
                 .perception_command(PerceptionCommandKind::Forget, name)?;
             self.estimates.remove(name);
@@ -761,8 +924,34 @@ impl Task<'_> {
     }
 }
 
+/// Elevations of a centring view above the horizontal, tried in order (deg).
+const CENTRE_ELEVATIONS_DEG: [f64; 3] = [25.0, 40.0, 55.0];
+
+/// The camera `distance` from `point`, on the side of `towards_camera`, `elevation_deg` above
+/// the horizontal, looking at the point.
+fn centring_view(
+    point: &Vector3<f64>,
+    towards_camera: &Vector3<f64>,
+    elevation_deg: f64,
+    distance: f64,
+) -> Transform {
+    let horizontal = Vector3::new(towards_camera.x, towards_camera.y, 0.0)
+        .try_normalize(1e-6)
+        .unwrap_or_else(Vector3::x);
+    let e = elevation_deg.to_radians();
+    let dir = horizontal * e.cos() + Vector3::z() * e.sin();
+    look_at(&(point + dir * distance), point)
+}
+
 /// The name the table's marks carry.
 const TABLE_NAME: &str = "table";
+
+/// Elevation of the search viewpoints above the table (deg), and of the second, lower look.
+const SEARCH_ELEVATION_DEG: f64 = 45.0;
+const LOW_SEARCH_ELEVATION_DEG: f64 = 30.0;
+
+/// Margin kept around known boxes by the supervisor's own moves (m).
+const CLEARANCE_M: f64 = 0.015;
 
 /// Lowest fingertip height of a measuring view (m).
 const MIN_VIEW_HAND_Z_M: f64 = 0.10;
@@ -770,15 +959,15 @@ const MIN_VIEW_HAND_Z_M: f64 = 0.10;
 /// Restarts of perception within one trial before it fails.
 const MAX_PERCEPTION_RESTARTS: u32 = 3;
 
-/// The search viewpoints: the camera 420 mm from the table's centre, 45° down, from six
-/// directions around it, and one from above.
-pub fn search_views(table: &Table) -> Vec<Transform> {
+/// The search viewpoints: the camera 420 mm from the table's centre, `elevation_deg` down,
+/// from six directions around it, and one from above.
+pub fn search_views(table: &Table, elevation_deg: f64) -> Vec<Transform> {
     let c =
         table.robot_from_table * Point3::new(table.size_m[0] / 2.0, table.size_m[1] / 2.0, 0.06);
     let c = c.coords;
     let mut views = Vec::new();
     for az in [180.0f64, 135.0, 225.0, 90.0, 270.0, 0.0] {
-        let (s, e) = (az.to_radians(), 45f64.to_radians());
+        let (s, e) = (az.to_radians(), elevation_deg.to_radians());
         let dir = Vector3::new(s.cos() * e.cos(), s.sin() * e.cos(), e.sin());
         views.push(look_at(&(c + dir * 0.42), &c));
     }
@@ -861,7 +1050,7 @@ mod tests {
             thickness_m: 0.02,
             sigma_m: 0.001,
         };
-        for v in search_views(&table) {
+        for v in search_views(&table, SEARCH_ELEVATION_DEG) {
             let axis = v.rotation * Vector3::z();
             assert!(axis.z < -0.5, "looks down");
             assert!(v.translation.z > 0.3);

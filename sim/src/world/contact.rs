@@ -510,14 +510,24 @@ impl World {
         body.set_pose(landed * Translation3::from(c_local));
         let _ = half;
         // Where is it?
+        // In a container: centre over its floor, bottom below its rim (a tall object
+        // standing in a low bin sticks out and still counts).
         let centre = body.center();
+        let bottom_z = body
+            .corners()
+            .iter()
+            .map(|p| p.z)
+            .fold(f64::INFINITY, f64::min);
         let inside = self.spec.containers.iter().position(|c| {
             let l = c
                 .robot_from_container
                 .inverse_transform_point(&Point3::from(centre));
+            let bottom = c
+                .robot_from_container
+                .inverse_transform_point(&Point3::new(centre.x, centre.y, bottom_z));
             l.x.abs() <= c.inner_size_m[0] / 2.0
                 && l.y.abs() <= c.inner_size_m[1] / 2.0
-                && l.z < c.height_m
+                && bottom.z < c.height_m
         });
         let state = match (support, inside) {
             (Support::Container(c), Some(k)) if c == k => {
