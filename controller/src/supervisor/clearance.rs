@@ -28,11 +28,12 @@ pub fn hand_clear(
     obstacles.iter().all(|o| {
         let grown = parry_cuboid(&(o.shape.half_extents_m + Vector3::repeat(margin_m)));
         let pose = to_parry_pose(
-            &(o.robot_from_object * Transform::translation(
-                o.shape.center_m.x,
-                o.shape.center_m.y,
-                o.shape.center_m.z,
-            )),
+            &(o.robot_from_object
+                * Transform::translation(
+                    o.shape.center_m.x,
+                    o.shape.center_m.y,
+                    o.shape.center_m.z,
+                )),
         );
         boxes.iter().all(|b| {
             let hand_pose = to_parry_pose(

@@ -38,7 +38,7 @@ pub struct DemoArgs {
     #[arg(long, default_value = "paper")]
     pub scene: String,
     /// Cell time per wall time of the virtual cell (1–1000).
-    #[arg(long, default_value_t = 100.0)]
+    #[arg(long, default_value_t = 200.0)]
     pub time_scale: f64,
     /// Frames averaged per mark measurement (paper §3.2).
     #[arg(long, default_value_t = 3)]

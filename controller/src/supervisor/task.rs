@@ -174,6 +174,7 @@ pub fn run_trial(
         captures: 0,
         unreadable: 0,
         container_fill: BTreeMap::new(),
+        spots: Vec::new(),
     };
     let result = task.run();
     let mut rec = std::mem::take(&mut task.rec);
@@ -235,6 +236,8 @@ struct Task<'a> {
     unreadable: usize,
     /// Highest top of what was dropped into each container (robot z, m).
     container_fill: BTreeMap<String, f64>,
+    /// Marks of the current search seen but not (yet) read: something is there.
+    spots: Vec<Vector3<f64>>,
 }
 
 /// A watch that forwards to the processes.
@@ -363,6 +366,11 @@ impl Task<'_> {
         let from = self.hand_pose().unwrap_or(*target);
         let d = (target.translation.vector - from.translation.vector).norm()
             + 0.2 * from.rotation.angle_to(&target.rotation);
+        tracing::debug!(
+            "{what}: move to {:?} rpy {:?}",
+            target.translation.vector.as_slice(),
+            target.rotation.euler_angles()
+        );
         let mut req = request(MotionKind::MoveTo, shm_pose_from_transform(target));
         req.speed_m_s = self.cfg.speed_m_s;
         let t = Instant::now();
@@ -438,7 +446,9 @@ impl Task<'_> {
             .link
             .last_state
             .as_ref()
-            .map_or(HandModel::paper_like().max_opening_m, |s| s.gripper.opening_m);
+            .map_or(HandModel::paper_like().max_opening_m, |s| {
+                s.gripper.opening_m
+            });
         if self.transit_checked(target, opening, search, what)? {
             Ok(())
         } else {
@@ -466,20 +476,29 @@ impl Task<'_> {
             })
         });
         let mut boxes: Vec<clearance::KnownBox> = filled.collect();
-        boxes.extend(self.estimates
-            .iter()
-            .filter_map(|(name, e)| {
-                let d = self.described.get(name)?;
-                let pose = transform_from_shm_pose(&e.robot_from_object)?;
-                let (lo, hi) = (Vector3::from(d.shape.min), Vector3::from(d.shape.max));
-                Some(clearance::KnownBox {
-                    robot_from_object: pose,
-                    shape: BoxShape {
-                        center_m: (lo + hi) / 2.0,
-                        half_extents_m: (hi - lo) / 2.0,
-                    },
-                })
-            }));
+        // An unread mark: an unknown object around it, standing on the table.
+        boxes.extend(self.spots.iter().map(|p| {
+            let top = (p.z + SPOT_HALF_M * 2.0).max(0.01);
+            clearance::KnownBox {
+                robot_from_object: Transform::translation(p.x, p.y, 0.0),
+                shape: BoxShape {
+                    center_m: Vector3::new(0.0, 0.0, top / 2.0),
+                    half_extents_m: Vector3::new(SPOT_HALF_M, SPOT_HALF_M, top / 2.0),
+                },
+            }
+        }));
+        boxes.extend(self.estimates.iter().filter_map(|(name, e)| {
+            let d = self.described.get(name)?;
+            let pose = transform_from_shm_pose(&e.robot_from_object)?;
+            let (lo, hi) = (Vector3::from(d.shape.min), Vector3::from(d.shape.max));
+            Some(clearance::KnownBox {
+                robot_from_object: pose,
+                shape: BoxShape {
+                    center_m: (lo + hi) / 2.0,
+                    half_extents_m: (hi - lo) / 2.0,
+                },
+            })
+        }));
         boxes
     }
 
@@ -514,7 +533,9 @@ impl Task<'_> {
             .link
             .last_state
             .as_ref()
-            .map_or(HandModel::paper_like().max_opening_m, |s| s.gripper.opening_m);
+            .map_or(HandModel::paper_like().max_opening_m, |s| {
+                s.gripper.opening_m
+            });
         if !clearance::hand_clear(
             &HandModel::paper_like(),
             opening,
@@ -529,7 +550,7 @@ impl Task<'_> {
 
     /// A capture at the current pose; a perception crash is survived by restarting it and
     /// capturing again (its fused state is lost: the search starts over).
-    fn capture(&mut self, frames: u32) -> Step<Vec<FrameReport>> {
+    fn capture(&mut self, frames: u32, zoom: f64) -> Step<Vec<FrameReport>> {
         for attempt in 0..3 {
             self.captures += 1;
             self.procs.maybe_kill_perception(self.captures);
@@ -537,7 +558,7 @@ impl Task<'_> {
             let procs = &mut *self.procs;
             match self
                 .link
-                .capture(frames, 1.0, timeout, &mut ProcWatch(procs))
+                .capture(frames, zoom, timeout, &mut ProcWatch(procs))
             {
                 Ok(reports) if !reports.is_empty() => {
                     self.rec.frames += reports.len() as u64;
@@ -587,53 +608,47 @@ impl Task<'_> {
     fn search(&mut self, elevation_deg: f64) -> Step<()> {
         let restarts = self.rec.perception_restarts;
         self.unreadable = 0;
+        self.spots.clear();
         let views = search_views(&self.cfg.table, elevation_deg);
-        let mut targets: Vec<(Vector3<f64>, Vector3<f64>)> = Vec::new();
+        let mut targets: Vec<(Vector3<f64>, Vector3<f64>, Transform)> = Vec::new();
         for view in &views {
             if !self.camera_to(view)? {
                 continue;
             }
-            let reports = self.capture(1)?;
+            let reports = self.capture(1, 1.0)?;
             self.absorb_perception();
+            let mut found = Vec::new();
             for r in &reports {
-                collect_targets(r, &self.cfg.camera, &mut targets);
+                collect_targets(r, &self.cfg.camera, &mut found, &mut self.spots);
             }
+            targets.extend(found.into_iter().map(|(p, back)| (p, back, *view)));
         }
-        // Centre on each target, nearest first along the sweep, merging duplicates.
+        // Centre on each target, merging duplicates.
         let mut measured: Vec<Vector3<f64>> = Vec::new();
-        for (point, towards_camera) in targets {
+        for (point, towards_camera, seen_from) in targets {
             if measured.iter().any(|m| (m - point).norm() < 0.03) {
                 continue;
             }
             measured.push(point);
-            // From the side the mark was seen from, flatter than the search view (marks on
-            // the objects' sides read badly from steeply above); steeper when the flat view
-            // would bring the fingertips near the table.
-            let mut arrived = false;
-            for e in CENTRE_ELEVATIONS_DEG {
-                let cam = centring_view(&point, &towards_camera, e, self.cfg.centre_distance_m);
-                let hand = cam * self.cfg.hand_from_camera.inverse();
-                if hand.translation.z < MIN_VIEW_HAND_Z_M || cam.translation.z < MIN_VIEW_HAND_Z_M
-                {
-                    continue;
-                }
-                if self.camera_to(&cam)? {
-                    arrived = true;
-                    break;
-                }
+            // First along the very line of sight it was seen on (free of anything, or the
+            // mark would not have been seen), moving the camera straight in from that view.
+            let mut outcome = Measured::Nothing;
+            let on_ray = look_at(
+                &(point + towards_camera * self.cfg.centre_distance_m),
+                &point,
+            );
+            if self.zoom_in(&seen_from, &on_ray)? {
+                outcome = self.measure_here(1.0)?;
             }
-            if !arrived {
+            if outcome == Measured::Read {
                 continue;
             }
-            let reports = self.capture(self.cfg.frames_per_view)?;
-            self.absorb_perception();
-            if let Some(r) = reports.last() {
-                let seen = &r.sightings[..(r.sightings_len as usize).min(r.sightings.len())];
-                let read = seen.iter().filter(|s| s.read == 1).count();
-                self.rec.marks_measured += read as u64;
-                if read == 0 && !seen.is_empty() {
-                    self.unreadable += 1;
-                }
+            // Seen but not read there: zoom in (the mark twice as large in the image).
+            if outcome == Measured::Unread {
+                outcome = self.measure_here(ZOOM_ON_UNREAD)?;
+            }
+            if outcome == Measured::Unread {
+                self.unreadable += 1;
             }
         }
         if self.rec.perception_restarts != restarts {
@@ -641,6 +656,59 @@ impl Task<'_> {
             return self.search(elevation_deg);
         }
         Ok(())
+    }
+
+    /// From the search view `from` (reached before: free), straight to the centring view
+    /// `to` on its line of sight, if that move is clear of what is known.
+    fn zoom_in(&mut self, from: &Transform, to: &Transform) -> Step<bool> {
+        let inv = self.cfg.hand_from_camera.inverse();
+        let (hand_from, hand_to) = (from * inv, to * inv);
+        if hand_to.translation.z < MIN_VIEW_HAND_Z_M {
+            return Ok(false);
+        }
+        let opening = self
+            .link
+            .last_state
+            .as_ref()
+            .map_or(HandModel::paper_like().max_opening_m, |s| {
+                s.gripper.opening_m
+            });
+        let obstacles = self.known_boxes();
+        if !clearance::path_clear(
+            &HandModel::paper_like(),
+            opening,
+            &hand_from,
+            &hand_to,
+            &obstacles,
+            CLEARANCE_M,
+            0.005,
+        ) {
+            return Ok(false);
+        }
+        if !self.transit_checked(&hand_from, opening, true, "back to the search view")? {
+            return Ok(false);
+        }
+        self.move_to(&hand_to, true, "zoom in on a mark")?;
+        Ok(true)
+    }
+
+    /// Repeated measurement at the current view, at `zoom`.
+    fn measure_here(&mut self, zoom: f64) -> Step<Measured> {
+        let reports = self.capture(self.cfg.frames_per_view, zoom)?;
+        self.absorb_perception();
+        let Some(r) = reports.last() else {
+            return Ok(Measured::Nothing);
+        };
+        let seen = &r.sightings[..(r.sightings_len as usize).min(r.sightings.len())];
+        let read = seen.iter().filter(|s| s.read == 1).count();
+        self.rec.marks_measured += read as u64;
+        Ok(if read > 0 {
+            Measured::Read
+        } else if seen.is_empty() {
+            Measured::Nothing
+        } else {
+            Measured::Unread
+        })
     }
 
     fn absorb_perception(&mut self) {
@@ -913,7 +981,8 @@ impl Task<'_> {
             self.gripper(HandModel::paper_like().max_opening_m, "release")?;
             // It fell to the floor or onto what is there; its top is at most this high.
             let top = fill.max(rim.z - self.cfg.container_depth_m) + height;
-            self.container_fill.insert(storage.to_owned(), top.max(fill));
+            self.container_fill
+                .insert(storage.to_owned(), top.max(fill));
             self.link
                 .perception_command(PerceptionCommandKind::Forget, name)?;
             self.estimates.remove(name);
@@ -924,31 +993,27 @@ impl Task<'_> {
     }
 }
 
-/// Elevations of a centring view above the horizontal, tried in order (deg).
-const CENTRE_ELEVATIONS_DEG: [f64; 3] = [25.0, 40.0, 55.0];
-
-/// The camera `distance` from `point`, on the side of `towards_camera`, `elevation_deg` above
-/// the horizontal, looking at the point.
-fn centring_view(
-    point: &Vector3<f64>,
-    towards_camera: &Vector3<f64>,
-    elevation_deg: f64,
-    distance: f64,
-) -> Transform {
-    let horizontal = Vector3::new(towards_camera.x, towards_camera.y, 0.0)
-        .try_normalize(1e-6)
-        .unwrap_or_else(Vector3::x);
-    let e = elevation_deg.to_radians();
-    let dir = horizontal * e.cos() + Vector3::z() * e.sin();
-    look_at(&(point + dir * distance), point)
+/// What a measurement at one view got.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord)]
+enum Measured {
+    Nothing,
+    Unread,
+    Read,
 }
+
+/// Zoom of the second look at a mark seen but not read.
+const ZOOM_ON_UNREAD: f64 = 2.0;
 
 /// The name the table's marks carry.
 const TABLE_NAME: &str = "table";
 
 /// Elevation of the search viewpoints above the table (deg), and of the second, lower look.
-const SEARCH_ELEVATION_DEG: f64 = 45.0;
-const LOW_SEARCH_ELEVATION_DEG: f64 = 30.0;
+const SEARCH_ELEVATION_DEG: f64 = 35.0;
+const LOW_SEARCH_ELEVATION_DEG: f64 = 25.0;
+
+/// Half width of the column kept free around a mark seen but not read (it rises this much
+/// again above the mark) (m).
+const SPOT_HALF_M: f64 = 0.06;
 
 /// Margin kept around known boxes by the supervisor's own moves (m).
 const CLEARANCE_M: f64 = 0.015;
@@ -980,6 +1045,7 @@ fn collect_targets(
     r: &FrameReport,
     camera: &perception::Camera,
     out: &mut Vec<(Vector3<f64>, Vector3<f64>)>,
+    unread: &mut Vec<Vector3<f64>>,
 ) {
     let Some(cam) = transform_from_shm_pose(&r.robot_from_camera) else {
         return;
@@ -998,7 +1064,9 @@ fn collect_targets(
             }
             let ray = camera.ray(s.centre_px[0], s.centre_px[1]).normalize();
             let depth = camera.fx_px * r.zoom * 0.055 / s.size_px;
-            cam * (ray * depth.clamp(0.1, 1.0))
+            let p = cam * (ray * depth.clamp(0.1, 1.0));
+            unread.push(p);
+            p
         };
         let Some(back) = (eye - point).try_normalize(1e-9) else {
             continue;

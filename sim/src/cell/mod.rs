@@ -158,8 +158,9 @@ impl VirtualCell {
             open_can(&options.arm_bus)?,
             ArmConfig {
                 report_period_ns: (ARM_REPORT_PERIOD_WALL_NS as f64 * scale) as u64,
-                // The controller streams every wall millisecond; allow 20 of them.
-                watchdog_ns: (20_000_000.0 * scale) as u64,
+                // The controller streams every wall millisecond; allow 60 of them (three
+                // processes share two cores here).
+                watchdog_ns: (60_000_000.0 * scale) as u64,
                 max_setpoint_jump_m: 0.25,
                 initial_pose: to_shm_pose(&home),
                 ..ArmConfig::default()

@@ -154,17 +154,18 @@ pub fn default_table() -> TableSpec {
     }
 }
 
-/// The default containers `bin_a` (left, `+y`) and `bin_b` (right): 180 x 180 mm inside,
-/// 100 mm walls, beside the table's near half, floor at table height, ≈ 0.55 m from the base.
+/// The default containers `bin_a` (left, `+y`) and `bin_b` (right): 240 x 240 mm inside
+/// (the 180 mm flashlight fits in any orientation it is dropped in), 100 mm walls, beside the
+/// table's near half, floor at table height, ≈ 0.57 m from the base.
 pub fn default_containers() -> Vec<ContainerSpec> {
     let c = |name: &str, y: f64| ContainerSpec {
         name: name.to_string(),
         robot_from_container: pose_m_deg([0.42, y, 0.0], [0.0; 3]),
-        inner_size_m: [0.18, 0.18],
+        inner_size_m: [0.24, 0.24],
         height_m: 0.10,
         wall_m: 0.005,
     };
-    vec![c("bin_a", 0.35), c("bin_b", -0.35)]
+    vec![c("bin_a", 0.38), c("bin_b", -0.38)]
 }
 
 /// The hand camera's default mount: beside the palm (60 mm along hand x, 120 mm behind the
