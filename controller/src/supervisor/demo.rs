@@ -164,6 +164,12 @@ fn task_config(spec: &SceneSpec, args: &DemoArgs) -> anyhow::Result<TaskConfig> 
             .map(|c| c.height_m)
             .fold(f64::INFINITY, f64::min)
             .min(1.0),
+        table_marks_m: t
+            .description
+            .iter()
+            .flat_map(|d| d.marks.iter())
+            .map(|m| (t.robot_from_table * m.object_from_mark).translation.vector)
+            .collect(),
         container_half_m: spec
             .containers
             .iter()

@@ -39,6 +39,8 @@ pub struct TaskConfig {
     pub container_depth_m: f64,
     /// Half of the containers' inner width (m).
     pub container_half_m: f64,
+    /// Centres of the table's own marks (robot frame), from its description.
+    pub table_marks_m: Vec<Vector3<f64>>,
     /// Where the hand starts and ends.
     pub home: Transform,
     /// Free-motion speed (m/s).
@@ -459,6 +461,12 @@ impl Task<'_> {
     /// The boxes of every object perception has an estimate of, and of what sticks out of
     /// the containers.
     fn known_boxes(&self) -> Vec<clearance::KnownBox> {
+        self.known_boxes_except(&Vector3::repeat(f64::INFINITY))
+    }
+
+    /// [`Self::known_boxes`] without the unread spots near `spot` (the object looked at:
+    /// its other marks are seen there too).
+    fn known_boxes_except(&self, spot: &Vector3<f64>) -> Vec<clearance::KnownBox> {
         let filled = self.container_fill.iter().filter_map(|(name, top)| {
             let rim = self.cfg.containers.get(name)?;
             let floor = rim.z - self.cfg.container_depth_m;
@@ -477,16 +485,21 @@ impl Task<'_> {
         });
         let mut boxes: Vec<clearance::KnownBox> = filled.collect();
         // An unread mark: an unknown object around it, standing on the table.
-        boxes.extend(self.spots.iter().map(|p| {
-            let top = (p.z + SPOT_HALF_M * 2.0).max(0.01);
-            clearance::KnownBox {
-                robot_from_object: Transform::translation(p.x, p.y, 0.0),
-                shape: BoxShape {
-                    center_m: Vector3::new(0.0, 0.0, top / 2.0),
-                    half_extents_m: Vector3::new(SPOT_HALF_M, SPOT_HALF_M, top / 2.0),
-                },
-            }
-        }));
+        boxes.extend(
+            self.spots
+                .iter()
+                .filter(|p| (*p - spot).norm() > LOOKED_AT_RADIUS_M)
+                .map(|p| {
+                    let top = (p.z + SPOT_HALF_M * 2.0).max(0.01);
+                    clearance::KnownBox {
+                        robot_from_object: Transform::translation(p.x, p.y, 0.0),
+                        shape: BoxShape {
+                            center_m: Vector3::new(0.0, 0.0, top / 2.0),
+                            half_extents_m: Vector3::new(SPOT_HALF_M, SPOT_HALF_M, top / 2.0),
+                        },
+                    }
+                }),
+        );
         boxes.extend(self.estimates.iter().filter_map(|(name, e)| {
             let d = self.described.get(name)?;
             let pose = transform_from_shm_pose(&e.robot_from_object)?;
@@ -617,9 +630,29 @@ impl Task<'_> {
             }
             let reports = self.capture(1, 1.0)?;
             self.absorb_perception();
+            for r in &reports {
+                let seen = &r.sightings[..(r.sightings_len as usize).min(r.sightings.len())];
+                tracing::debug!(
+                    "search view at {:?}: {:?}",
+                    view.translation.vector.as_slice(),
+                    seen.iter()
+                        .map(|s| if s.read == 1 {
+                            format!("{} #{}", s.object_name.as_str(), s.mark_index)
+                        } else {
+                            format!("unread at {:?} ({})", s.centre_px, s.reason.as_str())
+                        })
+                        .collect::<Vec<_>>()
+                );
+            }
             let mut found = Vec::new();
             for r in &reports {
-                collect_targets(r, &self.cfg.camera, &mut found, &mut self.spots);
+                collect_targets(
+                    r,
+                    &self.cfg.camera,
+                    &self.cfg.table_marks_m,
+                    &mut found,
+                    &mut self.spots,
+                );
             }
             targets.extend(found.into_iter().map(|(p, back)| (p, back, *view)));
         }
@@ -632,14 +665,16 @@ impl Task<'_> {
             measured.push(point);
             // First along the very line of sight it was seen on (free of anything, or the
             // mark would not have been seen), moving the camera straight in from that view.
-            let mut outcome = Measured::Nothing;
             let on_ray = look_at(
                 &(point + towards_camera * self.cfg.centre_distance_m),
                 &point,
             );
-            if self.zoom_in(&seen_from, &on_ray)? {
-                outcome = self.measure_here(1.0)?;
-            }
+            // No clear way to look closer: something is there, unread.
+            let mut outcome = if self.zoom_in(&seen_from, &on_ray)? {
+                self.measure_here(1.0)?
+            } else {
+                Measured::Unread
+            };
             if outcome == Measured::Read {
                 continue;
             }
@@ -673,7 +708,9 @@ impl Task<'_> {
             .map_or(HandModel::paper_like().max_opening_m, |s| {
                 s.gripper.opening_m
             });
-        let obstacles = self.known_boxes();
+        // The mark looked at is no obstacle to looking at it.
+        let target = to * Point3::new(0.0, 0.0, self.cfg.centre_distance_m);
+        let obstacles = self.known_boxes_except(&target.coords);
         if !clearance::path_clear(
             &HandModel::paper_like(),
             opening,
@@ -1004,12 +1041,38 @@ enum Measured {
 /// Zoom of the second look at a mark seen but not read.
 const ZOOM_ON_UNREAD: f64 = 2.0;
 
+/// An unread mark this close in the image to where a table mark projects is that table
+/// mark (px).
+const TABLE_MARK_RADIUS_PX: f64 = 25.0;
+
+/// Does pixel `px` of a frame taken at `robot_from_camera` lie on a table mark?
+fn near_table_mark(
+    robot_from_camera: &Transform,
+    camera: &perception::Camera,
+    zoom: f64,
+    px: &[f64; 2],
+    table_marks: &[Vector3<f64>],
+) -> bool {
+    let camera_from_robot = robot_from_camera.inverse();
+    table_marks.iter().any(|m| {
+        let p = camera_from_robot * Point3::from(*m);
+        camera.project(&p.coords).is_some_and(|q| {
+            let u = camera.cx_px + (q.x - camera.cx_px) * zoom;
+            let v = camera.cy_px + (q.y - camera.cy_px) * zoom;
+            (u - px[0]).hypot(v - px[1]) < TABLE_MARK_RADIUS_PX
+        })
+    })
+}
+
 /// The name the table's marks carry.
 const TABLE_NAME: &str = "table";
 
 /// Elevation of the search viewpoints above the table (deg), and of the second, lower look.
 const SEARCH_ELEVATION_DEG: f64 = 35.0;
 const LOW_SEARCH_ELEVATION_DEG: f64 = 25.0;
+
+/// Unread spots this close to the mark looked at are taken for the same object (m).
+const LOOKED_AT_RADIUS_M: f64 = 0.12;
 
 /// Half width of the column kept free around a mark seen but not read (it rises this much
 /// again above the mark) (m).
@@ -1044,6 +1107,7 @@ pub fn search_views(table: &Table, elevation_deg: f64) -> Vec<Transform> {
 fn collect_targets(
     r: &FrameReport,
     camera: &perception::Camera,
+    table_marks: &[Vector3<f64>],
     out: &mut Vec<(Vector3<f64>, Vector3<f64>)>,
     unread: &mut Vec<Vector3<f64>>,
 ) {
@@ -1064,6 +1128,9 @@ fn collect_targets(
             }
             let ray = camera.ray(s.centre_px[0], s.centre_px[1]).normalize();
             let depth = camera.fx_px * r.zoom * 0.055 / s.size_px;
+            if near_table_mark(&cam, camera, r.zoom, &s.centre_px, table_marks) {
+                continue; // one of the table's own marks
+            }
             let p = cam * (ray * depth.clamp(0.1, 1.0));
             unread.push(p);
             p
