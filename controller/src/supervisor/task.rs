@@ -129,6 +129,8 @@ pub struct TrialRecord {
     pub final_state: BTreeMap<String, String>,
     pub collisions: u32,
     pub first_collision: Option<String>,
+    /// Marks still seen but never read when the table was declared empty (robot frame, mm).
+    pub unread_marks_at_end: Vec<[f64; 3]>,
 }
 
 /// The processes the task depends on, as the task sees them.
@@ -177,6 +179,7 @@ pub fn run_trial(
         unreadable: 0,
         container_fill: BTreeMap::new(),
         spots: Vec::new(),
+        unreadable_at: Vec::new(),
     };
     let result = task.run();
     let mut rec = std::mem::take(&mut task.rec);
@@ -240,6 +243,8 @@ struct Task<'a> {
     container_fill: BTreeMap<String, f64>,
     /// Marks of the current search seen but not (yet) read: something is there.
     spots: Vec<Vector3<f64>>,
+    /// Where the marks of the last search that stayed unread are (robot frame).
+    unreadable_at: Vec<Vector3<f64>>,
 }
 
 /// A watch that forwards to the processes.
@@ -283,8 +288,12 @@ impl Task<'_> {
         self.gripper(open, "open the gripper")?;
         for round in 0..self.cfg.max_rounds {
             self.rec.rounds = round + 1;
-            self.search(SEARCH_ELEVATION_DEG)?;
-            self.absorb_perception();
+            // Search when nothing known is left to pick (the objects still known were not
+            // touched by the last pick; a hidden one shows once its cover is gone).
+            if self.estimates.is_empty() || round == 0 {
+                self.search(SEARCH_ELEVATION_DEG)?;
+                self.absorb_perception();
+            }
             if self.estimates.is_empty() {
                 // Nothing found: look once more, lower (an object may lie flat and low, or
                 // its mark face sideways), before calling the table empty.
@@ -293,10 +302,14 @@ impl Task<'_> {
             }
             if self.estimates.is_empty() {
                 if self.unreadable > 0 {
-                    return Err(Failure(format!(
-                        "{} marks are still seen on the table but none could be read",
-                        self.unreadable
-                    )));
+                    // Seen, never read, however closely looked at: not an object the cell
+                    // knows. Reported, and the task ends (what counts is where the objects
+                    // are, judged from the truth).
+                    self.rec.unread_marks_at_end = self
+                        .unreadable_at
+                        .iter()
+                        .map(|p| [p.x * 1e3, p.y * 1e3, p.z * 1e3])
+                        .collect();
                 }
                 self.go_home()?;
                 return Ok(());
@@ -318,7 +331,7 @@ impl Task<'_> {
             self.record_estimate(&object.name);
             if !self.pick(&object.name, &object.storage, &candidates)? {
                 return Err(Failure(format!(
-                    "every grasp candidate of {} aborted",
+                    "no grasp candidate of {} could be completed (each aborted or had no clear way to its standoff)",
                     object.name
                 )));
             }
@@ -484,11 +497,24 @@ impl Task<'_> {
             })
         });
         let mut boxes: Vec<clearance::KnownBox> = filled.collect();
-        // An unread mark: an unknown object around it, standing on the table.
+        // An unread mark: an unknown object around it, standing on the table — unless it is
+        // on an object that is known (a mark of it that did not read).
+        let known: Vec<(Vector3<f64>, f64)> = self
+            .estimates
+            .iter()
+            .filter_map(|(name, e)| {
+                let d = self.described.get(name)?;
+                let pose = transform_from_shm_pose(&e.robot_from_object)?;
+                let (lo, hi) = (Vector3::from(d.shape.min), Vector3::from(d.shape.max));
+                let centre = pose * Point3::from((lo + hi) / 2.0);
+                Some((centre.coords, ((hi - lo) / 2.0).norm()))
+            })
+            .collect();
+        let on_known = |p: &Vector3<f64>| known.iter().any(|(c, r)| (p - c).norm() < r + 0.03);
         boxes.extend(
             self.spots
                 .iter()
-                .filter(|p| (*p - spot).norm() > LOOKED_AT_RADIUS_M)
+                .filter(|p| (*p - spot).norm() > LOOKED_AT_RADIUS_M && !on_known(p))
                 .map(|p| {
                     let top = (p.z + SPOT_HALF_M * 2.0).max(0.01);
                     clearance::KnownBox {
@@ -621,9 +647,10 @@ impl Task<'_> {
     fn search(&mut self, elevation_deg: f64) -> Step<()> {
         let restarts = self.rec.perception_restarts;
         self.unreadable = 0;
+        self.unreadable_at.clear();
         self.spots.clear();
         let views = search_views(&self.cfg.table, elevation_deg);
-        let mut targets: Vec<(Vector3<f64>, Vector3<f64>, Transform)> = Vec::new();
+        let mut targets: Vec<Target> = Vec::new();
         for view in &views {
             if !self.camera_to(view)? {
                 continue;
@@ -645,24 +672,48 @@ impl Task<'_> {
                 );
             }
             let mut found = Vec::new();
+            let mut spots = std::mem::take(&mut self.spots);
             for r in &reports {
+                let in_bin = |p: &Vector3<f64>| self.in_container(p);
                 collect_targets(
                     r,
                     &self.cfg.camera,
                     &self.cfg.table_marks_m,
+                    &in_bin,
                     &mut found,
-                    &mut self.spots,
+                    &mut spots,
                 );
             }
-            targets.extend(found.into_iter().map(|(p, back)| (p, back, *view)));
+            self.spots = spots;
+            // What lies in a container was conveyed already.
+            let in_bin = |p: &Vector3<f64>| self.in_container(p);
+            targets.extend(found.into_iter().filter(|t| !in_bin(&t.point)));
+            let spots = std::mem::take(&mut self.spots);
+            self.spots = spots
+                .into_iter()
+                .filter(|p| !self.in_container(p))
+                .collect();
         }
         // Centre on each target, merging duplicates.
         let mut measured: Vec<Vector3<f64>> = Vec::new();
-        for (point, towards_camera, seen_from) in targets {
+        for Target {
+            point,
+            towards_camera,
+            seen_from,
+            object,
+        } in targets
+        {
             if measured.iter().any(|m| (m - point).norm() < 0.03) {
                 continue;
             }
             measured.push(point);
+            // An object already fused from two marks or more needs no more looks.
+            if object
+                .as_ref()
+                .is_some_and(|o| self.estimates.get(o).is_some_and(|e| e.marks_used_len >= 2))
+            {
+                continue;
+            }
             // First along the very line of sight it was seen on (free of anything, or the
             // mark would not have been seen), moving the camera straight in from that view.
             let on_ray = look_at(
@@ -684,6 +735,7 @@ impl Task<'_> {
             }
             if outcome == Measured::Unread {
                 self.unreadable += 1;
+                self.unreadable_at.push(point);
             }
         }
         if self.rec.perception_restarts != restarts {
@@ -748,6 +800,18 @@ impl Task<'_> {
         })
     }
 
+    /// Is `p` in the space over one of the containers (with a margin), up to where what
+    /// stands in it could reach?
+    fn in_container(&self, p: &Vector3<f64>) -> bool {
+        let half = self.cfg.container_half_m + 0.03;
+        self.cfg.containers.values().any(|c| {
+            (p.x - c.x).abs() < half
+                && (p.y - c.y).abs() < half
+                && p.z > c.z - self.cfg.container_depth_m - 0.02
+                && p.z < c.z + 0.25
+        })
+    }
+
     fn absorb_perception(&mut self) {
         let _ = self.link.tick();
         for m in self.link.mark_inbox.drain(..) {
@@ -769,9 +833,12 @@ impl Task<'_> {
                 );
             }
         }
-        for e in self.link.object_inbox.drain(..) {
+        let inbox = std::mem::take(&mut self.link.object_inbox);
+        for e in inbox {
             let name = e.object_name.as_str().to_owned();
-            if self.described.contains_key(&name) {
+            let conveyed = self.rec.picked.contains(&name)
+                || self.in_container(&Vector3::from(e.robot_from_object.translation_m));
+            if self.described.contains_key(&name) && !conveyed {
                 self.estimates.insert(name, e);
             }
         }
@@ -1064,6 +1131,9 @@ fn near_table_mark(
     })
 }
 
+/// The lowest a mark of an object sits above the table (m).
+const LOWEST_MARK_Z_M: f64 = 0.03;
+
 /// The name the table's marks carry.
 const TABLE_NAME: &str = "table";
 
@@ -1072,7 +1142,7 @@ const SEARCH_ELEVATION_DEG: f64 = 35.0;
 const LOW_SEARCH_ELEVATION_DEG: f64 = 25.0;
 
 /// Unread spots this close to the mark looked at are taken for the same object (m).
-const LOOKED_AT_RADIUS_M: f64 = 0.12;
+const LOOKED_AT_RADIUS_M: f64 = 0.05;
 
 /// Half width of the column kept free around a mark seen but not read (it rises this much
 /// again above the mark) (m).
@@ -1103,12 +1173,25 @@ pub fn search_views(table: &Table, elevation_deg: f64) -> Vec<Transform> {
     views
 }
 
+/// A mark to centre on.
+#[derive(Debug, Clone)]
+struct Target {
+    point: Vector3<f64>,
+    /// Unit vector from the mark to the camera that saw it.
+    towards_camera: Vector3<f64>,
+    /// That camera, `T_robot_camera`.
+    seen_from: Transform,
+    /// The object its payload names, when it was read.
+    object: Option<String>,
+}
+
 /// Mark points to centre on, with the direction back to the camera that saw them.
 fn collect_targets(
     r: &FrameReport,
     camera: &perception::Camera,
     table_marks: &[Vector3<f64>],
-    out: &mut Vec<(Vector3<f64>, Vector3<f64>)>,
+    in_bin: &dyn Fn(&Vector3<f64>) -> bool,
+    out: &mut Vec<Target>,
     unread: &mut Vec<Vector3<f64>>,
 ) {
     let Some(cam) = transform_from_shm_pose(&r.robot_from_camera) else {
@@ -1131,14 +1214,35 @@ fn collect_targets(
             if near_table_mark(&cam, camera, r.zoom, &s.centre_px, table_marks) {
                 continue; // one of the table's own marks
             }
-            let p = cam * (ray * depth.clamp(0.1, 1.0));
+            let depth = depth.clamp(0.1, 1.0);
+            // Its size gives the depth only roughly (marks differ in size): anywhere from
+            // 0.6 to 1.4 times that along the ray, in a container, it is something conveyed.
+            let world_ray = cam.rotation * ray;
+            if (0..=16).any(|k| {
+                let d = depth * (0.6 + 0.05 * f64::from(k));
+                in_bin(&(eye + world_ray * d))
+            }) {
+                continue;
+            }
+            let mut p = (cam * Point3::from(ray * depth)).coords;
+            // Nothing is below the table top, and no mark lower than 30 mm: the depth from the
+            // size is too large then (a smaller mark); take the point up the ray.
+            let down = world_ray.z;
+            if p.z < LOWEST_MARK_Z_M && down < -1e-3 {
+                p = eye + world_ray * ((LOWEST_MARK_Z_M - eye.z) / down);
+            }
             unread.push(p);
             p
         };
         let Some(back) = (eye - point).try_normalize(1e-9) else {
             continue;
         };
-        out.push((point, back));
+        out.push(Target {
+            point,
+            towards_camera: back,
+            seen_from: cam,
+            object: (s.read == 1).then(|| s.object_name.as_str().to_owned()),
+        });
     }
 }
 

@@ -164,6 +164,9 @@ pub struct VirtualCamera {
 
 const SS_OFF: [f64; 2] = [-0.25, 0.25];
 
+/// Threads a frame is rendered on.
+const RENDER_THREADS: usize = 2;
+
 impl VirtualCamera {
     pub fn new(camera: Camera) -> Self {
         let (w, h) = (camera.width_px as usize, camera.height_px as usize);
@@ -187,8 +190,7 @@ impl VirtualCamera {
         VirtualCamera::new(c)
     }
 
-    fn hit(m: &SceneMark, dir: &Vector3<f64>) -> Option<(f64, [f32; 3])> {
-        let mark_from_camera = m.camera_from_mark.inverse();
+    fn hit(m: &SceneMark, mark_from_camera: &Pose, dir: &Vector3<f64>) -> Option<(f64, [f32; 3])> {
         let o = mark_from_camera.translation.vector;
         let d = mark_from_camera.rotation * dir;
         let tex = &m.texture;
@@ -366,6 +368,50 @@ impl VirtualCamera {
     }
 
     /// Render a scene.
+    /// One row `y` of the mark layer over the background already in `row` (`3 * width`).
+    fn render_row(
+        &self,
+        scene: &Scene,
+        boxes: &[Option<(usize, usize, usize, usize)>],
+        inverses: &[Pose],
+        y: usize,
+        row: &mut [f32],
+    ) {
+        let w = self.camera.width_px as usize;
+        for x in 0..w {
+            let relevant = boxes
+                .iter()
+                .flatten()
+                .any(|b| x >= b.0 && x <= b.2 && y >= b.1 && y <= b.3);
+            if !relevant {
+                continue;
+            }
+            let mut acc = [0f32; 3];
+            let bg = [row[3 * x], row[3 * x + 1], row[3 * x + 2]];
+            for sy in 0..2 {
+                for sx in 0..2 {
+                    let r = self.rays[(2 * y + sy) * 2 * w + 2 * x + sx];
+                    let dir = Vector3::new(r[0], r[1], 1.0);
+                    let mut best: Option<(f64, [f32; 3])> = None;
+                    for (m, inv) in scene.marks.iter().zip(inverses) {
+                        if let Some((t, c)) = Self::hit(m, inv, &dir)
+                            && best.is_none_or(|b| t < b.0)
+                        {
+                            best = Some((t, c));
+                        }
+                    }
+                    let c = best.map(|b| b.1).unwrap_or(bg);
+                    for k in 0..3 {
+                        acc[k] += c[k];
+                    }
+                }
+            }
+            for k in 0..3 {
+                row[3 * x + k] = acc[k] / 4.0;
+            }
+        }
+    }
+
     pub fn render(&self, scene: &Scene) -> Frame {
         let (w, h) = (
             self.camera.width_px as usize,
@@ -374,46 +420,26 @@ impl VirtualCamera {
         let mut rng = StdRng::seed_from_u64(scene.seed);
         let mut img = background(w, h, &mut rng);
         let boxes: Vec<_> = scene.marks.iter().map(|m| self.bbox(m)).collect();
-        for y in 0..h {
-            for x in 0..w {
-                let mut relevant = false;
-                for b in boxes.iter().flatten() {
-                    if x >= b.0 && x <= b.2 && y >= b.1 && y <= b.3 {
-                        relevant = true;
+        // Hoisted out of the per-ray loop (the same numbers, computed once per mark).
+        let inverses: Vec<Pose> = scene
+            .marks
+            .iter()
+            .map(|m| m.camera_from_mark.inverse())
+            .collect();
+        // Rows in parallel bands (the frame is the only work in flight while it renders).
+        let bands = RENDER_THREADS.min(h.max(1));
+        let rows_per_band = h.div_ceil(bands);
+        std::thread::scope(|scope| {
+            for (band, chunk) in img.chunks_mut(3 * w * rows_per_band).enumerate() {
+                let (boxes, inverses) = (&boxes, &inverses);
+                scope.spawn(move || {
+                    let y0 = band * rows_per_band;
+                    for (dy, row) in chunk.chunks_mut(3 * w).enumerate() {
+                        self.render_row(scene, boxes, inverses, y0 + dy, row);
                     }
-                }
-                if !relevant {
-                    continue;
-                }
-                let mut acc = [0f32; 3];
-                let bg = [
-                    img[3 * (y * w + x)],
-                    img[3 * (y * w + x) + 1],
-                    img[3 * (y * w + x) + 2],
-                ];
-                for sy in 0..2 {
-                    for sx in 0..2 {
-                        let r = self.rays[(2 * y + sy) * 2 * w + 2 * x + sx];
-                        let dir = Vector3::new(r[0], r[1], 1.0);
-                        let mut best: Option<(f64, [f32; 3])> = None;
-                        for m in &scene.marks {
-                            if let Some((t, c)) = Self::hit(m, &dir)
-                                && best.is_none_or(|b| t < b.0)
-                            {
-                                best = Some((t, c));
-                            }
-                        }
-                        let c = best.map(|b| b.1).unwrap_or(bg);
-                        for k in 0..3 {
-                            acc[k] += c[k];
-                        }
-                    }
-                }
-                for k in 0..3 {
-                    img[3 * (y * w + x) + k] = acc[k] / 4.0;
-                }
+                });
             }
-        }
+        });
         for o in &scene.occluders {
             fill_convex(&mut img, w, h, &o.polygon_px, o.colour);
         }

@@ -115,7 +115,9 @@ fn run(
                 cameras.len() - 1
             }
         };
+        let t = std::time::Instant::now();
         let frame = cameras[index].1.render(&job.scene);
+        tracing::debug!("frame rendered in {:?}", t.elapsed());
         let mut sample = publisher.loan_slice_uninit(bytes)?;
         *sample.user_header_mut() = CameraFrameHeader {
             width_px: w,
