@@ -1010,7 +1010,9 @@ impl Task<'_> {
             if let Some(st) = &self.link.last_state {
                 for i in 0..(st.sensor_count as usize).min(st.sensors.len()) {
                     let d = f64::from(st.sensors[i].distance_m);
-                    if req.watched_sensors & (1 << i) != 0 && d < req.trip_distance_m {
+                    if req.watched_sensors & (1 << i) != 0
+                        && d < req.trip_distance_m + STANDOFF_SENSOR_MARGIN_M
+                    {
                         req.watched_sensors &= !(1 << i);
                         unwatched.push(format!("sensor {i} ({:.0} mm)", d * 1e3));
                     }
@@ -1130,6 +1132,10 @@ fn near_table_mark(
         })
     })
 }
+
+/// A watched sensor reading within this of the trip distance at the standoff is left out
+/// (its noise would trip the approach at its start) (m).
+const STANDOFF_SENSOR_MARGIN_M: f64 = 0.005;
 
 /// The lowest a mark of an object sits above the table (m).
 const LOWEST_MARK_Z_M: f64 = 0.03;
