@@ -5,6 +5,7 @@
 //! | [`link`] | its ports on the bus and the blocking steps (move, approach, grip, capture) |
 //! | [`processes`] | starting, watching and restarting `cell-sim`, `cell-controller`, `cell-perception` |
 //! | [`task`] | the task sequence of one trial: search, centre, measure, fuse, plan, approach, grasp, convey, release |
+//! | [`clearance`] | is a hand pose, or a straight move, clear of the boxes the cell knows |
 //! | [`demo`] | `cell demo`: trials, tables, `summary.json` |
 //! | [`report`] | the SVG top view of a trial |
 
