@@ -973,10 +973,33 @@ impl Task<'_> {
                 grasp.translation.z + 0.1,
             ),
         };
+        // The fingers may reach lower than the object they hold (a low side grasp).
+        let opening = self
+            .link
+            .last_state
+            .as_ref()
+            .map_or(0.0, |s| s.gripper.opening_m);
+        let hand_lowest = HandModel::paper_like()
+            .boxes(opening)
+            .iter()
+            .flat_map(|b| {
+                (0..8).map(move |k| {
+                    let sign = |bit: usize| if k & bit == 0 { -1.0 } else { 1.0 };
+                    b.center_m
+                        + Vector3::new(
+                            sign(1) * b.half_extents_m.x,
+                            sign(2) * b.half_extents_m.y,
+                            sign(4) * b.half_extents_m.z,
+                        )
+                })
+            })
+            .map(|c| (grasp * Point3::from(c)).z)
+            .fold(f64::INFINITY, f64::min);
+        let lowest_carried = lowest.min(hand_lowest);
         let mut t = *grasp;
         t.translation.x = rim.x + (grasp.translation.x - centre.x);
         t.translation.y = rim.y + (grasp.translation.y - centre.y);
-        t.translation.z = clear_z + 0.04 + (grasp.translation.z - lowest);
+        t.translation.z = clear_z + 0.04 + (grasp.translation.z - lowest_carried);
         (t, highest - lowest)
     }
 
@@ -1007,6 +1030,12 @@ impl Task<'_> {
             // target's side): leave it out rather than have the controller refuse; the
             // others still watch.
             let mut unwatched = Vec::new();
+            // Fresh readings at the standoff, the arm settled.
+            {
+                let procs = &mut *self.procs;
+                self.link
+                    .idle(Duration::from_millis(20), &mut ProcWatch(procs))?;
+            }
             if let Some(st) = &self.link.last_state {
                 for i in 0..(st.sensor_count as usize).min(st.sensors.len()) {
                     let d = f64::from(st.sensors[i].distance_m);
@@ -1155,7 +1184,7 @@ const LOOKED_AT_RADIUS_M: f64 = 0.05;
 const SPOT_HALF_M: f64 = 0.06;
 
 /// Margin kept around known boxes by the supervisor's own moves (m).
-const CLEARANCE_M: f64 = 0.015;
+const CLEARANCE_M: f64 = 0.005;
 
 /// Lowest fingertip height of a measuring view (m).
 const MIN_VIEW_HAND_Z_M: f64 = 0.10;
