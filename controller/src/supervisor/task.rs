@@ -319,20 +319,31 @@ impl Task<'_> {
             let plan =
                 crate::planning::plan(&scene).map_err(|e| Failure(format!("planning: {e}")))?;
             self.rec.time.planning_s += t.elapsed().as_secs_f64();
-            let Some(next) = plan.next_pick else {
+            if plan.pick_sequence.is_empty() {
                 let names: Vec<_> = plan.objects.iter().map(|o| o.name.clone()).collect();
                 return Err(Failure(format!(
                     "no collision-free grasp candidate for any of {names:?}"
                 )));
-            };
-            let object = plan.objects[next].clone();
-            let mut candidates: Vec<Approach> = object.chosen.iter().cloned().collect();
-            candidates.extend(object.fallbacks.iter().cloned());
-            self.record_estimate(&object.name);
-            if !self.pick(&object.name, &object.storage, &candidates)? {
+            }
+            // The planner's order first; an object none of whose candidates can be completed
+            // now (each aborted, or no clear way to its standoff) waits for the next round,
+            // when its neighbours may be gone.
+            let mut picked = false;
+            let mut blocked = Vec::new();
+            for &next in &plan.pick_sequence {
+                let object = plan.objects[next].clone();
+                let mut candidates: Vec<Approach> = object.chosen.iter().cloned().collect();
+                candidates.extend(object.fallbacks.iter().cloned());
+                self.record_estimate(&object.name);
+                if self.pick(&object.name, &object.storage, &candidates)? {
+                    picked = true;
+                    break;
+                }
+                blocked.push(object.name.clone());
+            }
+            if !picked {
                 return Err(Failure(format!(
-                    "no grasp candidate of {} could be completed (each aborted or had no clear way to its standoff)",
-                    object.name
+                    "no grasp candidate of {blocked:?} could be completed (each aborted or had no clear way to its standoff)"
                 )));
             }
         }
@@ -426,19 +437,25 @@ impl Task<'_> {
         };
         let mut over = *target;
         over.translation.z = safe;
-        let behind_point = target.translation.vector - target.rotation * Vector3::z() * 0.15;
-        let mut behind = *target;
-        behind.translation.vector = behind_point;
-        let mut over_behind = behind;
-        over_behind.translation.z = safe;
-        let route: Vec<Transform> = if clear(&over, target) {
-            vec![over, *target]
-        } else if behind.translation.z > MIN_VIEW_HAND_Z_M
-            && clear(&over_behind, &behind)
-            && clear(&behind, target)
-        {
-            vec![over_behind, behind, *target]
-        } else {
+        let mut route: Option<Vec<Transform>> = clear(&over, target).then(|| vec![over, *target]);
+        // Else down behind it, at one of two distances, and forwards along its axis.
+        for back in BEHIND_M {
+            if route.is_some() {
+                break;
+            }
+            let mut behind = *target;
+            behind.translation.vector =
+                target.translation.vector - target.rotation * Vector3::z() * back;
+            let mut over_behind = behind;
+            over_behind.translation.z = safe;
+            if behind.translation.z > MIN_VIEW_HAND_Z_M
+                && clear(&over_behind, &behind)
+                && clear(&behind, target)
+            {
+                route = Some(vec![over_behind, behind, *target]);
+            }
+        }
+        let Some(route) = route else {
             return Ok(false);
         };
         if now.translation.z < safe - 0.01 {
@@ -891,6 +908,7 @@ impl Task<'_> {
     }
 
     fn record_estimate(&mut self, name: &str) {
+        self.rec.estimates.retain(|e| e.object != name);
         let (Some(e), Some(truth)) = (self.estimates.get(name), self.link.last_truth) else {
             return;
         };
@@ -1182,6 +1200,9 @@ const LOOKED_AT_RADIUS_M: f64 = 0.05;
 /// Half width of the column kept free around a mark seen but not read (it rises this much
 /// again above the mark) (m).
 const SPOT_HALF_M: f64 = 0.06;
+
+/// Distances behind a target (along its approach axis) the way down may start from (m).
+const BEHIND_M: [f64; 2] = [0.15, 0.25];
 
 /// Margin kept around known boxes by the supervisor's own moves (m).
 const CLEARANCE_M: f64 = 0.005;
