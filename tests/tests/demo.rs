@@ -108,6 +108,15 @@ fn perception_killed_mid_trial_is_restarted_and_the_trial_goes_on() {
         t["perception_restarts"].as_u64().unwrap() >= 1,
         "perception was restarted: {t}"
     );
+    // Nothing moved while perception was down: each restart began with the arm holding.
+    let modes = t["arm_during_perception_restart"]
+        .as_array()
+        .expect("arm_during_perception_restart");
+    assert_eq!(
+        modes.len() as u64,
+        t["perception_restarts"].as_u64().unwrap()
+    );
+    assert!(modes.iter().all(|m| m == "Some(Holding)"), "{modes:?}");
     // The trial went on after the restart: it measured again and conveyed the juice pack.
     assert_juice_pack_conveyed(&summary);
 }

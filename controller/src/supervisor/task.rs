@@ -124,6 +124,8 @@ pub struct TrialRecord {
     pub frames: u64,
     pub marks_measured: u64,
     pub perception_restarts: u32,
+    /// The controller's mode when each perception restart began (the arm held still).
+    pub arm_during_perception_restart: Vec<String>,
     pub rounds: usize,
     /// Objects' true final state: name → "in bin_a", "on table", …
     pub final_state: BTreeMap<String, String>,
@@ -644,6 +646,26 @@ impl Task<'_> {
     fn recover_perception(&mut self, why: &str) -> Step<()> {
         tracing::warn!("{why}: restarting perception");
         self.link.stop()?;
+        // Nothing moves while perception is down: wait for the arm to hold still, and
+        // record what the controller said.
+        let still =
+            self.link
+                .wait_state(Duration::from_secs(2), &mut super::link::NoWatch, |s| {
+                    ControllerMode::from_raw(s.mode) == Some(ControllerMode::Holding)
+                })?;
+        let mode = self
+            .link
+            .last_state
+            .as_ref()
+            .and_then(|s| ControllerMode::from_raw(s.mode));
+        self.rec
+            .arm_during_perception_restart
+            .push(format!("{mode:?}"));
+        if !still {
+            return Err(Failure(format!(
+                "{why}; the arm did not come to a hold ({mode:?})"
+            )));
+        }
         self.procs
             .restart_perception()
             .map_err(|e| Failure(format!("{why}; restarting perception failed: {e:#}")))?;
