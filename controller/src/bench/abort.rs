@@ -78,7 +78,8 @@ pub struct AbortBenchReport {
     /// Trips whose stop frame never came (200 ms timeout).
     #[serde(skip)]
     pub failures: usize,
-    /// Approaches the controller aborted before the benchmark tripped them.
+    /// Approaches the controller aborted before the benchmark tripped them, or refused (a
+    /// sensor silent for a moment while this process stalled).
     #[serde(skip)]
     pub spurious_aborts: usize,
     /// Samples after which the cell needed more than one Reset (e.g. an arm fault).
@@ -127,7 +128,7 @@ pub fn run(args: &AbortBenchArgs) -> anyhow::Result<()> {
         report.loop_hz
     );
     println!(
-        "samples     {} ({} timed out, {} approaches aborted before the trip, {} recoveries)",
+        "samples     {} ({} timed out, {} approaches aborted before the trip or refused, {} recoveries)",
         report.samples, report.failures, report.spurious_aborts, report.recoveries
     );
     println!(
@@ -179,6 +180,7 @@ pub fn measure(args: &AbortBenchArgs) -> anyhow::Result<AbortBenchReport> {
     let period_ns = (1e9 / args.rate_hz) as u64;
     let mut latencies = Vec::with_capacity(args.samples);
     let (mut failures, mut spurious_aborts, mut recoveries) = (0usize, 0usize, 0usize);
+    let mut last_refusal = String::new();
     let mut direction = -1.0;
     let progress = (!args.json).then(|| {
         let bar = indicatif::ProgressBar::new(args.samples as u64);
@@ -191,7 +193,7 @@ pub fn measure(args: &AbortBenchArgs) -> anyhow::Result<AbortBenchReport> {
     while latencies.len() < args.samples {
         if failures + spurious_aborts > args.samples / 10 + 10 {
             bail!(
-                "too many failed samples ({failures} timed out, {spurious_aborts} spurious aborts)"
+                "too many failed samples ({failures} timed out, {spurious_aborts} spurious aborts or refusals; last refusal: {last_refusal:?})"
             );
         }
         // 1. An approach from where the arm is, alternating down and up.
@@ -210,10 +212,12 @@ pub fn measure(args: &AbortBenchArgs) -> anyhow::Result<AbortBenchReport> {
                 || s.refused_request_id == id
         })?;
         if started.refused_request_id == id {
-            bail!(
-                "the controller refused the approach: {}",
-                started.refusal.as_str()
-            );
+            // Refused (e.g. this process stalled and the sensor fell silent for a moment):
+            // not a sample; counted like a spurious abort, and the reason kept in case it
+            // repeats until the run gives up.
+            last_refusal = started.refusal.as_str().to_owned();
+            spurious_aborts += 1;
+            continue;
         }
         if started.mode == ControllerMode::Aborted as u32 {
             // Aborted before we tripped it (e.g. this process stalled and the sensor fell
