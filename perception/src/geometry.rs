@@ -20,6 +20,25 @@ pub fn pose_from_mm_rpy_deg(translation_mm: [f64; 3], rpy_deg: [f64; 3]) -> Pose
     Isometry3::from_parts(Translation3::from(t), r)
 }
 
+/// A camera at `eye` looking at `target`: camera `z` along the line of sight, image `x`
+/// horizontal (perpendicular to robot `z`), image `y` pointing down in the world. Looking
+/// straight down, image `x` is robot `x`.
+pub fn look_at(eye: &Vector3<f64>, target: &Vector3<f64>) -> Pose {
+    let z = (target - eye)
+        .try_normalize(1e-12)
+        .unwrap_or_else(Vector3::z);
+    let x = z
+        .cross(&Vector3::z())
+        .try_normalize(1e-9)
+        .unwrap_or_else(Vector3::x);
+    let y = z.cross(&x);
+    let r = Rotation3::from_basis_unchecked(&[x, y, z]);
+    Isometry3::from_parts(
+        Translation3::from(*eye),
+        UnitQuaternion::from_rotation_matrix(&r),
+    )
+}
+
 /// Translation in millimetres.
 pub fn translation_mm(pose: &Pose) -> [f64; 3] {
     let t = pose.translation.vector * 1e3;

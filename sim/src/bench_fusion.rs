@@ -27,9 +27,9 @@
 use crate::bench_perception::bench_camera;
 use crate::calibrate_stddev::operating_effects;
 use crate::camera::{MarkTexture, Scene, SceneMark, Shape, VirtualCamera, random_plain_colour};
-use nalgebra::{Point3, Rotation3, Translation3, UnitQuaternion, Vector3, Vector6};
+use nalgebra::{Point3, Translation3, UnitQuaternion, Vector3, Vector6};
 use perception::description::Surface;
-use perception::geometry::{Pose, pose_error};
+use perception::geometry::{Pose, look_at, pose_error};
 use perception::mark::MarkDesign;
 use perception::payload::MarkPayload;
 use perception::reliability::averaging::average_poses;
@@ -185,21 +185,6 @@ fn viewpoints() -> [Vector3<f64>; 6] {
         c + Vector3::new(0.05, -0.34, 0.20),
         c + Vector3::new(-0.08, 0.0, 0.36),
     ]
-}
-
-/// Camera at `eye` looking at `target`, image y pointing down in the world.
-fn look_at(eye: &Vector3<f64>, target: &Vector3<f64>) -> Pose {
-    let z = (target - eye).normalize();
-    let x = z
-        .cross(&Vector3::z())
-        .try_normalize(1e-9)
-        .unwrap_or_else(Vector3::x);
-    let y = z.cross(&x);
-    let r = Rotation3::from_basis_unchecked(&[x, y, z]);
-    Pose::from_parts(
-        Translation3::from(*eye),
-        UnitQuaternion::from_rotation_matrix(&r),
-    )
 }
 
 /// Does the segment a→b pass through the box `shape` of an object at `robot_from_object`?

@@ -11,12 +11,14 @@
 use std::collections::BTreeMap;
 use std::time::{Duration, Instant};
 
-use nalgebra::{Matrix6, Point3, Rotation3, Translation3, UnitQuaternion, Vector3};
+use nalgebra::{Matrix6, Point3, Vector3};
 use serde::Serialize;
 use shm_schema::{
     ControllerMode, FrameReport, GripperObjectStatus, MotionKind, ObjectEstimate,
     PerceptionCommandKind, SimTruth, TruthState,
 };
+
+use perception::geometry::look_at;
 
 use super::clearance;
 use super::link::{Outcome, SupervisorLink, WaitError, Watch, request};
@@ -264,21 +266,6 @@ fn vec3(p: &shm_schema::Pose) -> Vector3<f64> {
 
 fn arr(v: &Vector3<f64>) -> [f64; 3] {
     [v.x, v.y, v.z]
-}
-
-/// Camera at `eye` looking at `target` (image x horizontal).
-fn look_at(eye: &Vector3<f64>, target: &Vector3<f64>) -> Transform {
-    let z = (target - eye).try_normalize(1e-12).unwrap_or(-Vector3::z());
-    let x = z
-        .cross(&Vector3::z())
-        .try_normalize(1e-9)
-        .unwrap_or_else(Vector3::x);
-    let y = z.cross(&x);
-    let r = Rotation3::from_basis_unchecked(&[x, y, z]);
-    Transform::from_parts(
-        Translation3::from(*eye),
-        UnitQuaternion::from_rotation_matrix(&r),
-    )
 }
 
 impl Task<'_> {
@@ -1342,6 +1329,7 @@ fn symmetric(c: &Matrix6<f64>) -> Matrix6<f64> {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use nalgebra::{Translation3, UnitQuaternion};
 
     #[test]
     fn jaw_opening_is_the_width_across_the_jaw_plus_margin() {

@@ -36,8 +36,9 @@ mod tests;
 pub use contact::{Collision, Mover, Obstacle, Release, Support};
 pub use error::WorldError;
 pub use hand::{HandBox, HandGeometry, HandPart, SensorCone, SensorMount, SensorSpec};
+pub use perception::geometry::look_at;
 pub use spec::{ContainerSpec, ObjectSpec, SceneSpec, TableSpec};
-pub use view::{MarkOwner, VisibleMark, look_at};
+pub use view::{MarkOwner, VisibleMark};
 
 use crate::camera::{MarkTexture, random_plain_colour};
 use body::Body;

@@ -196,21 +196,3 @@ impl World {
         }
     }
 }
-
-/// A camera at `eye` looking at `target`, image y pointing down in the world (a helper for
-/// views in tests and tools).
-pub fn look_at(eye: &Vector3<f64>, target: &Vector3<f64>) -> Pose {
-    let z = (target - eye)
-        .try_normalize(1e-12)
-        .unwrap_or_else(Vector3::z);
-    let x = z
-        .cross(&Vector3::z())
-        .try_normalize(1e-9)
-        .unwrap_or_else(Vector3::x);
-    let y = z.cross(&x);
-    let r = nalgebra::Rotation3::from_basis_unchecked(&[x, y, z]);
-    Pose::from_parts(
-        Translation3::from(*eye),
-        nalgebra::UnitQuaternion::from_rotation_matrix(&r),
-    )
-}
