@@ -60,11 +60,12 @@ pub struct LoopSection {
     /// SCHED_FIFO priority (1–99); 0 leaves the default scheduler.
     pub realtime_priority: i32,
     pub lock_memory: bool,
-    /// With `wait = "spin-poll"`: the fraction of the waiting time spent busy-polling. The
-    /// wait alternates spin slices with naps of `nap_us`, so that a SCHED_FIFO loop stays
+    /// With `wait = "spin-poll"`: the fraction of the time the loop stays on its CPU. The
+    /// wait alternates busy-polling with naps of `nap_us`, so that a SCHED_FIFO loop stays
     /// under the kernel's real-time throttling limit (`kernel.sched_rt_runtime_us`, 95% by
-    /// default), which would otherwise freeze it for 50 ms every second. A trip that lands
-    /// in a nap waits at most one nap. 1.0 where throttling is disabled.
+    /// default), which would otherwise freeze it for 50 ms every second. The share counts
+    /// the time a nap really took, which is longer than asked. A trip that lands in a nap
+    /// waits for that nap to end. 1.0 where throttling is disabled.
     pub spin_fraction: f64,
     /// Length of one nap between spin slices.
     pub nap_us: f64,
@@ -78,7 +79,7 @@ impl Default for LoopSection {
             cpu: None,
             realtime_priority: 80,
             lock_memory: true,
-            spin_fraction: 0.9,
+            spin_fraction: 0.8,
             nap_us: 10.0,
         }
     }
@@ -309,9 +310,10 @@ pub struct Resolved {
     pub cpu: Option<usize>,
     pub realtime_priority: i32,
     pub lock_memory: bool,
-    /// Spin-poll wait: busy-poll slices of `spin_slice_ns` separated by naps of `nap_ns`
-    /// (`nap_ns = 0`: spin only).
-    pub spin_slice_ns: u64,
+    /// Spin-poll wait: the share of the time on the CPU (1.0: spin only) and the nap asked
+    /// for between spin stretches (0 with `spin_fraction = 1.0`); see
+    /// [`crate::hard_loop::SpinNap`].
+    pub spin_fraction: f64,
     pub nap_ns: u64,
     pub instance: String,
     pub sensor_bus: String,
@@ -504,11 +506,7 @@ impl ControllerConfig {
             realtime_priority: self.loop_.realtime_priority,
             lock_memory: self.loop_.lock_memory,
             nap_ns: if spin_fraction >= 1.0 { 0 } else { nap_ns },
-            spin_slice_ns: if spin_fraction >= 1.0 {
-                u64::MAX
-            } else {
-                (nap_ns as f64 * spin_fraction / (1.0 - spin_fraction).max(1e-9)).round() as u64
-            },
+            spin_fraction,
             instance: self.bus.instance.clone(),
             sensor_bus: self.bus.sensor_bus.clone(),
             arm_bus: self.bus.arm_bus.clone(),

@@ -552,6 +552,11 @@ impl<B: CanBus, S: SerialLink> HardLoop<B, S> {
         // on the loop runs in a cyclic section (see `rt_alloc`).
         let mut cyclic = None;
         let mut iterations = 0u32;
+        let mut spin_nap = SpinNap::new(
+            self.core.config().spin_fraction,
+            self.core.config().nap_ns,
+            clock.now_ns(),
+        );
         while !stop.load(Ordering::Relaxed) {
             iterations = iterations.saturating_add(1);
             if iterations == WARM_UP_ITERATIONS {
@@ -571,9 +576,7 @@ impl<B: CanBus, S: SerialLink> HardLoop<B, S> {
             }
             match wait {
                 WaitStrategy::SpinPoll => {
-                    let (slice, nap) =
-                        (self.core.config().spin_slice_ns, self.core.config().nap_ns);
-                    spin_nap_until(clock, deadline, slice, nap, || self.poll_sensors(clock));
+                    spin_nap.wait_until(clock, deadline, || self.poll_sensors(clock));
                 }
                 WaitStrategy::Sleep => clock.sleep_until(deadline),
             }
@@ -598,27 +601,197 @@ impl<B: CanBus, S: SerialLink> HardLoop<B, S> {
     }
 }
 
-/// Busy-polls `poll` until `deadline_ns`, napping `nap_ns` after every `slice_ns` of spinning
-/// (so the duty cycle is `slice / (slice + nap)`). Never naps past the deadline: the last
-/// stretch is spun, so the caller starts its next iteration on time.
-pub fn spin_nap_until(
-    clock: &impl Clock,
-    deadline_ns: u64,
-    slice_ns: u64,
+/// The spin-poll wait: busy-polls between iterations and naps now and then, so that a
+/// SCHED_FIFO loop keeps to `spin_fraction` of its CPU.
+///
+/// The share is kept over the time a nap *really* took, measured on the clock, and carried
+/// across iterations (an iteration's own work is time on the CPU too). A nap lasts longer
+/// than asked: on this project's VM a 10 µs nap takes 27 µs at the median (timer exits). A
+/// slice computed from the asked length would keep the CPU idle about three times longer
+/// than `spin_fraction` says, and every trip that lands in a nap waits for it to end.
+#[derive(Debug, Clone)]
+pub struct SpinNap {
+    /// Nap asked for; 0 = spin only.
     nap_ns: u64,
-    mut poll: impl FnMut(),
-) {
-    let mut slice_end = clock.now_ns().saturating_add(slice_ns);
-    loop {
-        let now = clock.now_ns();
-        if now >= deadline_ns {
-            return;
+    /// Time to spin per unit of time napped: `f / (1 − f)`.
+    spin_per_nap: f64,
+    /// When the next nap is due.
+    next_nap_ns: u64,
+    /// How long a nap really takes: a running mean of the last few, each clamped to
+    /// [`nap_ns`, `MAX_NAP_OVERSHOOT` × `nap_ns`] so that one nap that was preempted for
+    /// milliseconds neither earns a long stretch of spinning (the kernel would throttle
+    /// it) nor stops every later nap near a deadline.
+    typical_nap_ns: u64,
+}
+
+/// A nap counts as at most this many times its asked length.
+const MAX_NAP_OVERSHOOT: u64 = 10;
+
+impl SpinNap {
+    /// A wait that stays on the CPU `spin_fraction` of the time (≥ 1.0, or `nap_ns = 0`:
+    /// always), napping `nap_ns` at a time; the first nap is due one spin stretch after
+    /// `now_ns`.
+    pub fn new(spin_fraction: f64, nap_ns: u64, now_ns: u64) -> Self {
+        let spin_only = nap_ns == 0 || spin_fraction.is_nan() || spin_fraction >= 1.0;
+        let f = spin_fraction.clamp(0.0, 0.999);
+        let mut wait = Self {
+            nap_ns: if spin_only { 0 } else { nap_ns },
+            spin_per_nap: f / (1.0 - f),
+            next_nap_ns: 0,
+            typical_nap_ns: nap_ns,
+        };
+        wait.next_nap_ns = now_ns.saturating_add(wait.spin_after(nap_ns));
+        wait
+    }
+
+    fn spin_after(&self, napped_ns: u64) -> u64 {
+        (napped_ns as f64 * self.spin_per_nap) as u64
+    }
+
+    /// Busy-polls `poll` until `deadline_ns`, napping when a nap is due. Never naps within
+    /// two typical naps of the deadline: the last stretch is spun, so the caller starts its
+    /// next iteration on time.
+    pub fn wait_until(&mut self, clock: &impl Clock, deadline_ns: u64, mut poll: impl FnMut()) {
+        loop {
+            let now = clock.now_ns();
+            if now >= deadline_ns {
+                return;
+            }
+            if self.nap_ns > 0
+                && now >= self.next_nap_ns
+                && now.saturating_add(2 * self.typical_nap_ns) < deadline_ns
+            {
+                clock.sleep_until(now + self.nap_ns);
+                let woke = clock.now_ns();
+                let napped = woke
+                    .saturating_sub(now)
+                    .clamp(self.nap_ns, MAX_NAP_OVERSHOOT * self.nap_ns);
+                self.typical_nap_ns = (7 * self.typical_nap_ns + napped) / 8;
+                self.next_nap_ns = woke.saturating_add(self.spin_after(napped));
+            }
+            poll();
+            core::hint::spin_loop();
         }
-        if nap_ns > 0 && now >= slice_end && now + 2 * nap_ns < deadline_ns {
-            clock.sleep_until(now + nap_ns);
-            slice_end = clock.now_ns().saturating_add(slice_ns);
+    }
+}
+
+#[cfg(test)]
+mod spin_nap_tests {
+    use super::SpinNap;
+    use crate::clock::Clock;
+    use std::cell::Cell;
+
+    /// A clock on which reading the time costs `poll_ns` and every nap lasts `overshoot`
+    /// times what was asked, as on a VM.
+    struct SlowNapClock {
+        now: Cell<u64>,
+        poll_ns: u64,
+        overshoot: u64,
+        napped: Cell<u64>,
+        naps: Cell<u64>,
+    }
+
+    impl Clock for SlowNapClock {
+        fn now_ns(&self) -> u64 {
+            self.now.set(self.now.get() + self.poll_ns);
+            self.now.get()
         }
-        poll();
-        core::hint::spin_loop();
+        fn sleep_until(&self, deadline_ns: u64) {
+            let asked = deadline_ns.saturating_sub(self.now.get());
+            self.now.set(self.now.get() + asked * self.overshoot);
+            self.napped.set(self.napped.get() + asked * self.overshoot);
+            self.naps.set(self.naps.get() + 1);
+        }
+    }
+
+    fn clock(overshoot: u64) -> SlowNapClock {
+        SlowNapClock {
+            now: Cell::new(1_000_000),
+            poll_ns: 100,
+            overshoot,
+            napped: Cell::new(0),
+            naps: Cell::new(0),
+        }
+    }
+
+    /// Runs 1 s of 1 ms periods with 30 µs of work each; returns the share of time on the
+    /// CPU and the latest return past a deadline.
+    fn run(c: &SlowNapClock, spin_fraction: f64, nap_ns: u64) -> (f64, u64) {
+        let start = c.now.get();
+        let mut wait = SpinNap::new(spin_fraction, nap_ns, start);
+        let mut deadline = start;
+        let mut late = 0;
+        for _ in 0..1000 {
+            deadline += 1_000_000;
+            c.now.set(c.now.get() + 30_000);
+            wait.wait_until(c, deadline, || {});
+            late = late.max(c.now.get() - deadline);
+        }
+        let total = (c.now.get() - start) as f64;
+        (1.0 - c.napped.get() as f64 / total, late)
+    }
+
+    #[test]
+    fn the_share_on_the_cpu_counts_what_naps_really_took() {
+        for overshoot in [1, 3, 10] {
+            let c = clock(overshoot);
+            let (on_cpu, _) = run(&c, 0.9, 10_000);
+            assert!(
+                (on_cpu - 0.9).abs() < 0.01,
+                "naps {overshoot}x as long as asked: on the CPU {on_cpu:.3}, not 0.9"
+            );
+        }
+    }
+
+    #[test]
+    fn it_never_naps_into_the_next_deadline() {
+        let c = clock(3);
+        let (_, late) = run(&c, 0.9, 10_000);
+        assert!(late <= 200, "returned {late} ns after a deadline");
+        assert!(c.naps.get() > 1000, "it napped ({} naps)", c.naps.get());
+    }
+
+    #[test]
+    fn one_long_nap_does_not_stop_the_naps() {
+        // The first nap is preempted for 50 ms; the wait must go on napping afterwards.
+        let c = clock(1);
+        let start = c.now.get();
+        let mut wait = SpinNap::new(0.9, 10_000, start);
+        c.now.set(start + 100_000);
+        let long = std::cell::Cell::new(true);
+        struct Once<'a>(&'a SlowNapClock, &'a std::cell::Cell<bool>);
+        impl Clock for Once<'_> {
+            fn now_ns(&self) -> u64 {
+                self.0.now_ns()
+            }
+            fn sleep_until(&self, deadline_ns: u64) {
+                if self.1.replace(false) {
+                    self.0.now.set(self.0.now.get() + 50_000_000);
+                } else {
+                    self.0.sleep_until(deadline_ns);
+                }
+            }
+        }
+        let once = Once(&c, &long);
+        let mut deadline = c.now.get() + 1_000_000;
+        wait.wait_until(&once, deadline, || {});
+        let naps_after_the_long_one = c.naps.get();
+        for _ in 0..1000 {
+            deadline = c.now.get() + 1_000_000;
+            wait.wait_until(&once, deadline, || {});
+        }
+        assert!(!long.get(), "the long nap happened");
+        let naps = c.naps.get() - naps_after_the_long_one;
+        assert!(naps > 5000, "only {naps} naps in the 1 s after a long one");
+    }
+
+    #[test]
+    fn spin_only_never_naps() {
+        for (f, nap) in [(1.0, 10_000), (0.9, 0), (f64::NAN, 10_000)] {
+            let c = clock(3);
+            let (on_cpu, _) = run(&c, f, nap);
+            assert_eq!(c.naps.get(), 0, "spin_fraction {f}, nap {nap}");
+            assert_eq!(on_cpu, 1.0);
+        }
     }
 }

@@ -131,3 +131,52 @@ fn a_spec_opens_the_transport_it_names() {
         }
     });
 }
+
+#[test]
+fn the_virtual_bus_reports_when_a_frame_went_onto_the_bus() {
+    use drivers::can::{CanBus, CanFrame, CanId, VirtualCanBus};
+    use shm_schema::time::monotonic_ns;
+    with_watchdog("bus-time", || {
+        let cell = shm_schema::CellBus::open(&unique_instance("bus-time"), "bus-time").unwrap();
+        let mut tx = VirtualCanBus::open(&cell, "stamps").unwrap();
+        let mut rx = VirtualCanBus::open(&cell, "stamps").unwrap();
+        assert_eq!(rx.last_frame_bus_time_ns(), None, "nothing received yet");
+        let before = monotonic_ns();
+        tx.transmit(&CanFrame::new(CanId::Standard(0x10), &[1]).unwrap())
+            .unwrap();
+        let after = monotonic_ns();
+        std::thread::sleep(std::time::Duration::from_millis(5));
+        assert!(rx.receive().unwrap().is_some());
+        let stamp = rx.last_frame_bus_time_ns().expect("the sender's stamp");
+        assert!(
+            (before..=after).contains(&stamp),
+            "stamp {stamp} not within the transmit call [{before}, {after}]"
+        );
+
+        // A foreign writer's stamp from the future is no stamp.
+        let raw = cell
+            .publisher_at::<shm_schema::CanWireFrame>(
+                &shm_schema::catalogue::VIRTUAL_CAN_BUS,
+                Some("stamps"),
+            )
+            .unwrap();
+        raw.send_copy(shm_schema::CanWireFrame {
+            tx_ns: monotonic_ns() + 3_600_000_000_000,
+            sender: 0xF00D,
+            can_id: 0x11,
+            len: 0,
+            ..Default::default()
+        })
+        .unwrap();
+        let mut got = None;
+        for _ in 0..100 {
+            got = rx.receive().unwrap();
+            if got.is_some() {
+                break;
+            }
+            std::thread::sleep(std::time::Duration::from_millis(1));
+        }
+        assert_eq!(got.map(|f| f.id()), Some(CanId::Standard(0x11)));
+        assert_eq!(rx.last_frame_bus_time_ns(), None);
+    });
+}

@@ -4,8 +4,10 @@
 //! as a separate process between them ([`super::rig`]). For each sample it starts an
 //! approach, waits until the controller is approaching, writes a trip frame at a random moment
 //! (uniform over three loop periods), and measures the time from handing that frame to the
-//! sensor transport until the controller's QUICK_STOP frame is read from the arm bus. Both
-//! times are `CLOCK_MONOTONIC`.
+//! sensor transport until the controller's QUICK_STOP frame appears on the arm bus. Both
+//! times are `CLOCK_MONOTONIC`. "Appears" is the virtual bus's stamp of the frame, taken as
+//! the controller hands it over, so a late reader (this process) does not add its own delay;
+//! over SocketCAN, which carries no stamp here, it is the time this process reads it.
 //!
 //! The floor is the same path with no controller: an echo process, scheduled and waiting like
 //! the controller, copies each sensor frame straight to the arm bus. Measured in the same run,
@@ -46,7 +48,7 @@ pub struct AbortBenchArgs {
     /// Controller wait strategy: spin-poll or sleep.
     #[arg(long, default_value = "spin-poll")]
     pub wait: String,
-    /// Controller spin-poll share of the wait (default: the controller's, 0.9).
+    /// Controller spin-poll share of the time on the CPU (default: the controller's, 0.8).
     #[arg(long)]
     pub spin_fraction: Option<f64>,
     /// Controller nap between spin slices, µs (default: the controller's, 10).
@@ -85,6 +87,9 @@ pub struct AbortBenchReport {
     /// Samples after which the cell needed more than one Reset (e.g. an arm fault).
     #[serde(skip)]
     pub recoveries: usize,
+    /// The controller's own loop statistics at the end of the run.
+    #[serde(skip)]
+    pub loop_stats: Option<shm_schema::LoopStats>,
 }
 
 const TRIP_DISTANCE_M: f64 = 0.02;
@@ -121,7 +126,7 @@ pub fn run(args: &AbortBenchArgs) -> anyhow::Result<()> {
         println!("{}", serde_json::to_string(&report)?);
         return Ok(());
     }
-    println!("sensor-abort latency: trip frame written → QUICK_STOP read on the arm bus");
+    println!("sensor-abort latency: trip frame written → QUICK_STOP on the arm bus");
     println!("transport   {}", report.transport);
     println!(
         "loop        {:.1} Hz (controller's own count)",
@@ -135,6 +140,15 @@ pub fn run(args: &AbortBenchArgs) -> anyhow::Result<()> {
         "latency     p50 {:.1} µs   p99 {:.1} µs   p99.9 {:.1} µs   max {:.1} µs",
         report.p50_us, report.p99_us, report.p999_us, report.max_us
     );
+    if let Some(st) = report.loop_stats {
+        println!(
+            "controller  {} overruns in {} iterations, max start jitter {:.1} µs, worst iteration {:.1} µs",
+            st.overruns,
+            st.iterations,
+            st.max_jitter_ns as f64 / 1e3,
+            st.worst_iteration_ns as f64 / 1e3
+        );
+    }
     if let Some(f) = report.floor {
         println!(
             "floor       p50 {:.1} µs   p99 {:.1} µs   p99.9 {:.1} µs   max {:.1} µs  ({} echoes, no controller)",
@@ -285,6 +299,7 @@ pub fn measure(args: &AbortBenchArgs) -> anyhow::Result<AbortBenchReport> {
         failures,
         spurious_aborts,
         recoveries,
+        loop_stats: rig.latest.map(|s| s.stats),
     })
 }
 
@@ -352,7 +367,10 @@ fn measure_floor(
             if let Some(f) = arm.receive()?
                 && f.id() == echo_id
             {
-                samples.push(monotonic_ns() - t0);
+                // Timed like the abort path: when the echo went onto the arm bus.
+                let read_ns = monotonic_ns();
+                let on_bus_ns = arm.last_frame_bus_time_ns().unwrap_or(read_ns).min(read_ns);
+                samples.push(on_bus_ns.saturating_sub(t0));
                 break;
             }
             if monotonic_ns() > deadline {
@@ -425,8 +443,9 @@ pub fn echo_peer(args: &EchoPeerArgs) -> anyhow::Result<()> {
         other => bail!("--wait {other:?}: expected spin-poll or sleep"),
     };
     let cfg = file.resolve()?;
-    let (slice, nap) = (cfg.spin_slice_ns, cfg.nap_ns);
     let clock = crate::clock::MonotonicClock;
+    let mut spin_nap =
+        crate::hard_loop::SpinNap::new(cfg.spin_fraction, cfg.nap_ns, monotonic_ns());
     // Ends when the parent kills it (SIGTERM's default action).
     let mut result = Ok(());
     while result.is_ok() {
@@ -443,7 +462,7 @@ pub fn echo_peer(args: &EchoPeerArgs) -> anyhow::Result<()> {
             crate::clock::Clock::sleep_until(&clock, deadline);
             continue;
         }
-        crate::hard_loop::spin_nap_until(&clock, deadline, slice, nap, || {
+        spin_nap.wait_until(&clock, deadline, || {
             if result.is_ok() {
                 result = echo_once(
                     &mut from_can,

@@ -27,7 +27,8 @@ use std::rc::Rc;
 pub const SENSOR_PERIOD_NS: u64 = 1_000_000;
 const HEARTBEAT_PERIOD_NS: u64 = 20_000_000;
 
-/// A CAN endpoint that notes when a QUICK_STOP frame passes through `receive`.
+/// A CAN endpoint that notes when a QUICK_STOP frame passing through `receive` went onto the
+/// bus: the transport's stamp where it has one (the virtual bus), else the time it is read.
 pub struct StopTap<B> {
     inner: B,
     stop_id: CanId,
@@ -43,7 +44,9 @@ impl<B: CanBus> CanBus for StopTap<B> {
         if let Some(f) = &frame
             && f.id() == self.stop_id
         {
-            self.last_stop_ns.set(monotonic_ns());
+            let read_ns = monotonic_ns();
+            let on_bus_ns = self.inner.last_frame_bus_time_ns().unwrap_or(read_ns);
+            self.last_stop_ns.set(on_bus_ns.min(read_ns));
         }
         Ok(frame)
     }
@@ -268,7 +271,8 @@ impl Rig {
         }
     }
 
-    /// When the arm last read a QUICK_STOP frame (`CLOCK_MONOTONIC` ns; 0 = never).
+    /// When the last QUICK_STOP frame the arm read went onto the arm bus (`CLOCK_MONOTONIC`
+    /// ns; 0 = never).
     pub fn last_stop_ns(&self) -> u64 {
         self.last_stop_ns.get()
     }

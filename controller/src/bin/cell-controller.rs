@@ -198,11 +198,12 @@ fn main() -> anyhow::Result<()> {
         let spin = if cfg.nap_ns == 0 {
             1.0
         } else {
-            cfg.spin_slice_ns as f64 / (cfg.spin_slice_ns + cfg.nap_ns) as f64
+            cfg.spin_fraction
         };
         if spin >= share {
             tracing::warn!(
-                "spin fraction {spin:.2} ≥ the kernel's RT share {share:.2}: the kernel will                  throttle the loop (lower loop.spin_fraction or set kernel.sched_rt_runtime_us=-1)"
+                "spin fraction {spin:.2} ≥ the kernel's RT share {share:.2}: the kernel will \
+                 throttle the loop (lower loop.spin_fraction or set kernel.sched_rt_runtime_us=-1)"
             );
         }
     }

@@ -196,6 +196,13 @@ impl CanBus for AnyCanBus {
             Self::SocketCan(bus) => bus.malformed_frames(),
         }
     }
+
+    fn last_frame_bus_time_ns(&self) -> Option<u64> {
+        match self {
+            Self::Virtual(bus) => bus.last_frame_bus_time_ns(),
+            Self::SocketCan(bus) => bus.last_frame_bus_time_ns(),
+        }
+    }
 }
 
 #[cfg(test)]

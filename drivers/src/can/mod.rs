@@ -37,4 +37,12 @@ pub trait CanBus {
     fn malformed_frames(&self) -> u64 {
         0
     }
+    /// When the frame last returned by [`receive`](Self::receive) went onto the bus
+    /// (`CLOCK_MONOTONIC` ns), where the transport records it: the virtual bus carries the
+    /// sender's stamp. `None` where it does not (SocketCAN here): take the time it was read.
+    /// Benchmarks use it to time when a frame *appeared* on the bus, not when a reader that
+    /// may itself be late got to it.
+    fn last_frame_bus_time_ns(&self) -> Option<u64> {
+        None
+    }
 }

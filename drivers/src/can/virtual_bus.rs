@@ -77,6 +77,8 @@ pub struct VirtualCanBus {
     subscriber: Subscriber<ipc::Service, CanWireFrame, ()>,
     sender: u64,
     malformed: u64,
+    /// The sender's stamp of the frame `receive` returned last (0: none yet).
+    last_tx_ns: u64,
     name: heapless::String<MAX_BUS_NAME_LEN>,
 }
 
@@ -112,6 +114,7 @@ impl VirtualCanBus {
             subscriber,
             sender,
             malformed: 0,
+            last_tx_ns: 0,
             name,
         })
     }
@@ -189,7 +192,10 @@ impl CanBus for VirtualCanBus {
                 continue;
             }
             match decode_wire(&wire) {
-                Some(frame) => return Ok(Some(frame)),
+                Some(frame) => {
+                    self.last_tx_ns = wire.tx_ns;
+                    return Ok(Some(frame));
+                }
                 None => self.malformed = self.malformed.saturating_add(1),
             }
         }
@@ -197,6 +203,14 @@ impl CanBus for VirtualCanBus {
 
     fn malformed_frames(&self) -> u64 {
         self.malformed
+    }
+
+    /// The sender's `tx_ns`, taken just before it handed the frame to shared memory. A
+    /// foreign writer may put anything there: a zero stamp, or one later than now, is no
+    /// stamp (`None`).
+    fn last_frame_bus_time_ns(&self) -> Option<u64> {
+        let t = self.last_tx_ns;
+        (t != 0 && t <= shm_schema::time::monotonic_ns()).then_some(t)
     }
 }
 
