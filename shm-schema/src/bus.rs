@@ -74,6 +74,15 @@ impl Debug for CellBus {
     }
 }
 
+/// The error of a port that could not be created on `service`, for `map_err`.
+fn port_error<E: Debug>(service: String, port: &'static str) -> impl FnOnce(E) -> BusError {
+    move |e| BusError::Port {
+        service,
+        port,
+        detail: format!("{e:?}"),
+    }
+}
+
 impl CellBus {
     /// Opens a node named `node_name` in cell `instance`, after removing the shared memory of
     /// processes that died without cleaning up. Signal handling is left to the caller.
@@ -195,11 +204,7 @@ impl CellBus {
             .publisher_builder()
             .initial_max_slice_len(max_bytes)
             .create()
-            .map_err(|e| BusError::Port {
-                service: full,
-                port: "publisher",
-                detail: format!("{e:?}"),
-            })
+            .map_err(port_error(full, "publisher"))
     }
 
     /// A subscriber of camera frames.
@@ -210,11 +215,7 @@ impl CellBus {
         factory
             .subscriber_builder()
             .create()
-            .map_err(|e| BusError::Port {
-                service: full,
-                port: "subscriber",
-                detail: format!("{e:?}"),
-            })
+            .map_err(port_error(full, "subscriber"))
     }
 
     /// Reads the fingerprint attribute of an existing service, for the error message.
@@ -255,11 +256,7 @@ impl CellBus {
         factory
             .publisher_builder()
             .create()
-            .map_err(|e| BusError::Port {
-                service: full,
-                port: "publisher",
-                detail: format!("{e:?}"),
-            })
+            .map_err(port_error(full, "publisher"))
     }
 
     /// A subscriber on a catalogue service.
@@ -280,11 +277,7 @@ impl CellBus {
         factory
             .subscriber_builder()
             .create()
-            .map_err(|e| BusError::Port {
-                service: full,
-                port: "subscriber",
-                detail: format!("{e:?}"),
-            })
+            .map_err(port_error(full, "subscriber"))
     }
 
     fn event(
@@ -330,11 +323,7 @@ impl CellBus {
         factory
             .notifier_builder()
             .create()
-            .map_err(|e| BusError::Port {
-                service: full,
-                port: "notifier",
-                detail: format!("{e:?}"),
-            })
+            .map_err(port_error(full, "notifier"))
     }
 
     /// A listener on an event service.
@@ -343,11 +332,7 @@ impl CellBus {
         factory
             .listener_builder()
             .create()
-            .map_err(|e| BusError::Port {
-                service: full,
-                port: "listener",
-                detail: format!("{e:?}"),
-            })
+            .map_err(port_error(full, "listener"))
     }
 }
 
