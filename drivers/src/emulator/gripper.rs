@@ -40,6 +40,7 @@
 //! them), while the Modbus framing (t3.5 silences) keeps wall time.
 
 use super::EmulatorError;
+use super::tx_fifo::TxFifo;
 use crate::protocol::gripper::{
     Activation, BLOCK_LEN, COMMAND_BASE, CURRENT_A_PER_COUNT, CommandRegisters, DEFAULT_BAUD,
     DEFAULT_UNIT, GripperFault, GripperSpec, ObjectStatus, R_ACT, R_GTO, STATUS_BASE,
@@ -114,8 +115,7 @@ pub struct GripperEmulator<L: SerialLink> {
     link: L,
     config: GripperEmulatorConfig,
     decoder: RequestDecoder,
-    fifo: [u8; TX_FIFO_LEN],
-    fifo_len: usize,
+    fifo: TxFifo<TX_FIFO_LEN>,
     command: CommandRegisters,
     activation: Activation,
     activation_done_ns: u64,
@@ -161,8 +161,7 @@ impl<L: SerialLink> GripperEmulator<L> {
             link,
             config,
             decoder: RequestDecoder::new(config.baud),
-            fifo: [0; TX_FIFO_LEN],
-            fifo_len: 0,
+            fifo: TxFifo::new(),
             command: CommandRegisters::default(),
             activation: Activation::Reset,
             activation_done_ns: 0,
@@ -247,10 +246,7 @@ impl<L: SerialLink> GripperEmulator<L> {
     /// Fault: queues garbage to go out before the next response; returns how many bytes
     /// fitted in the FIFO.
     pub fn inject_garbage(&mut self, bytes: &[u8]) -> usize {
-        let n = bytes.len().min(TX_FIFO_LEN - self.fifo_len);
-        self.fifo[self.fifo_len..self.fifo_len + n].copy_from_slice(&bytes[..n]);
-        self.fifo_len += n;
-        n
+        self.fifo.push_some(bytes)
     }
 
     /// The jaw opening now, m.
@@ -317,7 +313,7 @@ impl<L: SerialLink> GripperEmulator<L> {
 
     /// Bytes waiting in the FIFO.
     pub fn pending_bytes(&self) -> usize {
-        self.fifo_len
+        self.fifo.len()
     }
 
     /// The transport.
@@ -444,8 +440,7 @@ impl<L: SerialLink> GripperEmulator<L> {
                 *last ^= 0xFF;
             }
         }
-        if adu.len() <= TX_FIFO_LEN - self.fifo_len {
-            self.inject_garbage(adu.as_bytes());
+        if self.fifo.push_whole(adu.as_bytes()) {
             self.stats.responses += 1;
         } else {
             self.stats.overflowed += 1;
@@ -569,22 +564,7 @@ impl<L: SerialLink> GripperEmulator<L> {
     }
 
     fn flush(&mut self) -> Result<(), EmulatorError> {
-        while self.fifo_len > 0 {
-            let n = self
-                .link
-                .write(&self.fifo[..self.fifo_len])
-                .map_err(|source| EmulatorError::Serial {
-                    device: DEVICE,
-                    source,
-                })?;
-            if n == 0 {
-                break;
-            }
-            let n = n.min(self.fifo_len);
-            self.fifo.copy_within(n..self.fifo_len, 0);
-            self.fifo_len -= n;
-        }
-        Ok(())
+        self.fifo.flush(&mut self.link, DEVICE)
     }
 }
 

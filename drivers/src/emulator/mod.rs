@@ -20,6 +20,8 @@ pub mod gripper;
 mod motion;
 pub mod proximity_can;
 pub mod proximity_serial;
+mod sensor_core;
+mod tx_fifo;
 
 pub use arm::{ArmConfig, ArmEmulator, QuickStopRecord};
 pub use proximity_can::{ProximityCanConfig, ProximityCanNode};

@@ -6,9 +6,10 @@
 //! not read the bus (the real node has no commands), so on the virtual bus its receive queue
 //! just overwrites itself.
 
-use super::{DistanceSource, EmulatorError, FixedDistance, Schedule};
+use super::sensor_core::SensorCore;
+use super::{DistanceSource, EmulatorError, FixedDistance};
 use crate::can::{CanBus, CanFrame};
-use crate::protocol::proximity::{ProximityReading, SensorStatus};
+use crate::protocol::proximity::SensorStatus;
 use crate::protocol::proximity_can::ProximityCanLayout;
 
 const DEVICE: &str = "proximity sensor (CAN)";
@@ -40,12 +41,7 @@ impl Default for ProximityCanConfig {
 pub struct ProximityCanNode<B: CanBus, D: DistanceSource = FixedDistance> {
     bus: B,
     config: ProximityCanConfig,
-    distance: D,
-    schedule: Schedule,
-    seq: u8,
-    silent: bool,
-    forced_status: Option<SensorStatus>,
-    corrupt_remaining: u32,
+    core: SensorCore<D>,
     frames_sent: u64,
 }
 
@@ -58,7 +54,7 @@ impl<B: CanBus> ProximityCanNode<B, FixedDistance> {
 
     /// Sets the distance reported from the next frame on; `f32::INFINITY` = nothing in range.
     pub fn set_distance(&mut self, distance_m: f32) {
-        self.distance.0 = distance_m;
+        self.core.distance.0 = distance_m;
     }
 }
 
@@ -86,43 +82,25 @@ impl<B: CanBus, D: DistanceSource> ProximityCanNode<B, D> {
         Ok(Self {
             bus,
             config,
-            distance,
-            schedule: Schedule::new(config.period_ns),
-            seq: 0,
-            silent: false,
-            forced_status: None,
-            corrupt_remaining: 0,
+            core: SensorCore::new(config.sensor, config.period_ns, distance),
             frames_sent: 0,
         })
     }
 
     /// Sends the frame that is due at `now_ns`, if any. Returns whether one was sent.
     pub fn step(&mut self, now_ns: u64) -> Result<bool, EmulatorError> {
-        if !self.schedule.due(now_ns) || self.silent {
+        let Some(due) = self.core.due(now_ns) else {
             return Ok(false);
-        }
-        let distance_m = self.distance.distance_m(now_ns);
-        let status = self.forced_status.unwrap_or(if distance_m.is_finite() {
-            SensorStatus::Ok
-        } else {
-            SensorStatus::NoTarget
-        });
-        let reading = ProximityReading {
-            sensor: self.config.sensor,
-            distance_m,
-            status,
-            seq: self.seq,
         };
-        let mut frame = self
-            .config
-            .layout
-            .encode(&reading)
-            .map_err(|e| EmulatorError::Encode {
-                device: DEVICE,
-                detail: e.to_string(),
-            })?;
-        if self.corrupt_remaining > 0 {
-            self.corrupt_remaining -= 1;
+        let mut frame =
+            self.config
+                .layout
+                .encode(&due.reading)
+                .map_err(|e| EmulatorError::Encode {
+                    device: DEVICE,
+                    detail: e.to_string(),
+                })?;
+        if due.corrupt {
             frame = corrupt(&frame);
         }
         self.bus
@@ -131,7 +109,6 @@ impl<B: CanBus, D: DistanceSource> ProximityCanNode<B, D> {
                 device: DEVICE,
                 source,
             })?;
-        self.seq = self.seq.wrapping_add(1);
         self.frames_sent += 1;
         Ok(true)
     }
@@ -139,18 +116,18 @@ impl<B: CanBus, D: DistanceSource> ProximityCanNode<B, D> {
     /// Fault: stop sending (`true`) or resume (`false`). The sample counter keeps counting
     /// only the frames actually sent.
     pub fn set_silent(&mut self, silent: bool) {
-        self.silent = silent;
+        self.core.silent = silent;
     }
 
     /// Fault: report this status (e.g. [`SensorStatus::Fault`]) instead of the one the
     /// distance implies; `None` returns to normal.
     pub fn force_status(&mut self, status: Option<SensorStatus>) {
-        self.forced_status = status;
+        self.core.forced_status = status;
     }
 
     /// Fault: the next `frames` frames go out with a flipped distance bit, so their CRC fails.
     pub fn corrupt_next(&mut self, frames: u32) {
-        self.corrupt_remaining = frames;
+        self.core.corrupt_remaining = frames;
     }
 
     /// Frames sent so far (corrupt ones included).
@@ -165,7 +142,7 @@ impl<B: CanBus, D: DistanceSource> ProximityCanNode<B, D> {
 
     /// The distance source, e.g. to change a closure's state.
     pub fn distance_source_mut(&mut self) -> &mut D {
-        &mut self.distance
+        &mut self.core.distance
     }
 
     /// The transport, e.g. to read its counters.

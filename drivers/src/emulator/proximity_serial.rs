@@ -7,8 +7,10 @@
 //! sent in part. Garbage bytes can be queued between frames to exercise the host's
 //! resynchronisation.
 
-use super::{DistanceSource, EmulatorError, FixedDistance, Schedule};
-use crate::protocol::proximity::{ProximityReading, SensorStatus};
+use super::sensor_core::SensorCore;
+use super::tx_fifo::TxFifo;
+use super::{DistanceSource, EmulatorError, FixedDistance};
+use crate::protocol::proximity::SensorStatus;
 use crate::protocol::proximity_serial::{FRAME_LEN, encode};
 use crate::serial::SerialLink;
 
@@ -40,14 +42,8 @@ impl Default for ProximitySerialConfig {
 pub struct ProximitySerialNode<L: SerialLink, D: DistanceSource = FixedDistance> {
     link: L,
     config: ProximitySerialConfig,
-    distance: D,
-    schedule: Schedule,
-    seq: u8,
-    silent: bool,
-    forced_status: Option<SensorStatus>,
-    corrupt_remaining: u32,
-    fifo: [u8; TX_FIFO_LEN],
-    fifo_len: usize,
+    core: SensorCore<D>,
+    fifo: TxFifo<TX_FIFO_LEN>,
     frames_queued: u64,
     frames_dropped: u64,
 }
@@ -61,7 +57,7 @@ impl<L: SerialLink> ProximitySerialNode<L, FixedDistance> {
 
     /// Sets the distance reported from the next frame on; `f32::INFINITY` = nothing in range.
     pub fn set_distance(&mut self, distance_m: f32) {
-        self.distance.0 = distance_m;
+        self.core.distance.0 = distance_m;
     }
 }
 
@@ -81,14 +77,8 @@ impl<L: SerialLink, D: DistanceSource> ProximitySerialNode<L, D> {
         Ok(Self {
             link,
             config,
-            distance,
-            schedule: Schedule::new(config.period_ns),
-            seq: 0,
-            silent: false,
-            forced_status: None,
-            corrupt_remaining: 0,
-            fifo: [0; TX_FIFO_LEN],
-            fifo_len: 0,
+            core: SensorCore::new(config.sensor, config.period_ns, distance),
+            fifo: TxFifo::new(),
             frames_queued: 0,
             frames_dropped: 0,
         })
@@ -98,25 +88,12 @@ impl<L: SerialLink, D: DistanceSource> ProximitySerialNode<L, D> {
     /// Returns whether a frame was queued.
     pub fn step(&mut self, now_ns: u64) -> Result<bool, EmulatorError> {
         let mut queued = false;
-        if self.schedule.due(now_ns) && !self.silent {
-            let distance_m = self.distance.distance_m(now_ns);
-            let status = self.forced_status.unwrap_or(if distance_m.is_finite() {
-                SensorStatus::Ok
-            } else {
-                SensorStatus::NoTarget
-            });
-            let mut frame = encode(&ProximityReading {
-                sensor: self.config.sensor,
-                distance_m,
-                status,
-                seq: self.seq,
-            });
-            self.seq = self.seq.wrapping_add(1);
-            if self.corrupt_remaining > 0 {
-                self.corrupt_remaining -= 1;
+        if let Some(due) = self.core.due(now_ns) {
+            let mut frame = encode(&due.reading);
+            if due.corrupt {
                 frame[FRAME_LEN - 1] ^= 0xFF;
             }
-            if self.enqueue(&frame) {
+            if self.fifo.push_whole(&frame) {
                 self.frames_queued += 1;
                 queued = true;
             } else {
@@ -130,25 +107,22 @@ impl<L: SerialLink, D: DistanceSource> ProximitySerialNode<L, D> {
     /// Fault: queues `bytes` of garbage to go out before the next frame. Returns how many
     /// fitted in the FIFO.
     pub fn inject_garbage(&mut self, bytes: &[u8]) -> usize {
-        let n = bytes.len().min(TX_FIFO_LEN - self.fifo_len);
-        self.fifo[self.fifo_len..self.fifo_len + n].copy_from_slice(&bytes[..n]);
-        self.fifo_len += n;
-        n
+        self.fifo.push_some(bytes)
     }
 
     /// Fault: stop sending (`true`) or resume (`false`).
     pub fn set_silent(&mut self, silent: bool) {
-        self.silent = silent;
+        self.core.silent = silent;
     }
 
     /// Fault: report this status instead of the one the distance implies; `None` = normal.
     pub fn force_status(&mut self, status: Option<SensorStatus>) {
-        self.forced_status = status;
+        self.core.forced_status = status;
     }
 
     /// Fault: the next `frames` frames go out with a wrong CRC.
     pub fn corrupt_next(&mut self, frames: u32) {
-        self.corrupt_remaining = frames;
+        self.core.corrupt_remaining = frames;
     }
 
     /// Frames queued for sending so far (corrupt ones included).
@@ -163,12 +137,17 @@ impl<L: SerialLink, D: DistanceSource> ProximitySerialNode<L, D> {
 
     /// Bytes waiting in the FIFO.
     pub fn pending_bytes(&self) -> usize {
-        self.fifo_len
+        self.fifo.len()
+    }
+
+    /// The configuration.
+    pub fn config(&self) -> &ProximitySerialConfig {
+        &self.config
     }
 
     /// The distance source, e.g. to change a closure's state.
     pub fn distance_source_mut(&mut self) -> &mut D {
-        &mut self.distance
+        &mut self.core.distance
     }
 
     /// The transport.
@@ -181,29 +160,7 @@ impl<L: SerialLink, D: DistanceSource> ProximitySerialNode<L, D> {
         self.link
     }
 
-    fn enqueue(&mut self, bytes: &[u8]) -> bool {
-        if TX_FIFO_LEN - self.fifo_len < bytes.len() {
-            return false;
-        }
-        self.inject_garbage(bytes) == bytes.len()
-    }
-
     fn flush(&mut self) -> Result<(), EmulatorError> {
-        while self.fifo_len > 0 {
-            let n = self
-                .link
-                .write(&self.fifo[..self.fifo_len])
-                .map_err(|source| EmulatorError::Serial {
-                    device: DEVICE,
-                    source,
-                })?;
-            if n == 0 {
-                break;
-            }
-            let n = n.min(self.fifo_len);
-            self.fifo.copy_within(n..self.fifo_len, 0);
-            self.fifo_len -= n;
-        }
-        Ok(())
+        self.fifo.flush(&mut self.link, DEVICE)
     }
 }
