@@ -211,6 +211,7 @@ impl Rig {
         ])
         .args(["--rate-hz", &options.rate_hz.to_string()])
         .args(["--arm-bus", &options.arm_bus])
+        .args(&options.controller_args)
         .stdin(Stdio::null())
         .stdout(Stdio::null())
         .stderr(if options.quiet {
