@@ -51,6 +51,10 @@ pub fn apply(priority: i32, lock_memory: bool, cpu: Option<usize>) -> RealtimeRe
     };
     let affinity = match cpu {
         None => Ok(None),
+        Some(cpu) if cpu >= libc::CPU_SETSIZE as usize => Err(format!(
+            "cpu {cpu} is beyond the {} CPUs an affinity mask can name",
+            libc::CPU_SETSIZE
+        )),
         Some(cpu) => {
             // SAFETY: cpu_set_t is plain data; CPU_SET indexes within its fixed size (cpu was
             // bounded by the configuration check).
@@ -72,6 +76,34 @@ pub fn apply(priority: i32, lock_memory: bool, cpu: Option<usize>) -> RealtimeRe
     }
 }
 
+/// Keeps the calling thread off `cpu`: its affinity becomes every CPU it may use now but
+/// that one. Fails when that leaves none (or `cpu` is beyond an affinity mask).
+pub fn avoid_cpu(cpu: usize) -> anyhow::Result<()> {
+    if cpu >= libc::CPU_SETSIZE as usize {
+        anyhow::bail!(
+            "cpu {cpu} is beyond the {} CPUs an affinity mask can name",
+            libc::CPU_SETSIZE
+        );
+    }
+    // SAFETY: cpu_set_t is plain data; sched_getaffinity/sched_setaffinity get its exact size;
+    // CPU_CLR/CPU_COUNT index within it (cpu checked above).
+    unsafe {
+        let mut set: libc::cpu_set_t = core::mem::zeroed();
+        let size = core::mem::size_of::<libc::cpu_set_t>();
+        if libc::sched_getaffinity(0, size, &mut set) != 0 {
+            anyhow::bail!("sched_getaffinity: {}", errno_text());
+        }
+        libc::CPU_CLR(cpu, &mut set);
+        if libc::CPU_COUNT(&set) == 0 {
+            anyhow::bail!("no CPU is left for this process besides cpu {cpu}");
+        }
+        if libc::sched_setaffinity(0, size, &set) != 0 {
+            anyhow::bail!("sched_setaffinity (all but cpu {cpu}): {}", errno_text());
+        }
+    }
+    Ok(())
+}
+
 /// The kernel's real-time throttling share (`sched_rt_runtime_us / sched_rt_period_us`), or
 /// `None` when throttling is off or unreadable.
 pub fn rt_throttling_share() -> Option<f64> {
@@ -82,4 +114,36 @@ pub fn rt_throttling_share() -> Option<f64> {
         return None;
     }
     Some(runtime / period)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn cpus_beyond_an_affinity_mask_are_refused_not_a_panic() {
+        let report = apply(0, false, Some(1 << 20));
+        assert!(report.affinity.unwrap_err().contains("beyond"));
+        assert!(avoid_cpu(usize::MAX).is_err());
+    }
+
+    #[test]
+    fn a_thread_that_avoids_a_cpu_keeps_off_it() {
+        std::thread::spawn(|| {
+            // SAFETY: plain syscall.
+            let cpus = unsafe { libc::sysconf(libc::_SC_NPROCESSORS_ONLN) };
+            if cpus < 2 {
+                assert!(avoid_cpu(0).is_err(), "one CPU: nothing left");
+                return;
+            }
+            avoid_cpu(0).unwrap();
+            for _ in 0..100 {
+                std::thread::yield_now();
+                // SAFETY: plain syscall.
+                assert_ne!(unsafe { libc::sched_getcpu() }, 0);
+            }
+        })
+        .join()
+        .unwrap();
+    }
 }

@@ -57,6 +57,10 @@ pub struct AbortBenchArgs {
     /// Controller SCHED_FIFO priority (default: the controller's, 80; 0 = none).
     #[arg(long)]
     pub realtime_priority: Option<i32>,
+    /// Pin the controller's loop (and the echo peer) to this CPU, and this process to the
+    /// others, so the two never compete for one CPU.
+    #[arg(long)]
+    pub cpu: Option<usize>,
     #[arg(long, default_value_t = 1)]
     pub seed: u64,
     /// Print one JSON object instead of the table.
@@ -106,6 +110,9 @@ fn controller_flags(args: &AbortBenchArgs) -> Vec<String> {
     }
     if let Some(v) = args.realtime_priority {
         flags.extend(["--realtime-priority".to_owned(), v.to_string()]);
+    }
+    if let Some(v) = args.cpu {
+        flags.extend(["--cpu".to_owned(), v.to_string()]);
     }
     flags
 }
@@ -170,6 +177,9 @@ pub fn measure(args: &AbortBenchArgs) -> anyhow::Result<AbortBenchReport> {
     let mut rng = rand::rngs::StdRng::seed_from_u64(args.seed);
     // The emulated devices run like hardware would: ahead of ordinary processes.
     let rt = crate::rt::apply(70, false, None);
+    if let Some(cpu) = args.cpu {
+        crate::rt::avoid_cpu(cpu).context("keeping the benchmark off the controller's CPU")?;
+    }
     if let (Err(e), false) = (&rt.fifo, args.json) {
         eprintln!(
             "warning: the emulated sensor and arm run without SCHED_FIFO ({e}); expect noisier figures"
@@ -218,6 +228,7 @@ pub fn measure(args: &AbortBenchArgs) -> anyhow::Result<AbortBenchReport> {
         let mut target = state.measured_tcp;
         target.translation_m[2] += direction * 0.05;
         direction = -direction;
+        let requested_ns = monotonic_ns();
         let id = rig.request(MotionKind::Approach, target, 0.01, 1, TRIP_DISTANCE_M)?;
         let started = rig.wait_for(1_000_000_000, "the approach to start", |s| {
             (s.active_request_id == id
@@ -264,7 +275,15 @@ pub fn measure(args: &AbortBenchArgs) -> anyhow::Result<AbortBenchReport> {
                     break;
                 }
                 if monotonic_ns() > deadline {
-                    failures += 1;
+                    // A stop sent after the request but before the trip: the controller
+                    // aborted on its own first (this process stalled and the sensor fell
+                    // silent) — spurious, not a trip that went unanswered.
+                    let stop = rig.last_stop_ns();
+                    if stop > requested_ns && stop < t0 {
+                        spurious_aborts += 1;
+                    } else {
+                        failures += 1;
+                    }
                     break;
                 }
                 rig.step()?;
@@ -341,6 +360,8 @@ fn measure_floor(
     let start = monotonic_ns();
     'ready: loop {
         sensor.send(FAR_M, 0)?;
+        // Slept, not spun: the peer starts with this process's policy and CPUs (SCHED_FIFO
+        // 70, and with --cpu not yet on its own CPU), so a spin here would starve it.
         let until = monotonic_ns() + 2_000_000;
         while monotonic_ns() < until {
             if let Some(f) = arm.receive()?
@@ -348,6 +369,7 @@ fn measure_floor(
             {
                 break 'ready;
             }
+            std::thread::sleep(std::time::Duration::from_micros(100));
         }
         if monotonic_ns() - start > 10_000_000_000 {
             bail!("the echo peer did not answer within 10 s");
@@ -406,6 +428,8 @@ pub struct EchoPeerArgs {
     pub nap_us: Option<f64>,
     #[arg(long, default_value_t = 80)]
     pub realtime_priority: i32,
+    #[arg(long)]
+    pub cpu: Option<usize>,
 }
 
 /// Copies every sensor frame to the arm bus as id 0x7F0, as fast as it can, until killed.
@@ -428,7 +452,7 @@ pub fn echo_peer(args: &EchoPeerArgs) -> anyhow::Result<()> {
     let mut buf = [0u8; 64];
     // Scheduled and waiting exactly like the controller's default loop, so the floor differs
     // from the abort path only by the controller's own work.
-    let _ = crate::rt::apply(args.realtime_priority, false, None);
+    let _ = crate::rt::apply(args.realtime_priority, false, args.cpu);
     let mut file = crate::config::ControllerConfig::default();
     file.loop_.rate_hz = args.rate_hz;
     if let Some(v) = args.spin_fraction {

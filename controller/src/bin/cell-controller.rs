@@ -56,6 +56,9 @@ struct Args {
     /// Override loop.realtime_priority (0 = no SCHED_FIFO).
     #[arg(long)]
     realtime_priority: Option<i32>,
+    /// Override loop.cpu: pin the loop thread to this CPU.
+    #[arg(long)]
+    cpu: Option<usize>,
     /// Override gripper.serial_port: drive the Modbus RTU gripper on this serial port
     /// ("" = no gripper).
     #[arg(long, value_name = "PATH")]
@@ -128,6 +131,9 @@ fn main() -> anyhow::Result<()> {
     }
     if let Some(v) = args.realtime_priority {
         file.loop_.realtime_priority = v;
+    }
+    if let Some(v) = args.cpu {
+        file.loop_.cpu = Some(v);
     }
     if let Some(v) = args.gripper_serial {
         file.gripper.serial_port = v;
