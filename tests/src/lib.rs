@@ -925,6 +925,46 @@ impl<S: SensorEmulator, A: CanBus> Rig<S, A> {
             .expect("abort present after wait")
     }
 
+    /// Trips sensor `sensor` (reads `near_m`) during approach `id` and checks the abort
+    /// path: a proximity abort of that sensor and distance, the quick-stop handed to the arm
+    /// bus in the iteration that saw the trip, and a proximity quick-stop at the arm.
+    /// Returns the abort, when the trip began and where the quick-stop is in the arm's log
+    /// since then.
+    pub fn trip_and_expect_abort(
+        &mut self,
+        sensor: usize,
+        near_m: f32,
+        id: u64,
+    ) -> (AbortEvent, u64, usize) {
+        let tripped_ns = monotonic_ns();
+        self.sensors[sensor].set_distance(near_m);
+        let abort = self.wait_abort("the trip to abort the approach", |a| a.request_id == id);
+        assert_eq!(
+            AbortCause::from_raw(abort.cause),
+            Some(AbortCause::Proximity),
+            "{abort:?}"
+        );
+        assert_eq!(abort.sensor as usize, sensor, "{abort:?}");
+        assert!(
+            (abort.distance_m - f64::from(near_m)).abs() < 1e-3,
+            "{abort:?}"
+        );
+        assert!(
+            abort.stop_sent_ns != 0 && abort.stop_sent_ns >= abort.detected_ns,
+            "the quick-stop was not handed to the arm bus in the iteration that noticed the \
+             abort: {abort:?}"
+        );
+        self.wait_until("the quick-stop at the arm", |r| {
+            first_quick_stop(r.arm_log_since(tripped_ns)).is_some()
+        });
+        let (at, reason) = first_quick_stop(self.arm_log_since(tripped_ns)).expect("quick-stop");
+        assert_eq!(
+            reason,
+            drivers::protocol::arm_can::StopReason::ProximityTrip as u8
+        );
+        (abort, tripped_ns, at)
+    }
+
     /// Pumps until the controller has published `n` more states (iterations went by).
     pub fn wait_iterations(&mut self, n: u64) {
         let from = self.latest.map(|s| s.stamp.seq).unwrap_or(0);

@@ -496,22 +496,7 @@ fn garbage_on_the_serial_sensor_line_is_counted_and_survived() {
         rig.describe()
     );
     // ... and a real trip still aborts it.
-    let tripped_ns = monotonic_ns();
-    rig.sensors[0].set_distance(NEAR_M);
-    let abort = rig.wait_abort("the trip to abort the approach", |a| a.request_id == id);
-    assert_eq!(
-        AbortCause::from_raw(abort.cause),
-        Some(AbortCause::Proximity),
-        "{abort:?}"
-    );
-    assert_eq!(abort.sensor, 0);
-    assert!((abort.distance_m - NEAR_M as f64).abs() < 1e-3, "{abort:?}");
-    assert_stop_in_same_iteration(&abort);
-    rig.wait_until("the quick-stop at the arm", |r| {
-        first_quick_stop(r.arm_log_since(tripped_ns)).is_some()
-    });
-    let (_, reason) = first_quick_stop(rig.arm_log_since(tripped_ns)).expect("quick-stop");
-    assert_eq!(reason, StopReason::ProximityTrip as u8);
+    let (_, tripped_ns, _) = rig.trip_and_expect_abort(0, NEAR_M, id);
     assert_no_setpoint_after_stop(&mut rig, tripped_ns);
 }
 
@@ -670,21 +655,7 @@ fn malformed_can_frames_are_counted_and_survived() {
         rig.describe()
     );
     // ... and a real trip of sensor 1 aborts it.
-    let tripped_ns = monotonic_ns();
-    rig.sensors[1].set_distance(NEAR_M);
-    let abort = rig.wait_abort("the trip to abort the approach", |a| a.request_id == id);
-    assert_eq!(
-        AbortCause::from_raw(abort.cause),
-        Some(AbortCause::Proximity),
-        "{abort:?}"
-    );
-    assert_eq!(abort.sensor, 1);
-    assert_stop_in_same_iteration(&abort);
-    rig.wait_until("the quick-stop at the arm", |r| {
-        first_quick_stop(r.arm_log_since(tripped_ns)).is_some()
-    });
-    let (_, reason) = first_quick_stop(rig.arm_log_since(tripped_ns)).expect("quick-stop");
-    assert_eq!(reason, StopReason::ProximityTrip as u8);
+    let (_, tripped_ns, _) = rig.trip_and_expect_abort(1, NEAR_M, id);
     assert_no_setpoint_after_stop(&mut rig, tripped_ns);
 }
 

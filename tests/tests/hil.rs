@@ -26,7 +26,7 @@ use markcell_tests::{
     ControllerOptions, ControllerProcess, FAR_M, NEAR_M, Rig, TEST_LIMIT, Watchdog,
     can_sensor_nodes, instance_name, open_cell,
 };
-use shm_schema::{AbortCause, ControllerMode};
+use shm_schema::ControllerMode;
 use socketcan::{CanFrame, CanSocket, EmbeddedFrame, ExtendedId, Id, StandardId};
 
 /// Helpers shared by every HIL test.
@@ -742,26 +742,8 @@ fn abort_scenario_on_vcan_quick_stops_the_arm() {
 
     // Approach, then a trip from the sensor node on vcan0.
     let id = rig.start_approach(0.1, 1);
-    let tripped = shm_schema::time::monotonic_ns();
-    rig.sensors[0].set_distance(NEAR_M);
-    let abort = rig.wait_abort("the trip to abort the approach", |a| a.request_id == id);
-    assert_eq!(
-        AbortCause::from_raw(abort.cause),
-        Some(AbortCause::Proximity),
-        "{abort:?}"
-    );
-    assert_eq!(abort.sensor, 0);
-    assert!(
-        abort.stop_sent_ns != 0 && abort.stop_sent_ns >= abort.detected_ns,
-        "quick-stop not sent in the iteration that saw the trip: {abort:?}"
-    );
-    // QUICK_STOP arrived on vcan1, and the arm stopped without another setpoint.
-    rig.wait_until("the quick-stop on vcan1", |r| {
-        markcell_tests::first_quick_stop(r.arm_log_since(tripped)).is_some()
-    });
-    let log = rig.arm_log_since(tripped).to_vec();
-    let (at, reason) = markcell_tests::first_quick_stop(&log).expect("quick-stop");
-    assert_eq!(reason, StopReason::ProximityTrip as u8);
+    // QUICK_STOP arrives on vcan1, and the arm stops without another setpoint.
+    let (abort, tripped, at) = rig.trip_and_expect_abort(0, NEAR_M, id);
     rig.wait_until("the arm to stop", |r| r.arm.state() == ArmState::Stopped);
     rig.wait_iterations(20);
     let log = rig.arm_log_since(tripped);
