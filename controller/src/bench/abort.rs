@@ -94,6 +94,12 @@ pub struct AbortBenchReport {
     /// The controller's own loop statistics at the end of the run.
     #[serde(skip)]
     pub loop_stats: Option<shm_schema::LoopStats>,
+    /// Wall time of the trips, and the steal time the host took from this VM's CPUs
+    /// meanwhile (None: not reported by the kernel).
+    #[serde(skip)]
+    pub trips_wall_s: f64,
+    #[serde(skip)]
+    pub steal_ms: Option<f64>,
 }
 
 const TRIP_DISTANCE_M: f64 = 0.02;
@@ -156,6 +162,14 @@ pub fn run(args: &AbortBenchArgs) -> anyhow::Result<()> {
             st.worst_iteration_ns as f64 / 1e3
         );
     }
+    if let Some(steal) = report.steal_ms {
+        println!(
+            "host        {steal:.0} ms of {} CPUs × {:.1} s taken by the hypervisor during the trips (steal time, {:.3}%)",
+            super::host::cpus(),
+            report.trips_wall_s,
+            100.0 * steal * 1e-3 / (report.trips_wall_s * super::host::cpus() as f64).max(1e-9)
+        );
+    }
     if let Some(f) = report.floor {
         println!(
             "floor       p50 {:.1} µs   p99 {:.1} µs   p99.9 {:.1} µs   max {:.1} µs  ({} echoes, no controller)",
@@ -201,6 +215,7 @@ pub fn measure(args: &AbortBenchArgs) -> anyhow::Result<AbortBenchReport> {
         quiet: args.json,
     })?;
     rig.distance_m = FAR_M;
+    let (trips_started_ns, steal_before_ns) = (monotonic_ns(), super::host::steal_ns());
     let period_ns = (1e9 / args.rate_hz) as u64;
     let mut latencies = Vec::with_capacity(args.samples);
     let (mut failures, mut spurious_aborts, mut recoveries) = (0usize, 0usize, 0usize);
@@ -319,6 +334,10 @@ pub fn measure(args: &AbortBenchArgs) -> anyhow::Result<AbortBenchReport> {
         spurious_aborts,
         recoveries,
         loop_stats: rig.latest.map(|s| s.stats),
+        trips_wall_s: (monotonic_ns() - trips_started_ns) as f64 * 1e-9,
+        steal_ms: steal_before_ns
+            .zip(super::host::steal_ns())
+            .map(|(a, b)| b.saturating_sub(a) as f64 * 1e-6),
     })
 }
 
