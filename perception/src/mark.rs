@@ -15,7 +15,7 @@
 //! mark frame then sits at the mark centre on the surface, z along the outward surface normal.
 
 use crate::payload::MarkPayload;
-use image::{Rgb, RgbImage};
+use image::RgbImage;
 use nalgebra::Vector3;
 use qrcode::{EcLevel, QrCode};
 use std::fmt::Write as _;
@@ -121,8 +121,9 @@ impl MarkDesign {
         }
         if u.abs() < QR_HALF && v.abs() < QR_HALF {
             let n = self.modules as f64;
-            let col = ((u + QR_HALF) / (2.0 * QR_HALF) * n).floor() as usize;
-            let row = ((QR_HALF - v) / (2.0 * QR_HALF) * n).floor() as usize;
+            // The saturating cast is floor() for these (>= 0; below 0 both give 0).
+            let col = ((u + QR_HALF) / (2.0 * QR_HALF) * n) as usize;
+            let row = ((QR_HALF - v) / (2.0 * QR_HALF) * n) as usize;
             let (col, row) = (col.min(self.modules - 1), row.min(self.modules - 1));
             if self.dark[row * self.modules + col] {
                 return [0, 0, 0];
@@ -132,39 +133,62 @@ impl MarkDesign {
     }
 
     /// Raster the whole print (band, code and margin) at `dpi`, anti-aliased (4x4 samples).
-    /// Returns the image and its exact printed side in metres.
+    /// Returns the image and its exact printed side in metres. Rows are shared out over two
+    /// threads; every sample position is computed as before, so the raster is the same.
     pub fn render_png(&self, dpi: f64) -> (RgbImage, f64) {
         let px_per_m = dpi / 0.0254;
         let side_m = 2.0 * PRINT_HALF * self.size_m;
         let n = ((side_m * px_per_m).round() as u32).clamp(16, 8192);
         let side_exact_m = n as f64 / px_per_m;
-        let mut img = RgbImage::new(n, n);
-        let ss = 4;
-        for row in 0..n {
-            for col in 0..n {
+        const SS: u32 = 4;
+        // Scale so the print half-side maps to PRINT_HALF exactly for the exact size.
+        let half = PRINT_HALF * side_exact_m / side_m;
+        // The sample coordinates of every column (u) and row (v), as the 4x4 grid has them.
+        let coord = |i: u32, s: u32| (i as f64 + (s as f64 + 0.5) / SS as f64) / n as f64;
+        let us: Vec<f64> = (0..n)
+            .flat_map(|col| (0..SS).map(move |sx| (col, sx)))
+            .map(|(col, sx)| (coord(col, sx) * 2.0 - 1.0) * half)
+            .collect();
+        let row_px = 3 * n as usize;
+        let mut raw = vec![0u8; row_px * n as usize];
+        let draw_row = |row: u32, out: &mut [u8]| {
+            let vs: [f64; SS as usize] =
+                std::array::from_fn(|sy| (1.0 - coord(row, sy as u32) * 2.0) * half);
+            for (col, px) in out.chunks_exact_mut(3).enumerate() {
                 let mut acc = [0u32; 3];
-                for sy in 0..ss {
-                    for sx in 0..ss {
-                        let fx = (col as f64 + (sx as f64 + 0.5) / ss as f64) / n as f64;
-                        let fy = (row as f64 + (sy as f64 + 0.5) / ss as f64) / n as f64;
-                        // Scale so the print half-side maps to PRINT_HALF exactly for the exact size.
-                        let half = PRINT_HALF * side_exact_m / side_m;
-                        let u = (fx * 2.0 - 1.0) * half;
-                        let v = (1.0 - fy * 2.0) * half;
+                for &v in &vs {
+                    for &u in &us[col * SS as usize..(col + 1) * SS as usize] {
                         let c = self.colour_at(u, v);
                         for k in 0..3 {
                             acc[k] += c[k] as u32;
                         }
                     }
                 }
-                let d = (ss * ss) as u32;
-                img.put_pixel(
-                    col,
-                    row,
-                    Rgb([(acc[0] / d) as u8, (acc[1] / d) as u8, (acc[2] / d) as u8]),
-                );
+                let d = SS * SS;
+                for k in 0..3 {
+                    px[k] = (acc[k] / d) as u8;
+                }
             }
-        }
+        };
+        const THREADS: usize = 2;
+        std::thread::scope(|scope| {
+            let mut shares: Vec<Vec<(u32, &mut [u8])>> = (0..THREADS).map(|_| Vec::new()).collect();
+            for (row, out) in raw.chunks_mut(row_px).enumerate() {
+                shares[row % THREADS].push((row as u32, out));
+            }
+            let draw = |rows: Vec<(u32, &mut [u8])>| {
+                for (row, out) in rows {
+                    draw_row(row, out);
+                }
+            };
+            let mut shares = shares.into_iter();
+            let mine = shares.next().unwrap_or_default();
+            for rows in shares {
+                scope.spawn(move || draw(rows));
+            }
+            draw(mine);
+        });
+        let img = RgbImage::from_raw(n, n, raw).expect("print raster size");
         (img, side_exact_m)
     }
 
@@ -363,4 +387,66 @@ pub fn edge_samples(per_side: usize) -> Vec<EdgeSample> {
         }
     }
     out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The raster as it was drawn before it was split over threads: one sample at a time.
+    fn render_png_reference(d: &MarkDesign, dpi: f64) -> (RgbImage, f64) {
+        let px_per_m = dpi / 0.0254;
+        let side_m = 2.0 * PRINT_HALF * d.size_m;
+        let n = ((side_m * px_per_m).round() as u32).clamp(16, 8192);
+        let side_exact_m = n as f64 / px_per_m;
+        let mut img = RgbImage::new(n, n);
+        let ss = 4;
+        for row in 0..n {
+            for col in 0..n {
+                let mut acc = [0u32; 3];
+                for sy in 0..ss {
+                    for sx in 0..ss {
+                        let fx = (col as f64 + (sx as f64 + 0.5) / ss as f64) / n as f64;
+                        let fy = (row as f64 + (sy as f64 + 0.5) / ss as f64) / n as f64;
+                        let half = PRINT_HALF * side_exact_m / side_m;
+                        let u = (fx * 2.0 - 1.0) * half;
+                        let v = (1.0 - fy * 2.0) * half;
+                        let c = d.colour_at(u, v);
+                        for k in 0..3 {
+                            acc[k] += c[k] as u32;
+                        }
+                    }
+                }
+                let dd = (ss * ss) as u32;
+                img.put_pixel(
+                    col,
+                    row,
+                    image::Rgb([
+                        (acc[0] / dd) as u8,
+                        (acc[1] / dd) as u8,
+                        (acc[2] / dd) as u8,
+                    ]),
+                );
+            }
+        }
+        (img, side_exact_m)
+    }
+
+    #[test]
+    fn the_raster_is_the_one_drawn_sample_by_sample() {
+        for (text, index, dpi) in [
+            (crate::objects::JUICE_250ML, 0, 300.0),
+            (crate::objects::BOTTLE_500ML, 0, 150.0),
+            (crate::objects::FLASHLIGHT, 0, 97.0),
+        ] {
+            let desc = crate::ObjectDescription::from_toml_str(text).expect("description");
+            let payload = MarkPayload::from_description(&desc, index).expect("payload");
+            let design = MarkDesign::new(&payload).expect("design");
+            let (a, sa) = design.render_png(dpi);
+            let (b, sb) = render_png_reference(&design, dpi);
+            assert_eq!(sa, sb);
+            assert_eq!(a.dimensions(), b.dimensions());
+            assert!(a.as_raw() == b.as_raw(), "the rasters differ at {dpi} dpi");
+        }
+    }
 }
