@@ -61,6 +61,14 @@ fn views(world: &mut World) -> Vec<View> {
             scene,
         });
     }
+    // The cost of a frame without marks: background, light, blur, noise, quantisation.
+    let mut empty = out[0].scene.clone();
+    empty.marks.clear();
+    out.push(View {
+        kind: "no marks",
+        zoom: 1.0,
+        scene: empty,
+    });
     for (p, to_eye) in targets {
         let eye = look_at(&(p + to_eye * 0.30), &p);
         let scene = camera_at(world, &eye);
@@ -130,7 +138,7 @@ fn main() {
         MarkReader::new(zoomed.camera, ReaderConfig::default()),
     ];
     let views = views(&mut world);
-    let kinds = ["search", "centre", "centre zoom 2"];
+    let kinds = ["search", "centre", "centre zoom 2", "no marks"];
     let mut render: Vec<Vec<f64>> = vec![Vec::new(); kinds.len() + 1];
     let mut read: Vec<Vec<f64>> = vec![Vec::new(); kinds.len() + 1];
     let mut cpu: Vec<Vec<f64>> = vec![Vec::new(); kinds.len() + 1];

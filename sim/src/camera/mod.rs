@@ -45,13 +45,26 @@ impl MarkTexture {
     /// same index for every coordinate that passes the range check, rows read directly).
     #[inline]
     fn sample(&self, u_m: f64, v_m: f64) -> Option<[f32; 3]> {
-        let (w, h) = (self.image.width() as usize, self.image.height() as usize);
-        let n = w as f64;
+        let (fx, fy) = self.texel_coords(u_m, v_m)?;
+        Some(self.sample_at(fx, fy))
+    }
+
+    /// Texel coordinates of (u, v) on the print; `None` off it.
+    #[inline]
+    fn texel_coords(&self, u_m: f64, v_m: f64) -> Option<(f64, f64)> {
+        let n = self.image.width() as f64;
         let fx = (u_m / self.printed_side_m + 0.5) * n - 0.5;
         let fy = (0.5 - v_m / self.printed_side_m) * n - 0.5;
         if fx < -0.5 || fy < -0.5 || fx > n - 0.5 || fy > n - 0.5 {
             return None;
         }
+        Some((fx, fy))
+    }
+
+    /// The bilinear sample at texel coordinates from `texel_coords`.
+    #[inline]
+    fn sample_at(&self, fx: f64, fy: f64) -> [f32; 3] {
+        let (w, h) = (self.image.width() as usize, self.image.height() as usize);
         // fx >= -0.5: floor(fx) clamped to 0 is the saturating cast.
         let x0 = (fx as usize).min(w - 1);
         let y0 = (fy as usize).min(w - 1);
@@ -71,7 +84,7 @@ impl MarkTexture {
             let bot = c[k] as f32 * (1.0 - ax) + d[k] as f32 * ax;
             out[k] = top * (1.0 - ay) + bot * ay;
         }
-        Some(out)
+        out
     }
 }
 
@@ -728,8 +741,8 @@ impl<'a> Prepared<'a> {
                     return None;
                 }
                 let p = o + d * t;
-                if m.texture.covers(p.x, p.y) {
-                    return Some((t, Hit::Print(p.x, p.y)));
+                if let Some((fx, fy)) = m.texture.texel_coords(p.x, p.y) {
+                    return Some((t, Hit::Print(fx, fy)));
                 }
                 if p.x.abs() < m.body_half_m && p.y.abs() < m.body_half_m {
                     return Some((t, Hit::Body));
@@ -769,7 +782,7 @@ impl<'a> Prepared<'a> {
         let b = m.body_colour;
         let body = [b[0] as f32, b[1] as f32, b[2] as f32];
         match *h {
-            Hit::Print(u, v) => m.texture.sample(u, v).unwrap_or(body),
+            Hit::Print(fx, fy) => m.texture.sample_at(fx, fy),
             Hit::Body => body,
             Hit::Cylinder(p) => {
                 let Shape::Cylinder { radius_m: r } = m.shape else {
@@ -796,23 +809,12 @@ impl<'a> Prepared<'a> {
 /// Where a ray met a mark.
 #[derive(Debug, Clone, Copy)]
 enum Hit {
-    /// On a plane mark's print, at (u, v) metres.
+    /// On a plane mark's print, at these texel coordinates.
     Print(f64, f64),
     /// On a plane mark's body around the print.
     Body,
     /// On a cylinder mark's surface (mark frame).
     Cylinder(Vector3<f64>),
-}
-
-impl MarkTexture {
-    /// Does `sample(u_m, v_m)` return a colour (the same range check)?
-    #[inline]
-    fn covers(&self, u_m: f64, v_m: f64) -> bool {
-        let n = self.image.width() as f64;
-        let fx = (u_m / self.printed_side_m + 0.5) * n - 0.5;
-        let fy = (0.5 - v_m / self.printed_side_m) * n - 0.5;
-        !(fx < -0.5 || fy < -0.5 || fx > n - 0.5 || fy > n - 0.5)
-    }
 }
 
 /// An occluder's pixel box, as `fill_convex` scans it.

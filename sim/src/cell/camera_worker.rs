@@ -5,7 +5,7 @@
 //! this thread renders it and publishes it on the `camera/frames` slice service. It has its
 //! own iceoryx2 node (ports stay on the thread that made them).
 
-use std::sync::mpsc::{Receiver, SyncSender};
+use std::sync::mpsc::{Receiver, RecvTimeoutError, SyncSender};
 use std::thread::JoinHandle;
 
 use shm_schema::{CameraFrameHeader, CellBus, PixelFormat};
@@ -24,6 +24,11 @@ pub struct FrameJob {
 const QUEUE: usize = 32;
 /// Most zoom settings whose camera (ray table) is kept.
 const MAX_CAMERAS: usize = 4;
+/// The zoom whose camera is built ahead, when the thread is first idle (the supervisor's
+/// look at a mark seen but not read).
+const PREPARED_ZOOM: f64 = 2.0;
+/// No job for this long counts as idle.
+const IDLE: std::time::Duration = std::time::Duration::from_millis(30);
 
 /// Handle of the renderer thread; dropping it stops the thread.
 #[derive(Debug)]
@@ -102,7 +107,21 @@ fn run(
     let base = VirtualCamera::new(camera);
     let mut cameras: Vec<(u64, VirtualCamera)> = vec![(1f64.to_bits(), base.clone())];
     let mut sent = 0u64;
-    while let Ok(job) = jobs.recv() {
+    let mut times: Vec<std::time::Duration> = Vec::new();
+    loop {
+        let job = match jobs.recv_timeout(IDLE) {
+            Ok(job) => job,
+            Err(RecvTimeoutError::Timeout) => {
+                // Idle (the arm is moving): build the ray table of the zoom the supervisor
+                // asks for on unread marks now, not in the middle of that capture.
+                let key = PREPARED_ZOOM.to_bits();
+                if cameras.len() < MAX_CAMERAS && !cameras.iter().any(|(k, _)| *k == key) {
+                    cameras.push((key, base.zoomed(PREPARED_ZOOM)));
+                }
+                continue;
+            }
+            Err(RecvTimeoutError::Disconnected) => break,
+        };
         let zoom = job.header.zoom;
         let key = zoom.to_bits();
         let index = match cameras.iter().position(|(k, _)| *k == key) {
@@ -117,8 +136,11 @@ fn run(
         };
         let t = std::time::Instant::now();
         let frame = cameras[index].1.render(&job.scene);
-        tracing::debug!("frame rendered in {:?}", t.elapsed());
-        let mut sample = publisher.loan_slice_uninit(bytes)?;
+        let took = t.elapsed();
+        times.push(took);
+        tracing::debug!("frame rendered in {took:?} (zoom {zoom})");
+        let sample = publisher.loan_slice_uninit(bytes)?;
+        let mut sample = sample;
         *sample.user_header_mut() = CameraFrameHeader {
             width_px: w,
             height_px: h,
@@ -127,9 +149,24 @@ fn run(
             ..job.header
         };
         let raw = frame.image.as_raw();
-        let sample = sample.write_from_fn(|i| raw.get(i).copied().unwrap_or(0));
+        let sample = if raw.len() == bytes {
+            sample.write_from_slice(raw)
+        } else {
+            sample.write_from_fn(|i| raw.get(i).copied().unwrap_or(0))
+        };
         sample.send()?;
         sent += 1;
+    }
+    if !times.is_empty() {
+        times.sort();
+        let at = |q: f64| times[((times.len() - 1) as f64 * q).round() as usize];
+        tracing::info!(
+            "camera: {} frames rendered, median {:?}, p90 {:?}, total {:?}",
+            times.len(),
+            at(0.5),
+            at(0.9),
+            times.iter().sum::<std::time::Duration>()
+        );
     }
     Ok(sent)
 }
