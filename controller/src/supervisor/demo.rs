@@ -170,6 +170,7 @@ fn task_config(spec: &SceneSpec, args: &DemoArgs) -> anyhow::Result<TaskConfig> 
             .flat_map(|d| d.marks.iter())
             .map(|m| (t.robot_from_table * m.object_from_mark).translation.vector)
             .collect(),
+        container_wall_m: spec.containers.iter().map(|c| c.wall_m).fold(0.0, f64::max),
         container_half_m: spec
             .containers
             .iter()

@@ -11,10 +11,10 @@
 use std::collections::BTreeMap;
 use std::time::{Duration, Instant};
 
-use nalgebra::{Matrix6, Point3, Vector3};
+use nalgebra::{Matrix6, Point3, Translation3, UnitQuaternion, Vector3};
 use serde::Serialize;
 use shm_schema::{
-    ControllerMode, FrameReport, GripperObjectStatus, MotionKind, ObjectEstimate,
+    AbortCause, ControllerMode, FrameReport, GripperObjectStatus, MotionKind, ObjectEstimate,
     PerceptionCommandKind, SimTruth, TruthState,
 };
 
@@ -41,6 +41,8 @@ pub struct TaskConfig {
     pub container_depth_m: f64,
     /// Half of the containers' inner width (m).
     pub container_half_m: f64,
+    /// Thickness of the containers' walls (m).
+    pub container_wall_m: f64,
     /// Centres of the table's own marks (robot frame), from its description.
     pub table_marks_m: Vec<Vector3<f64>>,
     /// Where the hand starts and ends.
@@ -135,6 +137,9 @@ pub struct TrialRecord {
     pub first_collision: Option<String>,
     /// Marks still seen but never read when the table was declared empty (robot frame, mm).
     pub unread_marks_at_end: Vec<[f64; 3]>,
+    /// Controller faults not of the request's doing (watchdogs on a starved machine) that
+    /// were acknowledged and the request sent again.
+    pub recoveries: Vec<String>,
 }
 
 /// The processes the task depends on, as the task sees them.
@@ -181,7 +186,7 @@ pub fn run_trial(
         estimates: BTreeMap::new(),
         captures: 0,
         unreadable: 0,
-        container_fill: BTreeMap::new(),
+        placed: BTreeMap::new(),
         spots: Vec::new(),
         unreadable_at: Vec::new(),
     };
@@ -243,10 +248,10 @@ struct Task<'a> {
     captures: u64,
     /// Centring views of the last search that saw a mark but read none.
     unreadable: usize,
-    /// Highest top of what was dropped into each container (robot z, m).
-    container_fill: BTreeMap<String, f64>,
+    /// What was dropped into each container, where it stands (robot frame).
+    placed: BTreeMap<String, Vec<clearance::KnownBox>>,
     /// Marks of the current search seen but not (yet) read: something is there.
-    spots: Vec<Vector3<f64>>,
+    spots: Vec<Spot>,
     /// Where the marks of the last search that stayed unread are (robot frame).
     unreadable_at: Vec<Vector3<f64>>,
 }
@@ -275,11 +280,16 @@ impl Task<'_> {
             .perception_command(PerceptionCommandKind::Reset, "")?;
         let open = HandModel::paper_like().max_opening_m;
         self.gripper(open, "open the gripper")?;
+        // Nothing could be picked of what is known: search once more (a neighbour gone may
+        // show marks not seen before, and measuring again from closer views may free a
+        // candidate) before giving up.
+        let mut stuck = false;
         for round in 0..self.cfg.max_rounds {
             self.rec.rounds = round + 1;
             // Search when nothing known is left to pick (the objects still known were not
             // touched by the last pick; a hidden one shows once its cover is gone).
-            if self.estimates.is_empty() || round == 0 {
+            let searched = self.estimates.is_empty() || round == 0 || stuck;
+            if searched {
                 self.search(SEARCH_ELEVATION_DEG)?;
                 self.absorb_perception();
             }
@@ -330,6 +340,11 @@ impl Task<'_> {
                 }
                 blocked.push(object.name.clone());
             }
+            if !picked && !searched {
+                stuck = true;
+                continue;
+            }
+            stuck = false;
             if !picked {
                 return Err(Failure(format!(
                     "no grasp candidate of {blocked:?} could be completed (each aborted or had no clear way to its standoff)"
@@ -390,8 +405,7 @@ impl Task<'_> {
         req.speed_m_s = self.cfg.speed_m_s;
         let t = Instant::now();
         let timeout = self.motion_timeout(d, self.cfg.speed_m_s);
-        let procs = &mut *self.procs;
-        let outcome = self.link.execute(req, timeout, &mut ProcWatch(procs));
+        let outcome = self.execute_recovering(req, timeout, what);
         let cell = self.cell_s(t.elapsed());
         if search {
             self.rec.time.search_and_measurement_s += cell;
@@ -404,10 +418,154 @@ impl Task<'_> {
         }
     }
 
-    /// Up to the safe height, across, down: nothing is below the safe height on the way.
-    /// The way down is checked against the known boxes (with the jaw at `opening_m`): first
-    /// straight down onto the target, else down behind it and forwards along its approach
-    /// axis. `Ok(false)` when neither is clear (nothing moved below the safe height).
+    /// Executes a move or gripper request; when the controller went to a fault that is not
+    /// the request's doing (the arm's or the gripper's watchdog on a starved machine: a
+    /// stale stream, a late Modbus answer), acknowledges it and sends the request again
+    /// (the arm stopped on the checked way, and goes on along it). Each recovery is
+    /// recorded; a trial gives up after [`MAX_RECOVERIES`].
+    fn execute_recovering(
+        &mut self,
+        req: shm_schema::MotionRequest,
+        timeout: Duration,
+        what: &str,
+    ) -> Result<Outcome, WaitError> {
+        loop {
+            let procs = &mut *self.procs;
+            let outcome = self.link.execute(req, timeout, &mut ProcWatch(procs))?;
+            let why = match &outcome {
+                Outcome::Fault(w) => w.clone(),
+                Outcome::Refused(w)
+                    if w.contains("stale") || w.contains("Fault") || w.contains("silent") =>
+                {
+                    w.clone()
+                }
+                Outcome::Aborted {
+                    cause: Some(c @ (AbortCause::ArmFault | AbortCause::GripperFault)),
+                    ..
+                } => format!("{c:?}"),
+                _ => return Ok(outcome),
+            };
+            if self.rec.recoveries.len() >= MAX_RECOVERIES {
+                return Ok(outcome);
+            }
+            tracing::warn!("{what}: {why}; reset and again");
+            self.rec.recoveries.push(format!("{what}: {why}"));
+            let procs = &mut *self.procs;
+            self.link
+                .idle(Duration::from_millis(100), &mut ProcWatch(procs))?;
+            let procs = &mut *self.procs;
+            let _ = self.link.reset(&mut ProcWatch(procs))?;
+            let procs = &mut *self.procs;
+            self.link
+                .wait_state(Duration::from_secs(5), &mut ProcWatch(procs), |s| {
+                    ControllerMode::from_raw(s.mode) == Some(ControllerMode::Holding)
+                        && (s.gripper.ready == 1 || s.gripper.present == 0)
+                })?;
+            // Fresh feedback of an arm that holds still before the request goes again (it
+            // is planned from where the arm is).
+            let mut last: Option<Transform> = None;
+            for _ in 0..20 {
+                let procs = &mut *self.procs;
+                self.link
+                    .idle(Duration::from_millis(50), &mut ProcWatch(procs))?;
+                let here = self.hand_pose();
+                if let (Some(a), Some(b)) = (last, here)
+                    && (a.translation.vector - b.translation.vector).norm() < 1e-4
+                {
+                    break;
+                }
+                last = here;
+            }
+        }
+    }
+
+    /// The jaw opening the controller reports (the hand's largest when none).
+    fn opening(&self) -> f64 {
+        self.link
+            .last_state
+            .as_ref()
+            .map_or(HandModel::paper_like().max_opening_m, |s| {
+                s.gripper.opening_m
+            })
+    }
+
+    /// Goes to `target` along a way [`clearance::plan_route`] found clear of `obstacles`
+    /// for what moves (`moving`). `Ok(false)` when there is none (nothing moved).
+    fn go(
+        &mut self,
+        target: &Transform,
+        moving: &clearance::Moving,
+        obstacles: &[clearance::KnownBox],
+        how: Way,
+        search: bool,
+        what: &str,
+    ) -> Step<bool> {
+        let Some(now) = self.hand_pose() else {
+            return Err(Failure("no controller state".into()));
+        };
+        let spec = clearance::RouteSpec {
+            safe_z_m: self.cfg.safe_z_m,
+            min_turn_z_m: MIN_TURN_HAND_Z_M,
+            margins: match how {
+                Way::ToStandoff => clearance::Margins {
+                    way_m: CLEARANCE_M,
+                    end_m: 0.0,
+                    end_zone_m: STANDOFF_END_ZONE_M,
+                    step_m: ROUTE_STEP_M,
+                },
+                Way::Down => clearance::Margins::uniform(CLEARANCE_M, ROUTE_STEP_M),
+            },
+            sideways: matches!(how, Way::ToStandoff),
+        };
+        let inside = |p: &Transform| {
+            let v = p.translation.vector;
+            (0..3)
+                .all(|k| v[k] >= CONTROLLER_WORKSPACE_M.0[k] && v[k] <= CONTROLLER_WORKSPACE_M.1[k])
+        };
+        if !inside(target) {
+            tracing::debug!(
+                "{what}: {:?} is outside the controller's workspace",
+                target.translation.vector.as_slice()
+            );
+            return Ok(false);
+        }
+        let route = clearance::plan_route(moving, &now, target, obstacles, &spec)
+            .filter(|r| r.iter().all(inside));
+        let Some(route) = route else {
+            // Say what is in the way straight down.
+            let mut over = *target;
+            over.translation.z = self.cfg.safe_z_m.max(target.translation.z);
+            let blocking: Vec<String> = obstacles
+                .iter()
+                .filter(|o| {
+                    !clearance::path_clear_moving(
+                        moving,
+                        &over,
+                        target,
+                        std::slice::from_ref(*o),
+                        &clearance::Margins::uniform(spec.margins.end_m, ROUTE_STEP_M),
+                    )
+                })
+                .map(|o| {
+                    let (lo, hi) = o.bounds();
+                    format!("box {:.3?}–{:.3?}", lo.as_slice(), hi.as_slice())
+                })
+                .collect();
+            tracing::debug!(
+                "{what}: no clear way to {:?} (from {:?}); straight down meets {blocking:?}",
+                target.translation.vector.as_slice(),
+                now.translation.vector.as_slice()
+            );
+            return Ok(false);
+        };
+        for p in &route {
+            self.move_to(p, search, what)?;
+        }
+        Ok(true)
+    }
+
+    /// Up to the safe height, across, down, every leg checked against the known boxes with
+    /// the jaw at `opening_m`. `Ok(false)` when no way is clear (nothing moved).
     fn transit_checked(
         &mut self,
         target: &Transform,
@@ -415,112 +573,91 @@ impl Task<'_> {
         search: bool,
         what: &str,
     ) -> Step<bool> {
+        let obstacles = self.known_boxes();
+        let moving = clearance::Moving::hand(&HandModel::paper_like(), opening_m);
+        self.go(target, &moving, &obstacles, Way::Down, search, what)
+    }
+
+    /// Straight up to the safe height (a retreat: the way it came in was clear, and what is
+    /// known stands on the table). Checked, and said so in the log when not clear.
+    fn rise(&mut self, moving: &clearance::Moving, what: &str) -> Step<()> {
         let Some(now) = self.hand_pose() else {
             return Err(Failure("no controller state".into()));
         };
-        let safe = self.cfg.safe_z_m.max(target.translation.z);
+        if now.translation.z >= self.cfg.safe_z_m - 0.01 {
+            return Ok(());
+        }
+        let mut up = now;
+        up.translation.z = self.cfg.safe_z_m;
         let obstacles = self.known_boxes();
-        let hand = HandModel::paper_like();
-        let clear = |a: &Transform, b: &Transform| {
-            clearance::path_clear(&hand, opening_m, a, b, &obstacles, CLEARANCE_M, 0.005)
-        };
-        let mut over = *target;
-        over.translation.z = safe;
-        let mut route: Option<Vec<Transform>> = clear(&over, target).then(|| vec![over, *target]);
-        // Else down behind it, at one of two distances, and forwards along its axis.
-        for back in BEHIND_M {
-            if route.is_some() {
-                break;
-            }
-            let mut behind = *target;
-            behind.translation.vector =
-                target.translation.vector - target.rotation * Vector3::z() * back;
-            let mut over_behind = behind;
-            over_behind.translation.z = safe;
-            if behind.translation.z > MIN_VIEW_HAND_Z_M
-                && clear(&over_behind, &behind)
-                && clear(&behind, target)
-            {
-                route = Some(vec![over_behind, behind, *target]);
-            }
+        if clearance::pose_clear(moving, &now, &obstacles, 0.0)
+            && !clearance::path_clear_moving(
+                moving,
+                &now,
+                &up,
+                &obstacles,
+                &clearance::Margins::uniform(0.0, ROUTE_STEP_M),
+            )
+        {
+            tracing::warn!("{what}: the way straight up is not clear of what is known");
         }
-        let Some(route) = route else {
-            return Ok(false);
-        };
-        if now.translation.z < safe - 0.01 {
-            let mut up = now;
-            up.translation.z = safe;
-            self.move_to(&up, search, what)?;
-        }
-        for (k, p) in route.iter().enumerate() {
-            let here = self.hand_pose().unwrap_or(*p);
-            if k > 0 || (p.translation.vector - here.translation.vector).norm() > 0.005 {
-                self.move_to(p, search, what)?;
-            }
-        }
-        Ok(true)
+        self.move_to(&up, false, what)
     }
 
-    /// [`Self::transit_checked`] that must get there.
-    fn transit(&mut self, target: &Transform, search: bool, what: &str) -> Step<()> {
-        let opening = self
-            .link
-            .last_state
-            .as_ref()
-            .map_or(HandModel::paper_like().max_opening_m, |s| {
-                s.gripper.opening_m
-            });
-        if self.transit_checked(target, opening, search, what)? {
-            Ok(())
-        } else {
-            Err(Failure(format!("{what}: no clear way down to the target")))
-        }
-    }
-
-    /// The boxes of every object perception has an estimate of, and of what sticks out of
-    /// the containers.
+    /// The boxes of every object perception has an estimate of, the containers' walls and
+    /// floors and what was dropped into them.
     fn known_boxes(&self) -> Vec<clearance::KnownBox> {
         self.known_boxes_except(&Vector3::repeat(f64::INFINITY))
+    }
+
+    /// The containers: floor and walls, and what stands in them.
+    fn container_boxes(&self) -> Vec<clearance::KnownBox> {
+        let mut boxes = Vec::new();
+        for (name, rim) in &self.cfg.containers {
+            boxes.extend(container_walls(
+                rim,
+                self.cfg.container_half_m,
+                self.cfg.container_depth_m,
+                self.cfg.container_wall_m,
+            ));
+            if let Some(placed) = self.placed.get(name) {
+                boxes.extend(placed.iter().copied());
+            }
+        }
+        boxes
     }
 
     /// [`Self::known_boxes`] without the unread spots near `spot` (the object looked at:
     /// its other marks are seen there too).
     fn known_boxes_except(&self, spot: &Vector3<f64>) -> Vec<clearance::KnownBox> {
-        let filled = self.container_fill.iter().filter_map(|(name, top)| {
-            let rim = self.cfg.containers.get(name)?;
-            let floor = rim.z - self.cfg.container_depth_m;
-            let half_z = ((top - floor) / 2.0).max(0.001);
-            Some(clearance::KnownBox {
-                robot_from_object: Transform::translation(rim.x, rim.y, floor),
-                shape: BoxShape {
-                    center_m: Vector3::new(0.0, 0.0, half_z),
-                    half_extents_m: Vector3::new(
-                        self.cfg.container_half_m,
-                        self.cfg.container_half_m,
-                        half_z,
-                    ),
-                },
-            })
-        });
-        let mut boxes: Vec<clearance::KnownBox> = filled.collect();
-        // An unread mark: an unknown object around it, standing on the table — unless it is
-        // on an object that is known (a mark of it that did not read).
-        let known: Vec<(Vector3<f64>, f64)> = self
+        let mut boxes = self.container_boxes();
+        let objects: Vec<clearance::KnownBox> = self
             .estimates
             .iter()
             .filter_map(|(name, e)| {
                 let d = self.described.get(name)?;
                 let pose = transform_from_shm_pose(&e.robot_from_object)?;
                 let (lo, hi) = (Vector3::from(d.shape.min), Vector3::from(d.shape.max));
-                let centre = pose * Point3::from((lo + hi) / 2.0);
-                Some((centre.coords, ((hi - lo) / 2.0).norm()))
+                Some(clearance::KnownBox {
+                    robot_from_object: pose,
+                    shape: BoxShape {
+                        center_m: (lo + hi) / 2.0,
+                        half_extents_m: (hi - lo) / 2.0,
+                    },
+                })
             })
             .collect();
-        let on_known = |p: &Vector3<f64>| known.iter().any(|(c, r)| (p - c).norm() < r + 0.03);
+        // An unread mark: an unknown object around it, standing on the table — unless its
+        // line of sight meets an object that is known where the mark can be (a mark of it
+        // that did not read: what is known is opaque, the mark is on it).
         boxes.extend(
             self.spots
                 .iter()
-                .filter(|p| (*p - spot).norm() > LOOKED_AT_RADIUS_M && !on_known(p))
+                .filter(|s| {
+                    (s.point - spot).norm() > LOOKED_AT_RADIUS_M
+                        && !objects.iter().any(|o| s.explained_by(o))
+                })
+                .map(|s| s.point)
                 .map(|p| {
                     let top = (p.z + SPOT_HALF_M * 2.0).max(0.01);
                     clearance::KnownBox {
@@ -532,18 +669,7 @@ impl Task<'_> {
                     }
                 }),
         );
-        boxes.extend(self.estimates.iter().filter_map(|(name, e)| {
-            let d = self.described.get(name)?;
-            let pose = transform_from_shm_pose(&e.robot_from_object)?;
-            let (lo, hi) = (Vector3::from(d.shape.min), Vector3::from(d.shape.max));
-            Some(clearance::KnownBox {
-                robot_from_object: pose,
-                shape: BoxShape {
-                    center_m: (lo + hi) / 2.0,
-                    half_extents_m: (hi - lo) / 2.0,
-                },
-            })
-        }));
+        boxes.extend(objects);
         boxes
     }
 
@@ -551,10 +677,7 @@ impl Task<'_> {
         let mut req = request(MotionKind::Gripper, shm_schema::Pose::IDENTITY);
         req.jaw_opening_m = opening_m;
         let t = Instant::now();
-        let procs = &mut *self.procs;
-        let outcome = self
-            .link
-            .execute(req, Duration::from_secs(10), &mut ProcWatch(procs))?;
+        let outcome = self.execute_recovering(req, Duration::from_secs(10), what)?;
         self.rec.time.motion_s += self.cell_s(t.elapsed());
         match outcome {
             Outcome::Done => Ok(self
@@ -565,9 +688,20 @@ impl Task<'_> {
         }
     }
 
+    /// Home, at the end: the checked way, else straight up and across over everything
+    /// (home is above the safe height).
     fn go_home(&mut self) -> Step<()> {
         let home = self.cfg.home;
-        self.transit(&home, false, "return home")
+        let opening = self.opening();
+        if self.transit_checked(&home, opening, false, "return home")? {
+            return Ok(());
+        }
+        let moving = clearance::Moving::hand(&HandModel::paper_like(), opening);
+        self.rise(&moving, "return home")?;
+        if home.translation.z < self.cfg.safe_z_m {
+            return Err(Failure("return home: no clear way to the target".into()));
+        }
+        self.move_to(&home, false, "return home")
     }
 
     /// Puts the camera at `robot_from_camera` (through the hand-eye calibration) if the way
@@ -669,13 +803,24 @@ impl Task<'_> {
         Ok(())
     }
 
+    /// The point the search views look at.
+    fn table_centre(&self) -> Vector3<f64> {
+        let t = &self.cfg.table;
+        (t.robot_from_table * Point3::new(t.size_m[0] / 2.0, t.size_m[1] / 2.0, 0.06)).coords
+    }
+
     /// Search: every viewpoint, then centre on and measure every mark seen.
     fn search(&mut self, elevation_deg: f64) -> Step<()> {
         let restarts = self.rec.perception_restarts;
         self.unreadable = 0;
         self.unreadable_at.clear();
         self.spots.clear();
-        let views = search_views(&self.cfg.table, elevation_deg);
+        let inv = self.cfg.hand_from_camera.inverse();
+        let moving = clearance::Moving::hand(&HandModel::paper_like(), self.opening());
+        let views: Vec<Transform> = search_views(&self.cfg.table, elevation_deg)
+            .iter()
+            .map(|v| raise_view(v, &self.table_centre(), &|c| moving.lowest_z(&(c * inv))))
+            .collect();
         let mut targets: Vec<Target> = Vec::new();
         for view in &views {
             if !self.camera_to(view)? {
@@ -717,7 +862,7 @@ impl Task<'_> {
             let spots = std::mem::take(&mut self.spots);
             self.spots = spots
                 .into_iter()
-                .filter(|p| !self.in_container(p))
+                .filter(|p| !self.in_container(&p.point))
                 .collect();
         }
         // Centre on each target, merging duplicates.
@@ -742,22 +887,34 @@ impl Task<'_> {
             }
             // First along the very line of sight it was seen on (free of anything, or the
             // mark would not have been seen), moving the camera straight in from that view.
-            let on_ray = look_at(
-                &(point + towards_camera * self.cfg.centre_distance_m),
-                &point,
-            );
-            // No clear way to look closer: something is there, unread.
-            let mut outcome = if self.zoom_in(&seen_from, &on_ray)? {
-                self.measure_here(1.0)?
-            } else {
-                Measured::Unread
-            };
+            // When that would take the hand low over what may not be known yet, or there
+            // is no clear way in, it is looked at again from the search view, zoomed.
+            let (on_ray, high) = self.centring_view(&point, &towards_camera);
+            let mut outcome = Measured::Unread;
+            let mut looking = false;
+            if high && self.zoom_in(&seen_from, &on_ray, &point)? {
+                looking = true;
+                outcome = self.measure_here(1.0)?;
+            } else if self.camera_to_except(&seen_from, &point, "back to the search view")? {
+                looking = true;
+            }
             if outcome == Measured::Read {
                 continue;
             }
             // Seen but not read there: zoom in (the mark twice as large in the image).
-            if outcome == Measured::Unread {
+            if looking && outcome == Measured::Unread {
                 outcome = self.measure_here(ZOOM_ON_UNREAD)?;
+            }
+            // Still not read: from straight above it (a mark facing up, or one seen too
+            // obliquely from the side).
+            if outcome == Measured::Unread && self.look_from_above(&point)? {
+                outcome = self.measure_here(1.0)?;
+                if outcome == Measured::Unread {
+                    outcome = self.measure_here(ZOOM_ON_UNREAD)?;
+                }
+                if outcome == Measured::Nothing {
+                    outcome = Measured::Unread;
+                }
             }
             if outcome == Measured::Unread {
                 self.unreadable += 1;
@@ -773,7 +930,7 @@ impl Task<'_> {
 
     /// From the search view `from` (reached before: free), straight to the centring view
     /// `to` on its line of sight, if that move is clear of what is known.
-    fn zoom_in(&mut self, from: &Transform, to: &Transform) -> Step<bool> {
+    fn zoom_in(&mut self, from: &Transform, to: &Transform, mark: &Vector3<f64>) -> Step<bool> {
         let inv = self.cfg.hand_from_camera.inverse();
         let (hand_from, hand_to) = (from * inv, to * inv);
         if hand_to.translation.z < MIN_VIEW_HAND_Z_M {
@@ -787,8 +944,7 @@ impl Task<'_> {
                 s.gripper.opening_m
             });
         // The mark looked at is no obstacle to looking at it.
-        let target = to * Point3::new(0.0, 0.0, self.cfg.centre_distance_m);
-        let obstacles = self.known_boxes_except(&target.coords);
+        let obstacles = self.known_boxes_except(mark);
         if !clearance::path_clear(
             &HandModel::paper_like(),
             opening,
@@ -805,6 +961,91 @@ impl Task<'_> {
         }
         self.move_to(&hand_to, true, "zoom in on a mark")?;
         Ok(true)
+    }
+
+    /// The view to centre on a mark seen from `towards_camera`: on that line of sight at the
+    /// centring distance, or farther out, or looking more steeply down, whichever first
+    /// keeps the whole hand over [`UNKNOWN_TOP_M`] (something not yet known may stand
+    /// under it); the highest of them when none does.
+    fn centring_view(
+        &self,
+        point: &Vector3<f64>,
+        towards_camera: &Vector3<f64>,
+    ) -> (Transform, bool) {
+        let inv = self.cfg.hand_from_camera.inverse();
+        let moving = clearance::Moving::hand(&HandModel::paper_like(), self.opening());
+        let mut best: Option<(f64, Transform)> = None;
+        let axis = towards_camera.cross(&Vector3::z()).try_normalize(1e-9);
+        for boost_deg in [0.0f64, 10.0, 20.0] {
+            let dir = match axis {
+                Some(a) if boost_deg > 0.0 => {
+                    let d = UnitQuaternion::from_axis_angle(
+                        &nalgebra::Unit::new_unchecked(a),
+                        boost_deg.to_radians(),
+                    ) * towards_camera;
+                    if d.z > 0.97 {
+                        continue;
+                    }
+                    d
+                }
+                _ => *towards_camera,
+            };
+            for extra in [0.0, 0.05, 0.10] {
+                let view = fingers_up(&look_at(
+                    &(point + dir * (self.cfg.centre_distance_m + extra)),
+                    point,
+                ));
+                let lowest = moving.lowest_z(&(view * inv));
+                if lowest >= UNKNOWN_TOP_M {
+                    return (view, true);
+                }
+                if best.is_none_or(|(l, _)| lowest > l) {
+                    best = Some((lowest, view));
+                }
+            }
+        }
+        best.map_or_else(
+            || {
+                (
+                    fingers_up(&look_at(
+                        &(point + towards_camera * self.cfg.centre_distance_m),
+                        point,
+                    )),
+                    false,
+                )
+            },
+            |(_, v)| (v, false),
+        )
+    }
+
+    /// The camera straight over `point`, looking down from the centring distance (higher
+    /// when the hand would come under [`UNKNOWN_TOP_M`]), if the way there is clear.
+    fn look_from_above(&mut self, point: &Vector3<f64>) -> Step<bool> {
+        let inv = self.cfg.hand_from_camera.inverse();
+        let moving = clearance::Moving::hand(&HandModel::paper_like(), self.opening());
+        let mut eye = point + Vector3::new(-0.02, 0.0, self.cfg.centre_distance_m);
+        let view = loop {
+            let v = fingers_up(&look_at(&eye, point));
+            if moving.lowest_z(&(v * inv)) >= UNKNOWN_TOP_M || eye.z > 0.6 {
+                break v;
+            }
+            eye.z += 0.02;
+        };
+        self.camera_to_except(&view, point, "look from above")
+    }
+
+    /// The camera to `robot_from_camera` past the known boxes, the unread spots near
+    /// `spot` left out (the mark looked at).
+    fn camera_to_except(
+        &mut self,
+        robot_from_camera: &Transform,
+        spot: &Vector3<f64>,
+        what: &str,
+    ) -> Step<bool> {
+        let hand = robot_from_camera * self.cfg.hand_from_camera.inverse();
+        let obstacles = self.known_boxes_except(spot);
+        let moving = clearance::Moving::hand(&HandModel::paper_like(), self.opening());
+        self.go(&hand, &moving, &obstacles, Way::Down, true, what)
     }
 
     /// Repeated measurement at the current view, at `zoom`.
@@ -909,11 +1150,25 @@ impl Task<'_> {
             name: "cell".into(),
             table: self.cfg.table,
             objects,
-            unseen: Vec::new(),
+            unseen: self.container_regions(),
             hand,
             workspace: Workspace::default(),
             config: self.cfg.planner,
         })
+    }
+
+    /// The containers' walls and what stands in them, for the planner (the hand may not
+    /// enter them).
+    fn container_regions(&self) -> Vec<crate::planning::UnseenRegion> {
+        self.container_boxes()
+            .iter()
+            .enumerate()
+            .map(|(k, b)| crate::planning::UnseenRegion {
+                name: format!("container box {k}"),
+                robot_from_region: b.robot_from_object,
+                shape: b.shape,
+            })
+            .collect()
     }
 
     fn record_estimate(&mut self, name: &str) {
@@ -963,75 +1218,25 @@ impl Task<'_> {
         });
     }
 
-    /// The hand over a container: the grasp's orientation kept, the object's centre over
-    /// the container's centre and its lowest point 40 mm above `clear_z` (the rim, or the top
-    /// of what is already in it). Also returns the object's height.
-    fn drop_pose(
-        &self,
-        name: &str,
-        grasp: &Transform,
-        rim: &Vector3<f64>,
-        clear_z: f64,
-    ) -> (Transform, f64) {
-        let object = self
-            .estimates
-            .get(name)
-            .and_then(|e| transform_from_shm_pose(&e.robot_from_object));
-        let (centre, lowest, highest) = match (object, self.described.get(name)) {
-            (Some(o), Some(d)) => {
-                let (lo, hi) = (d.shape.min, d.shape.max);
-                let mut lowest = f64::INFINITY;
-                let mut highest = f64::NEG_INFINITY;
-                for k in 0..8 {
-                    let c = Point3::new(
-                        if k & 1 == 0 { lo[0] } else { hi[0] },
-                        if k & 2 == 0 { lo[1] } else { hi[1] },
-                        if k & 4 == 0 { lo[2] } else { hi[2] },
-                    );
-                    lowest = lowest.min((o * c).z);
-                    highest = highest.max((o * c).z);
-                }
-                let mid = Point3::from((Vector3::from(lo) + Vector3::from(hi)) / 2.0);
-                ((o * mid).coords, lowest, highest)
-            }
-            _ => (
-                grasp.translation.vector,
-                grasp.translation.z - 0.2,
-                grasp.translation.z + 0.1,
-            ),
-        };
-        // The fingers may reach lower than the object they hold (a low side grasp).
-        let opening = self
-            .link
-            .last_state
-            .as_ref()
-            .map_or(0.0, |s| s.gripper.opening_m);
-        let hand_lowest = HandModel::paper_like()
-            .boxes(opening)
-            .iter()
-            .flat_map(|b| {
-                (0..8).map(move |k| {
-                    let sign = |bit: usize| if k & bit == 0 { -1.0 } else { 1.0 };
-                    b.center_m
-                        + Vector3::new(
-                            sign(1) * b.half_extents_m.x,
-                            sign(2) * b.half_extents_m.y,
-                            sign(4) * b.half_extents_m.z,
-                        )
-                })
-            })
-            .map(|c| (grasp * Point3::from(c)).z)
-            .fold(f64::INFINITY, f64::min);
-        let lowest_carried = lowest.min(hand_lowest);
-        let mut t = *grasp;
-        t.translation.x = rim.x + (grasp.translation.x - centre.x);
-        t.translation.y = rim.y + (grasp.translation.y - centre.y);
-        t.translation.z = clear_z + 0.04 + (grasp.translation.z - lowest_carried);
-        (t, highest - lowest)
+    /// Rises to the safe height first when the jaw is to change while the hand is low
+    /// (the fingers widen and narrow where they are).
+    fn set_opening(&mut self, opening_m: f64, what: &str) -> Step<()> {
+        if (opening_m - self.opening()).abs() > 0.002 {
+            let moving = clearance::Moving::hand(&HandModel::paper_like(), self.opening());
+            self.rise(&moving, what)?;
+        }
+        self.gripper(opening_m, what)?;
+        Ok(())
     }
 
     /// Tries the candidates in order; true when the object was conveyed.
     fn pick(&mut self, name: &str, storage: &str, candidates: &[Approach]) -> Step<bool> {
+        let Some(rim) = self.cfg.containers.get(storage).copied() else {
+            return Err(Failure(format!(
+                "no container named {storage:?} in this cell"
+            )));
+        };
+        let hand = HandModel::paper_like();
         for a in candidates {
             let (Some(standoff), Some(grasp)) = (
                 a.robot_from_hand_standoff.to_transform(),
@@ -1039,14 +1244,64 @@ impl Task<'_> {
             ) else {
                 continue;
             };
-            self.gripper(a.jaw_opening_m, "set the jaw opening")?;
-            if !self.transit_checked(&standoff, a.jaw_opening_m, false, "move to the standoff")? {
+            let object = self
+                .estimates
+                .get(name)
+                .and_then(|e| transform_from_shm_pose(&e.robot_from_object));
+            let (Some(robot_from_object), Some(shape)) = (
+                object,
+                self.described.get(name).map(|d| BoxShape {
+                    center_m: (Vector3::from(d.shape.min) + Vector3::from(d.shape.max)) / 2.0,
+                    half_extents_m: (Vector3::from(d.shape.max) - Vector3::from(d.shape.min)) / 2.0,
+                }),
+            ) else {
+                continue;
+            };
+            // Where it can go in its container, before anything moves.
+            let bin = Bin {
+                rim,
+                half_m: self.cfg.container_half_m,
+                depth_m: self.cfg.container_depth_m,
+            };
+            let placed = self.placed.get(storage).cloned().unwrap_or_default();
+            let hand_from_object = grasp.inverse() * robot_from_object;
+            let drops = drop_candidates(
+                &hand,
+                &grasp,
+                &hand_from_object,
+                &shape,
+                a.jaw_opening_m,
+                &bin,
+                &placed,
+            );
+            if drops.is_empty() {
                 self.rec.approaches.push(ApproachRecord {
                     object: name.to_owned(),
                     candidate: a.candidate_name.clone(),
                     from_m: arr(&standoff.translation.vector),
                     to_m: arr(&grasp.translation.vector),
-                    outcome: "skipped: no clear way down to the standoff".into(),
+                    outcome: format!("skipped: no room left in {storage} for it held this way"),
+                    trip_at_m: None,
+                });
+                continue;
+            }
+            self.set_opening(a.jaw_opening_m, "set the jaw opening")?;
+            let obstacles = self.known_boxes();
+            let moving = clearance::Moving::hand(&hand, a.jaw_opening_m);
+            if !self.go(
+                &standoff,
+                &moving,
+                &obstacles,
+                Way::ToStandoff,
+                false,
+                "move to the standoff",
+            )? {
+                self.rec.approaches.push(ApproachRecord {
+                    object: name.to_owned(),
+                    candidate: a.candidate_name.clone(),
+                    from_m: arr(&standoff.translation.vector),
+                    to_m: arr(&grasp.translation.vector),
+                    outcome: "skipped: no clear way to the standoff".into(),
                     trip_at_m: None,
                 });
                 continue;
@@ -1074,10 +1329,44 @@ impl Task<'_> {
                     }
                 }
             }
+            if req.watched_sensors == 0 {
+                // Every sensor it would watch already sees something: it cannot approach
+                // watching; the next candidate.
+                self.rec.approaches.push(ApproachRecord {
+                    object: name.to_owned(),
+                    candidate: a.candidate_name.clone(),
+                    from_m: arr(&standoff.translation.vector),
+                    to_m: arr(&grasp.translation.vector),
+                    outcome: format!(
+                        "skipped: every watched sensor reads under the trip distance at the standoff ({})",
+                        unwatched.join(", ")
+                    ),
+                    trip_at_m: None,
+                });
+                continue;
+            }
             let t = Instant::now();
             let timeout = self.motion_timeout(a.approach_length_m, a.speed_m_s);
-            let procs = &mut *self.procs;
-            let outcome = self.link.execute(req, timeout, &mut ProcWatch(procs))?;
+            let mut outcome;
+            let mut tries = 0;
+            loop {
+                let procs = &mut *self.procs;
+                outcome = self.link.execute(req, timeout, &mut ProcWatch(procs))?;
+                // A sensor or the arm's stream late for a moment on a starved machine: the
+                // controller refuses to start; wait a little and ask again.
+                match &outcome {
+                    Outcome::Refused(w)
+                        if tries < 3 && (w.contains("silent") || w.contains("stale")) =>
+                    {
+                        tries += 1;
+                        self.rec.recoveries.push(format!("approach: {w}"));
+                        let procs = &mut *self.procs;
+                        self.link
+                            .idle(Duration::from_millis(200), &mut ProcWatch(procs))?;
+                    }
+                    _ => break,
+                }
+            }
             self.rec.time.motion_s += self.cell_s(t.elapsed());
             let mut record = ApproachRecord {
                 object: name.to_owned(),
@@ -1128,31 +1417,260 @@ impl Task<'_> {
                     "grasp of {name} missed: the jaws closed on nothing ({status:?})"
                 )));
             }
+            // Held: no longer an obstacle, but part of what moves.
+            let estimate = self.estimates.remove(name);
+            let held =
+                clearance::Moving::hand(&hand, self.opening()).carrying(&hand_from_object, &shape);
             // Lift straight up first, then convey.
-            let mut lift = grasp;
-            lift.translation.z = self.cfg.safe_z_m;
-            self.move_to(&lift, false, "lift")?;
-            let Some(rim) = self.cfg.containers.get(storage).copied() else {
+            self.rise(&held, "lift")?;
+            let obstacles = self.known_boxes();
+            let mut dropped = None;
+            for d in &drops {
+                if self.go(
+                    &d.robot_from_hand,
+                    &held,
+                    &obstacles,
+                    Way::Down,
+                    false,
+                    "convey",
+                )? {
+                    dropped = Some(*d);
+                    break;
+                }
+            }
+            let Some(d) = dropped else {
+                if let Some(e) = estimate {
+                    self.estimates.insert(name.to_owned(), e);
+                }
                 return Err(Failure(format!(
-                    "no container named {storage:?} in this cell"
+                    "convey {name}: no clear way into {storage} ({} places tried)",
+                    drops.len()
                 )));
             };
-            let fill = self.container_fill.get(storage).copied().unwrap_or(rim.z);
-            let (drop, height) = self.drop_pose(name, &grasp, &rim, fill.max(rim.z));
-            self.transit(&drop, false, "convey")?;
-            self.gripper(HandModel::paper_like().max_opening_m, "release")?;
-            // It fell to the floor or onto what is there; its top is at most this high.
-            let top = fill.max(rim.z - self.cfg.container_depth_m) + height;
-            self.container_fill
-                .insert(storage.to_owned(), top.max(fill));
+            self.gripper(a.jaw_opening_m, "release")?;
+            self.placed
+                .entry(storage.to_owned())
+                .or_default()
+                .push(d.landed);
+            let open = clearance::Moving::hand(&hand, self.opening());
+            self.rise(&open, "out of the container")?;
             self.link
                 .perception_command(PerceptionCommandKind::Forget, name)?;
-            self.estimates.remove(name);
             self.rec.picked.push(name.to_owned());
             return Ok(true);
         }
         Ok(false)
     }
+}
+
+/// How a way to a target may go.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Way {
+    /// Straight down from the move across only.
+    Down,
+    /// Also down beside the target and in (a standoff among close neighbours).
+    ToStandoff,
+}
+
+/// A container as the supervisor knows it.
+#[derive(Debug, Clone, Copy)]
+struct Bin {
+    /// Centre of the rim (robot frame).
+    rim: Vector3<f64>,
+    /// Half the inner width (m).
+    half_m: f64,
+    /// Rim to floor (m).
+    depth_m: f64,
+}
+
+/// A place to drop a held object.
+#[derive(Debug, Clone, Copy)]
+struct Drop {
+    /// The hand where it opens.
+    robot_from_hand: Transform,
+    /// Where the object will stand (robot frame).
+    landed: clearance::KnownBox,
+}
+
+/// Margin between a dropped object's footprint and the walls (m).
+const WALL_GAP_M: f64 = 0.010;
+/// Gap kept between objects dropped into a container (m).
+const PLACED_GAP_M: f64 = 0.010;
+/// Grid of the drop positions (m).
+const DROP_GRID_M: f64 = 0.010;
+/// Height of the lowest of the held object and the hand over the rim when it opens (m).
+const DROP_OVER_RIM_M: f64 = 0.03;
+
+/// The box of the walls and the floor of a container whose rim is centred at `rim`
+/// (axis-aligned, square inside).
+fn container_walls(
+    rim: &Vector3<f64>,
+    half_m: f64,
+    depth_m: f64,
+    wall_m: f64,
+) -> [clearance::KnownBox; 5] {
+    let floor = rim.z - depth_m;
+    let b = |x: f64, y: f64, z: f64, h: Vector3<f64>| clearance::KnownBox {
+        robot_from_object: Transform::translation(rim.x + x, rim.y + y, z),
+        shape: BoxShape {
+            center_m: Vector3::zeros(),
+            half_extents_m: h,
+        },
+    };
+    let zc = floor + depth_m / 2.0;
+    let hz = depth_m / 2.0;
+    let o = half_m + wall_m / 2.0;
+    let hw = wall_m / 2.0;
+    [
+        b(
+            0.0,
+            0.0,
+            floor - hw,
+            Vector3::new(half_m + wall_m, half_m + wall_m, hw),
+        ),
+        b(-o, 0.0, zc, Vector3::new(hw, half_m + wall_m, hz)),
+        b(o, 0.0, zc, Vector3::new(hw, half_m + wall_m, hz)),
+        b(0.0, -o, zc, Vector3::new(half_m, hw, hz)),
+        b(0.0, o, zc, Vector3::new(half_m, hw, hz)),
+    ]
+}
+
+/// Where in `bin` an object held at `hand_from_object` (picked with the hand at `grasp`)
+/// can be dropped, best first: turned about the vertical in steps of 45° and moved on a
+/// 10 mm grid, its footprint inside the walls and clear of what was `placed` there, packed
+/// from one corner; the hand (at the release opening `release_m`) and the object clear of
+/// the walls and of what stands there, opening with their lowest point 30 mm over the rim
+/// (or higher when the hand would meet something standing in the container). When nothing
+/// fits on the floor, on top of what is there, lowest first.
+fn drop_candidates(
+    hand: &HandModel,
+    grasp: &Transform,
+    hand_from_object: &Transform,
+    shape: &BoxShape,
+    release_m: f64,
+    bin: &Bin,
+    placed: &[clearance::KnownBox],
+) -> Vec<Drop> {
+    let robot_from_object = grasp * hand_from_object;
+    let floor = bin.rim.z - bin.depth_m;
+    let walls = container_walls(&bin.rim, bin.half_m, bin.depth_m, 0.005);
+    let mut obstacles: Vec<clearance::KnownBox> = walls.to_vec();
+    obstacles.extend(placed.iter().copied());
+    let held = clearance::Moving::hand(hand, release_m).carrying(hand_from_object, shape);
+    let centre = robot_from_object * Point3::from(shape.center_m);
+    let lowest_of = |pose: &Transform| {
+        corners_of(shape)
+            .iter()
+            .map(|c| (pose * Point3::from(*c)).z)
+            .fold(f64::INFINITY, f64::min)
+    };
+    let mut floor_places: Vec<(f64, Drop)> = Vec::new();
+    let mut stacked: Vec<(f64, Drop)> = Vec::new();
+    let n = (bin.half_m / DROP_GRID_M).floor() as i32;
+    for turn in 0..8 {
+        let yaw = UnitQuaternion::from_axis_angle(
+            &Vector3::z_axis(),
+            f64::from(turn) * std::f64::consts::FRAC_PI_4,
+        );
+        // The object turned about its centre, then moved.
+        let turned = Translation3::from(centre.coords)
+            * yaw
+            * Translation3::from(-centre.coords)
+            * robot_from_object;
+        let (lo, hi) = bounds_of(&turned, shape);
+        let (cx, cy) = ((lo.x + hi.x) / 2.0, (lo.y + hi.y) / 2.0);
+        let (hx, hy) = ((hi.x - lo.x) / 2.0, (hi.y - lo.y) / 2.0);
+        for i in -n..=n {
+            for j in -n..=n {
+                let x = bin.rim.x + f64::from(i) * DROP_GRID_M;
+                let y = bin.rim.y + f64::from(j) * DROP_GRID_M;
+                let room = bin.half_m - WALL_GAP_M;
+                if (x - bin.rim.x).abs() + hx > room || (y - bin.rim.y).abs() + hy > room {
+                    continue;
+                }
+                let moved = Translation3::new(x - cx, y - cy, 0.0) * turned;
+                // Standing on the floor, or on the highest of what is under its footprint.
+                let below = placed
+                    .iter()
+                    .filter(|p| {
+                        let (plo, phi) = p.bounds();
+                        plo.x < x + hx + PLACED_GAP_M
+                            && phi.x > x - hx - PLACED_GAP_M
+                            && plo.y < y + hy + PLACED_GAP_M
+                            && phi.y > y - hy - PLACED_GAP_M
+                    })
+                    .map(|p| p.bounds().1.z)
+                    .fold(f64::NEG_INFINITY, f64::max);
+                let base = floor.max(below);
+                let landed_pose =
+                    Translation3::new(0.0, 0.0, base + 0.001 - lowest_of(&moved)) * moved;
+                let landed = clearance::KnownBox {
+                    robot_from_object: landed_pose,
+                    shape: *shape,
+                };
+                // Packed from the corner at -x, -y (a wall on two sides).
+                let score = (x - bin.rim.x + bin.half_m) + (y - bin.rim.y + bin.half_m);
+                let top = landed.bounds().1.z;
+                let d = Drop {
+                    robot_from_hand: landed_pose * hand_from_object.inverse(),
+                    landed,
+                };
+                if below.is_finite() {
+                    stacked.push((top * 10.0 + score, d));
+                } else {
+                    floor_places.push((score, d));
+                }
+            }
+        }
+    }
+    floor_places.sort_by(|a, b| a.0.total_cmp(&b.0));
+    stacked.sort_by(|a, b| a.0.total_cmp(&b.0));
+    let mut out = Vec::new();
+    for (_, d) in floor_places.into_iter().chain(stacked) {
+        // Raised until it opens clear: its lowest point over the rim and over what stands
+        // under the hand.
+        let at_landing = d.robot_from_hand;
+        let lowest = held.lowest_z(&at_landing);
+        let mut lift = (bin.rim.z + DROP_OVER_RIM_M - lowest).max(0.0);
+        let mut found = None;
+        while lift < 0.30 {
+            let up = Translation3::new(0.0, 0.0, lift) * at_landing;
+            if clearance::pose_clear(&held, &up, &obstacles, CLEARANCE_M) {
+                found = Some(up);
+                break;
+            }
+            lift += 0.02;
+        }
+        if let Some(up) = found {
+            out.push(Drop {
+                robot_from_hand: up,
+                landed: d.landed,
+            });
+            if out.len() >= MAX_DROP_PLACES {
+                break;
+            }
+        }
+    }
+    out
+}
+
+/// Drop places worth trying (the best few).
+const MAX_DROP_PLACES: usize = 6;
+
+fn corners_of(shape: &BoxShape) -> [Vector3<f64>; 8] {
+    let h = shape.half_extents_m;
+    std::array::from_fn(|k| {
+        let s = |bit: usize| if k & bit == 0 { -1.0 } else { 1.0 };
+        shape.center_m + Vector3::new(s(1) * h.x, s(2) * h.y, s(4) * h.z)
+    })
+}
+
+fn bounds_of(pose: &Transform, shape: &BoxShape) -> (Vector3<f64>, Vector3<f64>) {
+    clearance::KnownBox {
+        robot_from_object: *pose,
+        shape: *shape,
+    }
+    .bounds()
 }
 
 /// What a measurement at one view got.
@@ -1210,11 +1728,27 @@ const LOOKED_AT_RADIUS_M: f64 = 0.05;
 /// again above the mark) (m).
 const SPOT_HALF_M: f64 = 0.06;
 
-/// Distances behind a target (along its approach axis) the way down may start from (m).
-const BEHIND_M: [f64; 2] = [0.15, 0.25];
+/// Lowest hand origin of a point a way to a standoff turns at (m).
+const MIN_TURN_HAND_Z_M: f64 = 0.03;
+
+/// The last stretch of a way to a standoff, kept with no margin of its own beyond the hand
+/// model's clearance (the planner checked the standoff with its margins) (m).
+const STANDOFF_END_ZONE_M: f64 = 0.03;
+
+/// Sampling step of the checked moves (m).
+const ROUTE_STEP_M: f64 = 0.005;
 
 /// Margin kept around known boxes by the supervisor's own moves (m).
 const CLEARANCE_M: f64 = 0.005;
+
+/// Nothing on the table stands higher than this (the tallest object the cell handles, the
+/// 205 mm bottle, and a margin): measuring views keep the whole hand above it where they
+/// can, since what is not yet known may stand under it (m).
+const UNKNOWN_TOP_M: f64 = 0.215;
+
+/// The controller's workspace for the hand origin (its default limits, less 20 mm), min
+/// and max corner (m).
+const CONTROLLER_WORKSPACE_M: ([f64; 3], [f64; 3]) = ([-0.88, -0.88, -0.03], [0.88, 0.88, 0.98]);
 
 /// Lowest fingertip height of a measuring view (m).
 const MIN_VIEW_HAND_Z_M: f64 = 0.10;
@@ -1222,8 +1756,12 @@ const MIN_VIEW_HAND_Z_M: f64 = 0.10;
 /// Restarts of perception within one trial before it fails.
 const MAX_PERCEPTION_RESTARTS: u32 = 3;
 
+/// Controller faults acknowledged within one trial before it fails.
+const MAX_RECOVERIES: usize = 12;
+
 /// The search viewpoints: the camera 420 mm from the table's centre, `elevation_deg` down,
-/// from six directions around it, and one from above.
+/// from six directions around it, and one from above. Not turned [`fingers_up`]: the
+/// image's wide side stays across the table (the hand is over the table's edge there).
 pub fn search_views(table: &Table, elevation_deg: f64) -> Vec<Transform> {
     let c =
         table.robot_from_table * Point3::new(table.size_m[0] / 2.0, table.size_m[1] / 2.0, 0.06);
@@ -1236,6 +1774,90 @@ pub fn search_views(table: &Table, elevation_deg: f64) -> Vec<Transform> {
     }
     views.push(look_at(&(c + Vector3::new(-0.05, 0.0, 0.45)), &c));
     views
+}
+
+/// `view` (looking at `centre`) turned up about `centre` in steps of 2° (at most 20°) until
+/// the hand's lowest point (`lowest` of the camera pose) is over [`UNKNOWN_TOP_M`]: the
+/// search views come before anything is known.
+fn raise_view(
+    view: &Transform,
+    centre: &Vector3<f64>,
+    lowest: &dyn Fn(&Transform) -> f64,
+) -> Transform {
+    let offset = view.translation.vector - centre;
+    let Some(axis) = offset.cross(&Vector3::z()).try_normalize(1e-9) else {
+        return *view;
+    };
+    for k in 0..=10 {
+        let turn = UnitQuaternion::from_axis_angle(
+            &nalgebra::Unit::new_unchecked(axis),
+            f64::from(k) * 2f64.to_radians(),
+        );
+        let eye = centre + turn * offset;
+        if eye.z > centre.z + offset.norm() * 0.97 {
+            break;
+        }
+        let v = look_at(&eye, centre);
+        if lowest(&v) >= UNKNOWN_TOP_M {
+            return v;
+        }
+    }
+    *view
+}
+
+/// A camera pose from [`look_at`] (image x horizontal, y down the view) turned a quarter
+/// about the optical axis: image x down the view, so the hand, mounted on the camera's −x
+/// side, is above the line of sight rather than beside it and its lower finger under it (a
+/// finger under the line of sight meets what the camera looks over).
+pub fn fingers_up(robot_from_camera: &Transform) -> Transform {
+    robot_from_camera
+        * UnitQuaternion::from_axis_angle(&Vector3::z_axis(), std::f64::consts::FRAC_PI_2)
+}
+
+/// A mark seen but not read: somewhere along its line of sight.
+#[derive(Debug, Clone, Copy)]
+struct Spot {
+    /// Where it is taken to be (at the depth its size suggests).
+    point: Vector3<f64>,
+    /// The camera that saw it, and the unit direction from there.
+    eye: Vector3<f64>,
+    dir: Vector3<f64>,
+    /// Distance from the camera to `point` (m).
+    depth_m: f64,
+}
+
+/// The share of a spot's depth its mark may really be at (its size gives the depth only
+/// roughly: marks differ in size).
+const SPOT_DEPTH_RANGE: (f64, f64) = (0.5, 1.6);
+
+/// Grown by this, a known box explains a spot whose line of sight meets it (m).
+const SPOT_EXPLAIN_MARGIN_M: f64 = 0.015;
+
+impl Spot {
+    /// Does its line of sight meet `known` (grown by [`SPOT_EXPLAIN_MARGIN_M`]) within the
+    /// depths the mark can be at?
+    fn explained_by(&self, known: &clearance::KnownBox) -> bool {
+        let inv = known.robot_from_object.inverse();
+        let o = (inv * Point3::from(self.eye)).coords - known.shape.center_m;
+        let d = inv.rotation * self.dir;
+        let h = known.shape.half_extents_m + Vector3::repeat(SPOT_EXPLAIN_MARGIN_M);
+        let (mut t0, mut t1) = (
+            self.depth_m * SPOT_DEPTH_RANGE.0,
+            self.depth_m * SPOT_DEPTH_RANGE.1,
+        );
+        for k in 0..3 {
+            if d[k].abs() < 1e-12 {
+                if o[k].abs() > h[k] {
+                    return false;
+                }
+                continue;
+            }
+            let (a, b) = ((-h[k] - o[k]) / d[k], (h[k] - o[k]) / d[k]);
+            t0 = t0.max(a.min(b));
+            t1 = t1.min(a.max(b));
+        }
+        t0 <= t1
+    }
 }
 
 /// A mark to centre on.
@@ -1257,7 +1879,7 @@ fn collect_targets(
     table_marks: &[Vector3<f64>],
     in_bin: &dyn Fn(&Vector3<f64>) -> bool,
     out: &mut Vec<Target>,
-    unread: &mut Vec<Vector3<f64>>,
+    unread: &mut Vec<Spot>,
 ) {
     let Some(cam) = transform_from_shm_pose(&r.robot_from_camera) else {
         return;
@@ -1296,7 +1918,12 @@ fn collect_targets(
             if p.z < LOWEST_MARK_Z_M && down < -1e-3 {
                 p = eye + world_ray * ((LOWEST_MARK_Z_M - eye.z) / down);
             }
-            unread.push(p);
+            unread.push(Spot {
+                point: p,
+                eye,
+                dir: world_ray.normalize(),
+                depth_m: (p - eye).norm(),
+            });
             p
         };
         let Some(back) = (eye - point).try_normalize(1e-9) else {
@@ -1345,6 +1972,116 @@ mod tests {
         );
         assert!((jaw_opening(&shape, &turned, 0.1) - 0.09).abs() < 1e-9);
         assert!((jaw_opening(&shape, &turned, 0.08) - 0.08).abs() < 1e-9);
+    }
+
+    #[test]
+    fn a_low_search_view_is_turned_up_until_the_hand_is_high_enough() {
+        let centre = Vector3::new(0.6, 0.0, 0.06);
+        let view = look_at(&(centre + Vector3::new(-0.34, 0.0, 0.24)), &centre);
+        // "Lowest point": the camera's own height less 150 mm.
+        let lowest = |v: &Transform| v.translation.z - 0.15;
+        assert!(lowest(&view) < UNKNOWN_TOP_M);
+        let raised = raise_view(&view, &centre, &lowest);
+        assert!(lowest(&raised) >= UNKNOWN_TOP_M, "{raised:?}");
+        // Same distance from the centre, still looking at it.
+        let d0 = (view.translation.vector - centre).norm();
+        let d1 = (raised.translation.vector - centre).norm();
+        assert!((d0 - d1).abs() < 1e-9);
+        let axis = raised.rotation * Vector3::z();
+        let to_centre = (centre - raised.translation.vector).normalize();
+        assert!(axis.dot(&to_centre) > 0.9999);
+        // High enough already: unchanged.
+        let high = |v: &Transform| v.translation.z;
+        assert_eq!(raise_view(&view, &centre, &high), view);
+    }
+
+    #[test]
+    fn a_spot_is_explained_by_a_known_box_its_line_of_sight_meets() {
+        let known = clearance::KnownBox {
+            robot_from_object: Transform::translation(0.6, 0.0, 0.0),
+            shape: BoxShape {
+                center_m: Vector3::new(0.0, 0.0, 0.05),
+                half_extents_m: Vector3::new(0.03, 0.03, 0.05),
+            },
+        };
+        let eye = Vector3::new(0.2, 0.0, 0.3);
+        let spot = |target: Vector3<f64>| Spot {
+            point: target,
+            eye,
+            dir: (target - eye).normalize(),
+            depth_m: (target - eye).norm(),
+        };
+        // Looking at the box's front face: explained.
+        assert!(spot(Vector3::new(0.57, 0.0, 0.06)).explained_by(&known));
+        // Looking 150 mm beside it: an unknown object.
+        assert!(!spot(Vector3::new(0.57, 0.15, 0.06)).explained_by(&known));
+        // The box far behind where the mark can be (its depth says it is much nearer).
+        let near = Vector3::new(0.3, 0.0, 0.25);
+        let mut s = spot(near);
+        s.dir = (Vector3::new(0.57, 0.0, 0.06) - eye).normalize();
+        assert!(!s.explained_by(&known));
+    }
+
+    #[test]
+    fn drops_spread_over_the_container_floor_and_keep_clear_of_what_is_there() {
+        let hand = HandModel::paper_like();
+        let bin = Bin {
+            rim: Vector3::new(0.42, 0.38, 0.10),
+            half_m: 0.12,
+            depth_m: 0.10,
+        };
+        // A bottle held from the side at 130 mm (hand approach along +x, jaw along y).
+        let shape = BoxShape {
+            center_m: Vector3::new(0.0, 0.0, 0.1025),
+            half_extents_m: Vector3::new(0.033, 0.033, 0.1025),
+        };
+        let object = Transform::translation(0.6, 0.0, 0.0);
+        let grasp = object
+            * Transform::from_parts(
+                Translation3::new(0.0, 0.0, 0.13),
+                UnitQuaternion::from_euler_angles(0.0, -std::f64::consts::FRAC_PI_2, 0.0),
+            );
+        let hand_from_object = grasp.inverse() * object;
+        let mut placed: Vec<clearance::KnownBox> = Vec::new();
+        for k in 0..4 {
+            let drops = drop_candidates(
+                &hand,
+                &grasp,
+                &hand_from_object,
+                &shape,
+                0.096,
+                &bin,
+                &placed,
+            );
+            let d = drops
+                .first()
+                .copied()
+                .unwrap_or_else(|| panic!("room for bottle {k}"));
+            let (lo, hi) = d.landed.bounds();
+            // Inside the walls, on the floor.
+            assert!(lo.x >= bin.rim.x - bin.half_m && hi.x <= bin.rim.x + bin.half_m);
+            assert!(lo.y >= bin.rim.y - bin.half_m && hi.y <= bin.rim.y + bin.half_m);
+            assert!((lo.z - 0.0).abs() < 0.002, "on the floor: {lo:?}");
+            // Apart from the ones before.
+            for p in &placed {
+                let (plo, phi) = p.bounds();
+                let apart = lo.x >= phi.x || hi.x <= plo.x || lo.y >= phi.y || hi.y <= plo.y;
+                assert!(apart, "bottle {k} on another");
+            }
+            // Released above the rim, the hand clear of the walls and the others.
+            let walls = container_walls(&bin.rim, bin.half_m, bin.depth_m, 0.005);
+            let mut obstacles = walls.to_vec();
+            obstacles.extend(placed.iter().copied());
+            let held = clearance::Moving::hand(&hand, 0.096).carrying(&hand_from_object, &shape);
+            assert!(held.lowest_z(&d.robot_from_hand) >= bin.rim.z);
+            assert!(clearance::pose_clear(
+                &held,
+                &d.robot_from_hand,
+                &obstacles,
+                0.004
+            ));
+            placed.push(d.landed);
+        }
     }
 
     #[test]

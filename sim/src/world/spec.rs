@@ -233,8 +233,9 @@ impl SceneSpec {
     /// [`RANDOM_REACH_M`] of the base, each with at least one grasp candidate whose hand
     /// (at an opening 20 mm wider than the object) is free of the table and the other
     /// objects at the grasp and along a 100 mm approach. About one object in seven has all
-    /// its marks hidden (an object the cameras cannot know), the others each mark with
-    /// probability 0.2. Deterministic in `seed`.
+    /// its marks but one hidden, the others each mark with probability 0.2; every object
+    /// keeps one mark at least (without one it cannot be known, so never conveyed).
+    /// Deterministic in `seed`.
     pub fn random(seed: u64) -> SceneSpec {
         let mut rng = StdRng::seed_from_u64(seed ^ 0x5EED_0FCE_1100);
         let mut s = SceneSpec::empty(&format!("random-{seed}"));
@@ -323,13 +324,19 @@ fn try_random_layout(
         if counts[k] > 1 {
             d.name = format!("{}_{}", d.name, counts[k]);
         }
-        let hidden = if rng.random_bool(1.0 / 7.0) {
-            (0..d.marks.len()).collect()
+        // Every object keeps one mark at least: an object without a readable mark cannot be
+        // known (its name, shape, grasps and container come from the payload), so the task
+        // could never be completed. Which one stays is random.
+        let n = d.marks.len();
+        let keep = rng.random_range(0..n.max(1));
+        let mut hidden: Vec<usize> = if rng.random_bool(1.0 / 7.0) {
+            (0..n).filter(|&m| m != keep).collect()
         } else {
-            (0..d.marks.len())
-                .filter(|_| rng.random_bool(0.2))
-                .collect()
+            (0..n).filter(|_| rng.random_bool(0.2)).collect()
         };
+        if hidden.len() == n {
+            hidden.retain(|&m| m != keep);
+        }
         objects.push(ObjectSpec {
             description: d,
             robot_from_object: p,
@@ -693,7 +700,12 @@ mod tests {
                 let r = o.robot_from_object.translation.vector.xy().norm();
                 assert!((RANDOM_REACH_M.0..=RANDOM_REACH_M.1).contains(&r));
                 assert!(has_free_grasp(&s.hand, &s.objects, i, &bodies, &table));
-                if o.hidden_marks.len() == o.description.marks.len() {
+                assert!(
+                    o.hidden_marks.len() < o.description.marks.len(),
+                    "seed {seed}: {} has no mark left",
+                    o.name()
+                );
+                if o.hidden_marks.len() + 1 == o.description.marks.len() {
                     hidden_all += 1;
                 }
                 for k in 0..i {

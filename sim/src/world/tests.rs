@@ -432,7 +432,10 @@ fn a_rendered_view_reads_back_the_true_pose() {
                 .objects
                 .iter()
                 .position(|o| o.name().starts_with("juice_250ml_") && o.hidden_marks.is_empty())?;
-            Some((s, i))
+            // Alone on the table (its neighbours there may cover the mark).
+            let mut alone = s.clone();
+            alone.objects = vec![s.objects[i].clone()];
+            Some((alone, 0))
         })
         .expect("a scene with a second juice pack");
     let mut w = World::new(&spec, 5).unwrap();
