@@ -100,6 +100,11 @@ pub struct AbortBenchReport {
     pub trips_wall_s: f64,
     #[serde(skip)]
     pub steal_ms: Option<f64>,
+    /// Trips slower than 200 µs and than 1 ms.
+    #[serde(skip)]
+    pub over_200_us: usize,
+    #[serde(skip)]
+    pub over_1_ms: usize,
 }
 
 const TRIP_DISTANCE_M: f64 = 0.02;
@@ -152,6 +157,10 @@ pub fn run(args: &AbortBenchArgs) -> anyhow::Result<()> {
     println!(
         "latency     p50 {:.1} µs   p99 {:.1} µs   p99.9 {:.1} µs   max {:.1} µs",
         report.p50_us, report.p99_us, report.p999_us, report.max_us
+    );
+    println!(
+        "tail        {} trips over 200 µs, {} over 1 ms",
+        report.over_200_us, report.over_1_ms
     );
     if let Some(st) = report.loop_stats {
         println!(
@@ -320,6 +329,7 @@ pub fn measure(args: &AbortBenchArgs) -> anyhow::Result<AbortBenchReport> {
         bar.finish_and_clear();
     }
     let s = summarise(latencies);
+    let tail = (s.over_200_us, s.over_1_ms);
     Ok(AbortBenchReport {
         transport: transport_name(args, &arm_bus),
         samples: s.samples,
@@ -334,6 +344,8 @@ pub fn measure(args: &AbortBenchArgs) -> anyhow::Result<AbortBenchReport> {
         spurious_aborts,
         recoveries,
         loop_stats: rig.latest.map(|s| s.stats),
+        over_200_us: tail.0,
+        over_1_ms: tail.1,
         trips_wall_s: (monotonic_ns() - trips_started_ns) as f64 * 1e-9,
         steal_ms: steal_before_ns
             .zip(super::host::steal_ns())

@@ -8,6 +8,11 @@ pub struct Summary {
     pub p99_us: f64,
     pub p999_us: f64,
     pub max_us: f64,
+    /// Values above 200 µs and above 1 ms.
+    #[serde(skip)]
+    pub over_200_us: usize,
+    #[serde(skip)]
+    pub over_1_ms: usize,
 }
 
 /// Nearest-rank percentile of sorted nanosecond values, in µs.
@@ -28,6 +33,8 @@ pub fn summarise(mut ns: Vec<u64>) -> Summary {
         p99_us: rank(&ns, 99.0),
         p999_us: rank(&ns, 99.9),
         max_us: ns.last().map_or(f64::NAN, |&v| v as f64 / 1e3),
+        over_200_us: ns.iter().filter(|&&v| v > 200_000).count(),
+        over_1_ms: ns.iter().filter(|&&v| v > 1_000_000).count(),
     }
 }
 
@@ -40,6 +47,7 @@ mod tests {
         assert_eq!(s.p99_us, 990.0);
         assert_eq!(s.p999_us, 999.0);
         assert_eq!(s.max_us, 1000.0);
+        assert_eq!((s.over_200_us, s.over_1_ms), (800, 0));
         assert!(super::summarise(vec![]).p50_us.is_nan());
     }
 }
