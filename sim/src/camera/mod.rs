@@ -750,26 +750,7 @@ impl<'a> Prepared<'a> {
                 None
             }
             Shape::Cylinder { radius_m: r } => {
-                // Axis along y through (0, 0, -r).
-                let (ox, oz) = (o.x, o.z + r);
-                let a = d.x * d.x + d.z * d.z;
-                if a < 1e-15 {
-                    return None;
-                }
-                let b = 2.0 * (ox * d.x + oz * d.z);
-                let c = ox * ox + oz * oz - r * r;
-                let disc = b * b - 4.0 * a * c;
-                if disc < 0.0 {
-                    return None;
-                }
-                let t = (-b - disc.sqrt()) / (2.0 * a);
-                if t <= 0.0 {
-                    return None;
-                }
-                let p = o + d * t;
-                if p.y.abs() > m.body_half_m {
-                    return None;
-                }
+                let (t, p) = ray_meets_cylinder(&o, &d, r, m.body_half_m)?;
                 Some((t, Hit::Cylinder(p)))
             }
         }
@@ -894,6 +875,38 @@ fn quantise(v: f32) -> u8 {
     let c = v.clamp(0.0, 255.0);
     let t = c as u32;
     (t + u32::from(c - t as f32 >= 0.5)) as u8
+}
+
+/// Where the ray `o + t·d` (mark frame) first meets a mark on a cylinder of radius `r` whose
+/// axis runs along y through (0, 0, −r), within `half_height_m` of the axis' middle: `t` and
+/// the point. The renderer and its reference share it, so both decide every pixel alike.
+#[inline]
+pub(super) fn ray_meets_cylinder(
+    o: &Vector3<f64>,
+    d: &Vector3<f64>,
+    r: f64,
+    half_height_m: f64,
+) -> Option<(f64, Vector3<f64>)> {
+    let (ox, oz) = (o.x, o.z + r);
+    let a = d.x * d.x + d.z * d.z;
+    if a < 1e-15 {
+        return None;
+    }
+    let b = 2.0 * (ox * d.x + oz * d.z);
+    let c = ox * ox + oz * oz - r * r;
+    let disc = b * b - 4.0 * a * c;
+    if disc < 0.0 {
+        return None;
+    }
+    let t = (-b - disc.sqrt()) / (2.0 * a);
+    if t <= 0.0 {
+        return None;
+    }
+    let p = o + d * t;
+    if p.y.abs() > half_height_m {
+        return None;
+    }
+    Some((t, p))
 }
 
 /// The normalised Gaussian taps of `gaussian_blur`.
@@ -1043,14 +1056,8 @@ fn fill_convex(img: &mut [f32], w: usize, h: usize, poly: &[[f64; 2]], colour: [
 }
 
 fn gaussian_blur(img: &mut [f32], w: usize, h: usize, sigma: f64) {
-    let r = (3.0 * sigma).ceil() as isize;
-    let mut k: Vec<f32> = (-r..=r)
-        .map(|i| (-(i * i) as f64 / (2.0 * sigma * sigma)).exp() as f32)
-        .collect();
-    let s: f32 = k.iter().sum();
-    for v in k.iter_mut() {
-        *v /= s;
-    }
+    let k = blur_kernel(sigma);
+    let r = (k.len() / 2) as isize;
     let mut tmp = vec![0f32; img.len()];
     for y in 0..h {
         for x in 0..w {

@@ -66,26 +66,7 @@ fn hit(m: &SceneMark, mark_from_camera: &Pose, dir: &Vector3<f64>) -> Option<(f6
             None
         }
         Shape::Cylinder { radius_m: r } => {
-            // Axis along y through (0, 0, -r).
-            let (ox, oz) = (o.x, o.z + r);
-            let a = d.x * d.x + d.z * d.z;
-            if a < 1e-15 {
-                return None;
-            }
-            let b = 2.0 * (ox * d.x + oz * d.z);
-            let c = ox * ox + oz * oz - r * r;
-            let disc = b * b - 4.0 * a * c;
-            if disc < 0.0 {
-                return None;
-            }
-            let t = (-b - disc.sqrt()) / (2.0 * a);
-            if t <= 0.0 {
-                return None;
-            }
-            let p = o + d * t;
-            if p.y.abs() > m.body_half_m {
-                return None;
-            }
+            let (t, p) = super::ray_meets_cylinder(&o, &d, r, m.body_half_m)?;
             let phi = p.x.atan2(p.z + r);
             let u = r * phi;
             if let Some(c) = tex.sample_reference(u, p.y) {
