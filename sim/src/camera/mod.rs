@@ -733,14 +733,7 @@ impl<'a> Prepared<'a> {
         let d = self.rot * Vector3::new(x, y, 1.0);
         match m.shape {
             Shape::Plane => {
-                if d.z.abs() < 1e-12 {
-                    return None;
-                }
-                let t = -o.z / d.z;
-                if t <= 0.0 {
-                    return None;
-                }
-                let p = o + d * t;
+                let (t, p) = ray_meets_plane(&o, &d)?;
                 if let Some((fx, fy)) = m.texture.texel_coords(p.x, p.y) {
                     return Some((t, Hit::Print(fx, fy)));
                 }
@@ -875,6 +868,20 @@ fn quantise(v: f32) -> u8 {
     let c = v.clamp(0.0, 255.0);
     let t = c as u32;
     (t + u32::from(c - t as f32 >= 0.5)) as u8
+}
+
+/// Where the ray `o + t·d` (mark frame) meets the plane z = 0 of a flat mark, in front of
+/// the camera: `t` and the point. Shared by the renderer and its reference.
+#[inline]
+pub(super) fn ray_meets_plane(o: &Vector3<f64>, d: &Vector3<f64>) -> Option<(f64, Vector3<f64>)> {
+    if d.z.abs() < 1e-12 {
+        return None;
+    }
+    let t = -o.z / d.z;
+    if t <= 0.0 {
+        return None;
+    }
+    Some((t, o + d * t))
 }
 
 /// Where the ray `o + t·d` (mark frame) first meets a mark on a cylinder of radius `r` whose

@@ -48,14 +48,7 @@ fn hit(m: &SceneMark, mark_from_camera: &Pose, dir: &Vector3<f64>) -> Option<(f6
     let tex = &m.texture;
     match m.shape {
         Shape::Plane => {
-            if d.z.abs() < 1e-12 {
-                return None;
-            }
-            let t = -o.z / d.z;
-            if t <= 0.0 {
-                return None;
-            }
-            let p = o + d * t;
+            let (t, p) = super::ray_meets_plane(&o, &d)?;
             if let Some(c) = tex.sample_reference(p.x, p.y) {
                 return Some((t, c));
             }
