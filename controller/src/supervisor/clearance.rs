@@ -290,12 +290,17 @@ const TURN_AZIMUTHS: usize = 16;
 /// the way), down to it and in to the target. Turning points: the target itself (straight
 /// down), then points behind it along its approach axis and beside it at several distances,
 /// directions and heights, shortest way first. `None` when no way is clear.
+///
+/// A search that finds no way tries every turning point, which takes a while (most in a
+/// debug build): `keep_alive` is called before each, so the caller can keep its heartbeat
+/// going (the controller stops the arm when it lapses).
 pub fn plan_route(
     m: &Moving,
     now: &Transform,
     target: &Transform,
     obstacles: &[KnownBox],
     spec: &RouteSpec,
+    keep_alive: &mut dyn FnMut(),
 ) -> Option<Vec<Transform>> {
     let prepared = prepare(obstacles);
     let mg = spec.margins;
@@ -350,6 +355,7 @@ pub fn plan_route(
             start = up;
         }
         for (_, p) in &turns {
+            keep_alive();
             let mut turn = *target;
             turn.translation.vector = *p;
             let mut over = turn;
@@ -490,8 +496,9 @@ mod tests {
             UnitQuaternion::from_euler_angles(std::f64::consts::PI, 0.0, 0.0),
         );
         assert!(pose_clear(&m, &target, &obstacles, 0.005));
-        assert!(plan_route(&m, &now, &target, &obstacles, &spec(false)).is_none());
-        let route = plan_route(&m, &now, &target, &obstacles, &spec(true)).expect("a way");
+        assert!(plan_route(&m, &now, &target, &obstacles, &spec(false), &mut || {}).is_none());
+        let route =
+            plan_route(&m, &now, &target, &obstacles, &spec(true), &mut || {}).expect("a way");
         assert_eq!(
             route.last().map(|p| p.translation),
             Some(target.translation)
@@ -518,6 +525,6 @@ mod tests {
         let m = Moving::hand(&hand, 0.09);
         let target = side(0.50, 0.0, 0.05);
         let now = Transform::translation(0.35, 0.0, 0.45);
-        assert!(plan_route(&m, &now, &target, &[cube_at(0.5)], &spec(true)).is_none());
+        assert!(plan_route(&m, &now, &target, &[cube_at(0.5)], &spec(true), &mut || {}).is_none());
     }
 }

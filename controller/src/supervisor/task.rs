@@ -529,8 +529,11 @@ impl Task<'_> {
             );
             return Ok(false);
         }
-        let route = clearance::plan_route(moving, &now, target, obstacles, &spec)
-            .filter(|r| r.iter().all(inside));
+        let link = &mut self.link;
+        let route = clearance::plan_route(moving, &now, target, obstacles, &spec, &mut || {
+            let _ = link.tick();
+        })
+        .filter(|r| r.iter().all(inside));
         let Some(route) = route else {
             // Say what is in the way straight down.
             let mut over = *target;
@@ -1265,6 +1268,7 @@ impl Task<'_> {
             };
             let placed = self.placed.get(storage).cloned().unwrap_or_default();
             let hand_from_object = grasp.inverse() * robot_from_object;
+            let link = &mut self.link;
             let drops = drop_candidates(
                 &hand,
                 &grasp,
@@ -1273,6 +1277,9 @@ impl Task<'_> {
                 a.jaw_opening_m,
                 &bin,
                 &placed,
+                &mut || {
+                    let _ = link.tick();
+                },
             );
             if drops.is_empty() {
                 self.rec.approaches.push(ApproachRecord {
@@ -1542,6 +1549,9 @@ fn container_walls(
 /// the walls and of what stands there, opening with their lowest point 30 mm over the rim
 /// (or higher when the hand would meet something standing in the container). When nothing
 /// fits on the floor, on top of what is there, lowest first.
+// The grasp, the object and the bin are all inputs of one pure search; a struct for them
+// would only be built to be taken apart here.
+#[allow(clippy::too_many_arguments)]
 fn drop_candidates(
     hand: &HandModel,
     grasp: &Transform,
@@ -1550,6 +1560,7 @@ fn drop_candidates(
     release_m: f64,
     bin: &Bin,
     placed: &[clearance::KnownBox],
+    keep_alive: &mut dyn FnMut(),
 ) -> Vec<Drop> {
     let robot_from_object = grasp * hand_from_object;
     let floor = bin.rim.z - bin.depth_m;
@@ -1568,6 +1579,7 @@ fn drop_candidates(
     let mut stacked: Vec<(f64, Drop)> = Vec::new();
     let n = (bin.half_m / DROP_GRID_M).floor() as i32;
     for turn in 0..8 {
+        keep_alive();
         let yaw = UnitQuaternion::from_axis_angle(
             &Vector3::z_axis(),
             f64::from(turn) * std::f64::consts::FRAC_PI_4,
@@ -1627,6 +1639,7 @@ fn drop_candidates(
     stacked.sort_by(|a, b| a.0.total_cmp(&b.0));
     let mut out = Vec::new();
     for (_, d) in floor_places.into_iter().chain(stacked) {
+        keep_alive();
         // Raised until it opens clear: its lowest point over the rim and over what stands
         // under the hand.
         let at_landing = d.robot_from_hand;
@@ -2052,6 +2065,7 @@ mod tests {
                 0.096,
                 &bin,
                 &placed,
+                &mut || {},
             );
             let d = drops
                 .first()
