@@ -329,7 +329,6 @@ pub fn measure(args: &AbortBenchArgs) -> anyhow::Result<AbortBenchReport> {
         bar.finish_and_clear();
     }
     let s = summarise(latencies);
-    let tail = (s.over_200_us, s.over_1_ms);
     Ok(AbortBenchReport {
         transport: transport_name(args, &arm_bus),
         samples: s.samples,
@@ -344,8 +343,8 @@ pub fn measure(args: &AbortBenchArgs) -> anyhow::Result<AbortBenchReport> {
         spurious_aborts,
         recoveries,
         loop_stats: rig.latest.map(|s| s.stats),
-        over_200_us: tail.0,
-        over_1_ms: tail.1,
+        over_200_us: s.over_200_us,
+        over_1_ms: s.over_1_ms,
         trips_wall_s: (monotonic_ns() - trips_started_ns) as f64 * 1e-9,
         steal_ms: steal_before_ns
             .zip(super::host::steal_ns())
@@ -421,9 +420,7 @@ fn measure_floor(
                 && f.id() == echo_id
             {
                 // Timed like the abort path: when the echo went onto the arm bus.
-                let read_ns = monotonic_ns();
-                let on_bus_ns = arm.last_frame_bus_time_ns().unwrap_or(read_ns).min(read_ns);
-                samples.push(on_bus_ns.saturating_sub(t0));
+                samples.push(super::rig::on_bus_ns(&arm).saturating_sub(t0));
                 break;
             }
             if monotonic_ns() > deadline {

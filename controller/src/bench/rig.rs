@@ -44,12 +44,17 @@ impl<B: CanBus> CanBus for StopTap<B> {
         if let Some(f) = &frame
             && f.id() == self.stop_id
         {
-            let read_ns = monotonic_ns();
-            let on_bus_ns = self.inner.last_frame_bus_time_ns().unwrap_or(read_ns);
-            self.last_stop_ns.set(on_bus_ns.min(read_ns));
+            self.last_stop_ns.set(on_bus_ns(&self.inner));
         }
         Ok(frame)
     }
+}
+
+/// When the frame `bus` returned last went onto the bus: the transport's stamp where it has
+/// one, else now (the time it is read); never later than now.
+pub fn on_bus_ns(bus: &impl CanBus) -> u64 {
+    let read_ns = monotonic_ns();
+    bus.last_frame_bus_time_ns().unwrap_or(read_ns).min(read_ns)
 }
 
 /// Where the emulated sensor's frames go.
