@@ -61,14 +61,30 @@ pub struct LoopSection {
     pub realtime_priority: i32,
     pub lock_memory: bool,
     /// With `wait = "spin-poll"`: the fraction of the time the loop stays on its CPU. The
-    /// wait alternates busy-polling with naps of `nap_us`, so that a SCHED_FIFO loop stays
-    /// under the kernel's real-time throttling limit (`kernel.sched_rt_runtime_us`, 95% by
-    /// default), which would otherwise freeze it for 50 ms every second. The share counts
-    /// the time a nap really took, which is longer than asked. A trip that lands in a nap
-    /// waits for that nap to end. 1.0 where throttling is disabled.
-    pub spin_fraction: f64,
+    /// wait alternates busy-polling with naps of `nap_us`; the share counts the time a nap
+    /// really took, which is longer than asked. A trip that lands in a nap waits for it to
+    /// end. Unset (the default): [`auto_spin_fraction`] of the kernel's RT throttling.
+    pub spin_fraction: Option<f64>,
     /// Length of one nap between spin slices.
     pub nap_us: f64,
+}
+
+/// The spin-poll share of the CPU when the configuration leaves it unset, given the kernel's
+/// RT throttling share (`None`: throttling off).
+///
+/// - Throttling on (`kernel.sched_rt_runtime_us` ≥ 0, 95 % by default): 0.8, well under the
+///   limit. The kernel still lends the CPU to starved normal tasks for up to 50 ms at a time
+///   (its fair server), which is what decides this setting's tail; a hard loop wants
+///   throttling off.
+/// - Throttling off: 0.99. The 1 % left lets the kernel's per-CPU threads on the loop's CPU
+///   run. Not more: on a kernel without preemption (`preempt=none`, as on the VM the figures
+///   come from) every nap hands the CPU to a task that may sit in a kernel path for
+///   milliseconds before the loop can have it back, so fewer naps mean a shorter tail.
+pub fn auto_spin_fraction(rt_throttling_share: Option<f64>) -> f64 {
+    match rt_throttling_share {
+        Some(_) => 0.8,
+        None => 0.99,
+    }
 }
 
 impl Default for LoopSection {
@@ -79,7 +95,7 @@ impl Default for LoopSection {
             cpu: None,
             realtime_priority: 80,
             lock_memory: true,
-            spin_fraction: 0.8,
+            spin_fraction: None,
             nap_us: 10.0,
         }
     }
@@ -389,7 +405,10 @@ impl ControllerConfig {
                 "below 10 Hz the sensor-abort path is too slow",
             ));
         }
-        let spin_fraction = self.loop_.spin_fraction;
+        let spin_fraction = self
+            .loop_
+            .spin_fraction
+            .unwrap_or_else(|| auto_spin_fraction(crate::rt::rt_throttling_share()));
         if !(0.0..=1.0).contains(&spin_fraction) {
             return Err(invalid(
                 "loop.spin_fraction",
@@ -626,6 +645,20 @@ impl GripperSection {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn an_unset_spin_fraction_follows_rt_throttling() {
+        assert!(auto_spin_fraction(Some(0.95)) < 0.95);
+        assert!(auto_spin_fraction(None) > auto_spin_fraction(Some(0.95)));
+        let r = ControllerConfig::default().resolve().unwrap();
+        assert_eq!(
+            r.spin_fraction,
+            auto_spin_fraction(crate::rt::rt_throttling_share())
+        );
+        let c = ControllerConfig::parse("[loop]\nspin_fraction = 0.5\n", "t").unwrap();
+        assert_eq!(c.resolve().unwrap().spin_fraction, 0.5);
+        assert!(resolve_err("[loop]\nspin_fraction = 1.5\n").contains("loop.spin_fraction"));
+    }
 
     #[test]
     fn defaults_resolve() {

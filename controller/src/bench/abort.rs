@@ -48,7 +48,8 @@ pub struct AbortBenchArgs {
     /// Controller wait strategy: spin-poll or sleep.
     #[arg(long, default_value = "spin-poll")]
     pub wait: String,
-    /// Controller spin-poll share of the time on the CPU (default: the controller's, 0.8).
+    /// Controller spin-poll share of the time on the CPU (default: the controller's: 0.99
+    /// with the kernel's RT throttling off, 0.8 with it on).
     #[arg(long)]
     pub spin_fraction: Option<f64>,
     /// Controller nap between spin slices, µs (default: the controller's, 10).
@@ -179,6 +180,7 @@ pub fn run(args: &AbortBenchArgs) -> anyhow::Result<()> {
             100.0 * steal * 1e-3 / (report.trips_wall_s * super::host::cpus() as f64).max(1e-9)
         );
     }
+    println!("kernel      {}", rt_throttling_text(crate::rt::rt_throttling_share()));
     if let Some(f) = report.floor {
         println!(
             "floor       p50 {:.1} µs   p99 {:.1} µs   p99.9 {:.1} µs   max {:.1} µs  ({} echoes, no controller)",
@@ -186,6 +188,19 @@ pub fn run(args: &AbortBenchArgs) -> anyhow::Result<()> {
         );
     }
     Ok(())
+}
+
+/// What the kernel's RT throttling means for the figures above.
+fn rt_throttling_text(share: Option<f64>) -> String {
+    match share {
+        None => "RT throttling off (kernel.sched_rt_runtime_us = -1)".into(),
+        Some(share) => format!(
+            "RT throttling ON ({:.0} % share): the kernel may take the loop's CPU for up to \
+             50 ms to run starved tasks, which decides the p99.9; set \
+             kernel.sched_rt_runtime_us=-1 for a hard loop",
+            share * 100.0
+        ),
+    }
 }
 
 /// Measures the floor and the abort path.
@@ -484,7 +499,7 @@ pub fn echo_peer(args: &EchoPeerArgs) -> anyhow::Result<()> {
     let mut file = crate::config::ControllerConfig::default();
     file.loop_.rate_hz = args.rate_hz;
     if let Some(v) = args.spin_fraction {
-        file.loop_.spin_fraction = v;
+        file.loop_.spin_fraction = Some(v);
     }
     if let Some(v) = args.nap_us {
         file.loop_.nap_us = v;

@@ -124,7 +124,7 @@ fn main() -> anyhow::Result<()> {
         file.sensors.count = v;
     }
     if let Some(v) = args.spin_fraction {
-        file.loop_.spin_fraction = v;
+        file.loop_.spin_fraction = Some(v);
     }
     if let Some(v) = args.nap_us {
         file.loop_.nap_us = v;
@@ -211,6 +211,13 @@ fn main() -> anyhow::Result<()> {
                 "spin fraction {spin:.2} ≥ the kernel's RT share {share:.2}: the kernel will \
                  throttle the loop (lower loop.spin_fraction or set kernel.sched_rt_runtime_us=-1)"
             );
+        } else {
+            tracing::warn!(
+                "the kernel's RT throttling is on ({:.0} %): it may take the loop's CPU for up \
+                 to 50 ms at a time to run starved tasks; set kernel.sched_rt_runtime_us=-1 for \
+                 a hard loop",
+                share * 100.0
+            );
         }
     }
     if let Err(e) = &rt.memory_locked {
@@ -227,6 +234,7 @@ fn main() -> anyhow::Result<()> {
         instance = %cfg.instance,
         rate_hz = 1e9 / cfg.period_ns as f64,
         wait = ?cfg.wait,
+        spin_fraction = cfg.spin_fraction,
         sensors = cfg.sensor_count,
         gripper = cfg.gripper.as_ref().map_or("none", |g| g.serial_port.as_str()),
         time_scale = cfg.time_scale,
