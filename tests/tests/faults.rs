@@ -248,6 +248,66 @@ fn killing_the_supervisor_mid_approach_stops_the_arm() {
 
 // ---- (b) restart -----------------------------------------------------------------------------
 
+/// The supervisor's heartbeat comes from its own thread while its task makes progress: a task
+/// busy computing for several heartbeat timeouts keeps the controller, a task that makes no
+/// progress for the pacer's bound loses it (the controller stops the arm).
+#[test]
+fn a_busy_supervisor_keeps_its_heartbeat_and_a_hung_one_loses_it() {
+    use controller::supervisor::heartbeat::HeartbeatPacer;
+    let _wd = Watchdog::arm(
+        "a_busy_supervisor_keeps_its_heartbeat_and_a_hung_one_loses_it",
+        TEST_LIMIT,
+    );
+    let (mut rig, opts) = virtual_rig("pacer", 1, false);
+    rig.controller = Some(ControllerProcess::spawn(&opts));
+    // The test controller's heartbeat timeout is long (slow CI); the bound is twice the
+    // time the task stays busy.
+    let timeout_ns = (opts.timeouts.heartbeat_ms * 1e6) as u64;
+    let bound = Duration::from_nanos(6 * timeout_ns);
+    let pacer = HeartbeatPacer::start(&opts.instance, bound).expect("heartbeat pacer");
+    rig.wait_until(
+        "the controller to come up with the pacer's heartbeat",
+        |r| {
+            pacer.progress();
+            r.latest.is_some_and(|s| controller_ready(&s, 1, true))
+        },
+    );
+
+    // Busy: no progress for three heartbeat timeouts, well inside the bound.
+    pacer.progress();
+    let busy_until = monotonic_ns() + 3 * timeout_ns;
+    rig.wait_until("three heartbeat timeouts of a busy task", |_| {
+        monotonic_ns() > busy_until
+    });
+    let s = rig.wait_state_after(busy_until);
+    assert_eq!(
+        s.mode,
+        ControllerMode::Holding as u32,
+        "a busy supervisor lost the controller\n{}",
+        rig.describe()
+    );
+    assert!(
+        rig.history
+            .iter()
+            .all(|s| s.mode != ControllerMode::SupervisorLost as u32),
+        "the controller lost the supervisor while its task was busy\n{}",
+        rig.describe()
+    );
+
+    // Hung: no progress at all; the beats stop a bound after the last progress.
+    pacer.progress();
+    let last_progress = monotonic_ns();
+    let s = rig.wait_state(
+        "the controller to lose a supervisor that makes no progress",
+        |s| s.mode == ControllerMode::SupervisorLost as u32,
+    );
+    assert!(
+        s.supervisor_heartbeat_ns <= last_progress + bound.as_nanos() as u64 + timeout_ns,
+        "a heartbeat came later than the bound after the last progress\n{}",
+        rig.describe()
+    );
+}
+
 #[test]
 fn a_restarted_controller_comes_up_stopped() {
     let _wd = Watchdog::arm("a_restarted_controller_comes_up_stopped", TEST_LIMIT);

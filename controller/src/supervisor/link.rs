@@ -1,22 +1,22 @@
 //! The supervisor's ports on the cell bus, and the blocking steps it is built from: move,
-//! approach, grip, capture. Every wait polls with a deadline and keeps the supervisor's
-//! heartbeat going (the controller stops the arm when it stops), and every step ends with
-//! an outcome that says what happened — never a silent hang.
+//! approach, grip, capture. Every wait polls with a deadline and marks the task's progress,
+//! which keeps the supervisor's heartbeat going ([`super::heartbeat`]; the controller stops
+//! the arm when it stops), and every step ends with an outcome that says what happened —
+//! never a silent hang.
 
 use std::time::{Duration, Instant};
 
 use iceoryx2::port::publisher::Publisher;
 use iceoryx2::port::subscriber::Subscriber;
 use iceoryx2::prelude::*;
+
+use super::heartbeat::{HeartbeatPacer, PROGRESS_BOUND};
 use shm_schema::{
     AbortCause, AbortEvent, CaptureRequest, CellBus, ControllerMode, ControllerState, FrameReport,
-    GripperObjectStatus, Heartbeat, MarkObservation, MotionKind, MotionRequest, Name,
-    ObjectEstimate, PerceptionCommand, PerceptionCommandKind, Pose, ProcessRole, SimTruth, Stamp,
-    catalogue,
+    GripperObjectStatus, MarkObservation, MotionKind, MotionRequest, Name, ObjectEstimate,
+    PerceptionCommand, PerceptionCommandKind, Pose, SimTruth, Stamp, catalogue,
 };
 
-/// Heartbeat period of the supervisor (the controller's timeout is 100 ms).
-const HEARTBEAT_PERIOD: Duration = Duration::from_millis(20);
 /// Poll interval of every wait.
 const POLL: Duration = Duration::from_micros(500);
 
@@ -72,7 +72,7 @@ fn bus_err(e: impl std::fmt::Debug) -> WaitError {
 pub struct SupervisorLink {
     _bus: CellBus,
     requests: Publisher<ipc::Service, MotionRequest, ()>,
-    heartbeat: Publisher<ipc::Service, Heartbeat, ()>,
+    heartbeat: HeartbeatPacer,
     captures: Publisher<ipc::Service, CaptureRequest, ()>,
     commands: Publisher<ipc::Service, PerceptionCommand, ()>,
     state: Subscriber<ipc::Service, ControllerState, ()>,
@@ -83,7 +83,6 @@ pub struct SupervisorLink {
     truth: Subscriber<ipc::Service, SimTruth, ()>,
     seq: u64,
     next_id: u64,
-    last_heartbeat: Option<Instant>,
     /// The newest controller state.
     pub last_state: Option<ControllerState>,
     /// The newest truth of the virtual cell.
@@ -107,7 +106,7 @@ impl SupervisorLink {
         let bus = CellBus::open(instance, "supervisor")?;
         Ok(Self {
             requests: bus.publisher(&catalogue::MOTION_REQUESTS)?,
-            heartbeat: bus.publisher(&catalogue::SUPERVISOR_HEARTBEAT)?,
+            heartbeat: HeartbeatPacer::start(instance, PROGRESS_BOUND)?,
             captures: bus.publisher(&catalogue::CAPTURE_REQUESTS)?,
             commands: bus.publisher(&catalogue::PERCEPTION_COMMANDS)?,
             state: bus.subscriber(&catalogue::CONTROLLER_STATE)?,
@@ -119,7 +118,6 @@ impl SupervisorLink {
             _bus: bus,
             seq: 0,
             next_id: 1,
-            last_heartbeat: None,
             last_state: None,
             last_truth: None,
             mark_inbox: Vec::new(),
@@ -135,23 +133,13 @@ impl SupervisorLink {
         }
     }
 
-    /// Heartbeat when due, and drain the state, marks, objects and truth.
+    /// Marks the task's progress (the heartbeat thread beats while it is recent), and
+    /// drains the state, marks, objects and truth.
     pub fn tick(&mut self) -> Result<(), WaitError> {
-        if self
-            .last_heartbeat
-            .is_none_or(|t| t.elapsed() >= HEARTBEAT_PERIOD)
-        {
-            self.last_heartbeat = Some(Instant::now());
-            let stamp = self.stamp();
-            self.heartbeat
-                .send_copy(Heartbeat {
-                    stamp,
-                    role: ProcessRole::Supervisor as u32,
-                    pid: std::process::id(),
-                    schema_fingerprint: shm_schema::SCHEMA_FINGERPRINT,
-                })
-                .map_err(bus_err)?;
+        if let Some(e) = self.heartbeat.failure() {
+            return Err(WaitError::Bus(e));
         }
+        self.heartbeat.progress();
         while let Some(s) = self.state.receive().map_err(bus_err)? {
             self.last_state = Some(*s);
         }

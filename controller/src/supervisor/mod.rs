@@ -2,6 +2,7 @@
 //!
 //! | module | what |
 //! | --- | --- |
+//! | [`heartbeat`] | the heartbeat, from its own thread while the task makes progress |
 //! | [`link`] | its ports on the bus and the blocking steps (move, approach, grip, capture) |
 //! | [`processes`] | starting, watching and restarting `cell-sim`, `cell-controller`, `cell-perception` |
 //! | [`task`] | the task sequence of one trial: search, centre, measure, fuse, plan, approach, grasp, convey, release |
@@ -11,6 +12,7 @@
 
 pub mod clearance;
 pub mod demo;
+pub mod heartbeat;
 pub mod link;
 pub mod processes;
 pub mod report;
