@@ -275,20 +275,10 @@ pub fn png_with_dpi(img: &RgbImage, dpi: f64) -> Result<Vec<u8>, MarkError> {
     Ok(out)
 }
 
-/// CRC-32 (IEEE), as PNG chunks use.
+/// CRC-32 (IEEE; the catalogue's CRC-32/ISO-HDLC), as PNG chunks use.
 fn crc32(data: &[u8]) -> u32 {
-    let mut c = 0xFFFF_FFFFu32;
-    for &b in data {
-        c ^= b as u32;
-        for _ in 0..8 {
-            c = if c & 1 != 0 {
-                (c >> 1) ^ 0xEDB8_8320
-            } else {
-                c >> 1
-            };
-        }
-    }
-    !c
+    const IEEE: crc::Crc<u32> = crc::Crc::<u32>::new(&crc::CRC_32_ISO_HDLC);
+    IEEE.checksum(data)
 }
 
 /// An A4 sheet (SVG, millimetres) with all the given marks and a caption under each.
@@ -392,6 +382,12 @@ pub fn edge_samples(per_side: usize) -> Vec<EdgeSample> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn checksums_match_the_catalogue_check_values() {
+        assert_eq!(crc32(b"123456789"), 0xCBF4_3926);
+        assert_eq!(crate::payload::crc16(b"123456789"), 0x29B1);
+    }
 
     /// The raster as it was drawn before it was split over threads: one sample at a time.
     fn render_png_reference(d: &MarkDesign, dpi: f64) -> (RgbImage, f64) {

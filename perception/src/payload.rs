@@ -82,20 +82,10 @@ fn inval(field: &'static str, why: impl Into<String>) -> PayloadError {
     }
 }
 
-/// CRC-16/CCITT-FALSE (poly 0x1021, init 0xFFFF).
+/// CRC-16/CCITT-FALSE (poly 0x1021, init 0xFFFF; the catalogue's CRC-16/IBM-3740).
 pub fn crc16(data: &[u8]) -> u16 {
-    let mut crc: u16 = 0xFFFF;
-    for &b in data {
-        crc ^= (b as u16) << 8;
-        for _ in 0..8 {
-            crc = if crc & 0x8000 != 0 {
-                (crc << 1) ^ 0x1021
-            } else {
-                crc << 1
-            };
-        }
-    }
-    crc
+    const CCITT_FALSE: crc::Crc<u16> = crc::Crc::<u16>::new(&crc::CRC_16_IBM_3740);
+    CCITT_FALSE.checksum(data)
 }
 
 fn q_i16(field: &'static str, v: f64, step: f64) -> Result<i16, PayloadError> {

@@ -1,35 +1,25 @@
 //! Checksums used by the device protocols.
 
+use crc::{CRC_8_SAE_J1850, CRC_16_IBM_3740, CRC_16_MODBUS, Crc};
+
+const J1850: Crc<u8> = Crc::<u8>::new(&CRC_8_SAE_J1850);
+const CCITT_FALSE: Crc<u16> = Crc::<u16>::new(&CRC_16_IBM_3740);
+const MODBUS: Crc<u16> = Crc::<u16>::new(&CRC_16_MODBUS);
+
 /// CRC-8/SAE-J1850 (poly 0x1D, init 0xFF, xorout 0xFF), as AUTOSAR E2E profile 1 uses.
 pub fn crc8_j1850(bytes: &[u8]) -> u8 {
-    let mut crc: u8 = 0xFF;
-    for &b in bytes {
-        crc ^= b;
-        for _ in 0..8 {
-            crc = if crc & 0x80 != 0 {
-                (crc << 1) ^ 0x1D
-            } else {
-                crc << 1
-            };
-        }
-    }
-    crc ^ 0xFF
+    J1850.checksum(bytes)
 }
 
-/// CRC-16/CCITT-FALSE (poly 0x1021, init 0xFFFF), the usual serial-frame checksum.
+/// CRC-16/CCITT-FALSE (poly 0x1021, init 0xFFFF; the catalogue's CRC-16/IBM-3740), the usual
+/// serial-frame checksum.
 pub fn crc16_ccitt(bytes: &[u8]) -> u16 {
-    let mut crc: u16 = 0xFFFF;
-    for &b in bytes {
-        crc ^= (b as u16) << 8;
-        for _ in 0..8 {
-            crc = if crc & 0x8000 != 0 {
-                (crc << 1) ^ 0x1021
-            } else {
-                crc << 1
-            };
-        }
-    }
-    crc
+    CCITT_FALSE.checksum(bytes)
+}
+
+/// CRC-16/MODBUS (reflected poly 0xA001, init 0xFFFF, no xorout). Sent low byte first.
+pub fn crc16_modbus(bytes: &[u8]) -> u16 {
+    MODBUS.checksum(bytes)
 }
 
 #[cfg(test)]
@@ -41,5 +31,6 @@ mod tests {
     fn known_check_values() {
         assert_eq!(crc8_j1850(b"123456789"), 0x4B);
         assert_eq!(crc16_ccitt(b"123456789"), 0x29B1);
+        assert_eq!(crc16_modbus(b"123456789"), 0x4B37);
     }
 }

@@ -70,21 +70,7 @@ const FIXED_T35_NS: u64 = 1_750_000;
 /// Bits per RTU character (start, 8 data, parity or second stop, stop).
 const BITS_PER_CHAR: u64 = 11;
 
-/// CRC-16/MODBUS (reflected poly 0xA001, init 0xFFFF, no xorout). Sent low byte first.
-pub fn crc16_modbus(bytes: &[u8]) -> u16 {
-    let mut crc: u16 = 0xFFFF;
-    for &b in bytes {
-        crc ^= u16::from(b);
-        for _ in 0..8 {
-            crc = if crc & 1 != 0 {
-                (crc >> 1) ^ 0xA001
-            } else {
-                crc >> 1
-            };
-        }
-    }
-    crc
-}
+pub use super::crc::crc16_modbus;
 
 /// The 3.5-character silent interval that ends a frame at `baud`, in nanoseconds
 /// (1.75 ms above 19200 baud). Baud 0 is treated as 1.
