@@ -67,7 +67,12 @@ const DEMO_CONTROLLER_CONFIG: &str = "# cell demo: the controller of the virtual
 timeout_ms = 20.0\n\
 [gripper]\n\
 model = \"2f-140\"\n\
-default_speed_mm_s = 100.0\n";
+default_speed_mm_s = 100.0\n\
+# An industrial arm's limits, within the emulated arm's (1 m/s, 4 m/s², 172°/s, 15 rad/s²):\n\
+# at 500 mm/s a turn accelerates at 2.5 m/s² × 150°/s / 500 mm/s = 13 rad/s².\n\
+[limits]\n\
+max_accel_mm_s2 = 2500.0\n\
+max_angular_speed_deg_s = 150.0\n";
 
 /// `summary.json`.
 #[derive(Debug, Clone, Serialize)]

@@ -407,6 +407,11 @@ impl Task<'_> {
         let timeout = self.motion_timeout(d, self.cfg.speed_m_s);
         let outcome = self.execute_recovering(req, timeout, what);
         let cell = self.cell_s(t.elapsed());
+        tracing::debug!(
+            "timing: {what}: {cell:.2} s cell for {:.0} mm, {:.0}°",
+            (target.translation.vector - from.translation.vector).norm() * 1e3,
+            from.rotation.angle_to(&target.rotation).to_degrees()
+        );
         if search {
             self.rec.time.search_and_measurement_s += cell;
         } else {
@@ -530,9 +535,15 @@ impl Task<'_> {
             return Ok(false);
         }
         let link = &mut self.link;
-        let route = clearance::plan_route(moving, &now, target, obstacles, &spec, &mut || {
-            let _ = link.tick();
-        })
+        // Straight there when all that moves stays over what may stand on the table unseen
+        // and clear of what is known (no need to go up to the safe height and down again).
+        let route = if how == Way::Down && straight_over_unknown(moving, &now, target, obstacles) {
+            Some(vec![*target])
+        } else {
+            clearance::plan_route(moving, &now, target, obstacles, &spec, &mut || {
+                let _ = link.tick();
+            })
+        }
         .filter(|r| r.iter().all(inside));
         let Some(route) = route else {
             // Say what is in the way straight down.
@@ -682,6 +693,7 @@ impl Task<'_> {
         let t = Instant::now();
         let outcome = self.execute_recovering(req, Duration::from_secs(10), what)?;
         self.rec.time.motion_s += self.cell_s(t.elapsed());
+        tracing::debug!("timing: {what}: {:.2} s cell", self.cell_s(t.elapsed()));
         match outcome {
             Outcome::Done => Ok(self
                 .link
@@ -744,6 +756,7 @@ impl Task<'_> {
             {
                 Ok(reports) if !reports.is_empty() => {
                     self.rec.frames += reports.len() as u64;
+                    tracing::debug!("timing: capture {} frames at zoom {zoom}", reports.len());
                     for r in &reports {
                         let read = r.read_ns as f64 * 1e-9;
                         let qr = (r.qr_ns as f64 * 1e-9).min(read);
@@ -814,6 +827,7 @@ impl Task<'_> {
 
     /// Search: every viewpoint, then centre on and measure every mark seen.
     fn search(&mut self, elevation_deg: f64) -> Step<()> {
+        tracing::debug!("timing: search at {elevation_deg}°");
         let restarts = self.rec.perception_restarts;
         self.unreadable = 0;
         self.unreadable_at.clear();
@@ -824,6 +838,17 @@ impl Task<'_> {
             .iter()
             .map(|v| raise_view(v, &self.table_centre(), &|c| moving.lowest_z(&(c * inv))))
             .collect();
+        // Visited in the order of the shortest tour from where the hand is.
+        let views: Vec<Transform> = match self.hand_pose() {
+            Some(now) => {
+                let hands: Vec<Transform> = views.iter().map(|v| v * inv).collect();
+                shortest_tour(&now, &hands)
+                    .into_iter()
+                    .map(|k| views[k])
+                    .collect()
+            }
+            None => views,
+        };
         let mut targets: Vec<Target> = Vec::new();
         for view in &views {
             if !self.camera_to(view)? {
@@ -958,6 +983,15 @@ impl Task<'_> {
             0.005,
         ) {
             return Ok(false);
+        }
+        // From where the hand is straight to the centring view when the whole way is over
+        // what may be unseen; else back to the search view and in along the line of sight.
+        let moving = clearance::Moving::hand(&HandModel::paper_like(), opening);
+        if let Some(now) = self.hand_pose()
+            && straight_over_unknown(&moving, &now, &hand_to, &obstacles)
+        {
+            self.move_to(&hand_to, true, "to the centring view")?;
+            return Ok(true);
         }
         if !self.transit_checked(&hand_from, opening, true, "back to the search view")? {
             return Ok(false);
@@ -1224,10 +1258,11 @@ impl Task<'_> {
     /// Rises to the safe height first when the jaw is to change while the hand is low
     /// (the fingers widen and narrow where they are).
     fn set_opening(&mut self, opening_m: f64, what: &str) -> Step<()> {
-        if (opening_m - self.opening()).abs() > 0.002 {
-            let moving = clearance::Moving::hand(&HandModel::paper_like(), self.opening());
-            self.rise(&moving, what)?;
+        if (opening_m - self.opening()).abs() <= 0.002 {
+            return Ok(()); // there already (the next candidate of the same object)
         }
+        let moving = clearance::Moving::hand(&HandModel::paper_like(), self.opening());
+        self.rise(&moving, what)?;
         self.gripper(opening_m, what)?;
         Ok(())
     }
@@ -1375,6 +1410,7 @@ impl Task<'_> {
                 }
             }
             self.rec.time.motion_s += self.cell_s(t.elapsed());
+            tracing::debug!("timing: approach: {:.2} s cell", self.cell_s(t.elapsed()));
             let mut record = ApproachRecord {
                 object: name.to_owned(),
                 candidate: a.candidate_name.clone(),
@@ -1827,6 +1863,90 @@ pub fn fingers_up(robot_from_camera: &Transform) -> Transform {
         * UnitQuaternion::from_axis_angle(&Vector3::z_axis(), std::f64::consts::FRAC_PI_2)
 }
 
+/// Length a turn counts for when ordering moves (m per rad; as in the motion timeout).
+const TURN_LENGTH_M_PER_RAD: f64 = 0.2;
+
+/// The travel of a straight move `a` → `b` as the controller's profile sees it: the larger
+/// of the distance and the turn as a length.
+fn travel_m(a: &Transform, b: &Transform) -> f64 {
+    (b.translation.vector - a.translation.vector)
+        .norm()
+        .max(a.rotation.angle_to(&b.rotation) * TURN_LENGTH_M_PER_RAD)
+}
+
+/// The order of visiting every pose of `poses` from `start` with the least total travel
+/// ([`travel_m`]); exhaustive, with pruning (a handful of views).
+fn shortest_tour(start: &Transform, poses: &[Transform]) -> Vec<usize> {
+    fn extend(
+        at: &Transform,
+        poses: &[Transform],
+        used: &mut Vec<bool>,
+        path: &mut Vec<usize>,
+        so_far: f64,
+        best: &mut (f64, Vec<usize>),
+    ) {
+        if so_far >= best.0 {
+            return;
+        }
+        if path.len() == poses.len() {
+            *best = (so_far, path.clone());
+            return;
+        }
+        for k in 0..poses.len() {
+            if used[k] {
+                continue;
+            }
+            used[k] = true;
+            path.push(k);
+            extend(
+                &poses[k],
+                poses,
+                used,
+                path,
+                so_far + travel_m(at, &poses[k]),
+                best,
+            );
+            path.pop();
+            used[k] = false;
+        }
+    }
+    if poses.len() > 9 {
+        return (0..poses.len()).collect();
+    }
+    let mut best = (f64::INFINITY, (0..poses.len()).collect());
+    extend(
+        start,
+        poses,
+        &mut vec![false; poses.len()],
+        &mut Vec::new(),
+        0.0,
+        &mut best,
+    );
+    best.1
+}
+
+/// True when the straight move `from` → `to` keeps all that moves over [`UNKNOWN_TOP_M`]
+/// (nothing unseen can stand in its way) and clear of the known boxes by [`CLEARANCE_M`].
+fn straight_over_unknown(
+    moving: &clearance::Moving,
+    from: &Transform,
+    to: &Transform,
+    obstacles: &[clearance::KnownBox],
+) -> bool {
+    let length = (to.translation.vector - from.translation.vector).norm()
+        + 0.1 * from.rotation.angle_to(&to.rotation);
+    let steps = ((length / ROUTE_STEP_M).ceil() as usize).clamp(1, 2000);
+    (0..=steps)
+        .all(|k| moving.lowest_z(&from.lerp_slerp(to, k as f64 / steps as f64)) >= UNKNOWN_TOP_M)
+        && clearance::path_clear_moving(
+            moving,
+            from,
+            to,
+            obstacles,
+            &clearance::Margins::uniform(CLEARANCE_M, ROUTE_STEP_M),
+        )
+}
+
 /// A mark seen but not read: somewhere along its line of sight.
 #[derive(Debug, Clone, Copy)]
 struct Spot {
@@ -2096,6 +2216,63 @@ mod tests {
             ));
             placed.push(d.landed);
         }
+    }
+
+    #[test]
+    fn the_shortest_tour_goes_round_the_circle_from_the_nearest_view() {
+        let at = |deg: f64| {
+            let a = deg.to_radians();
+            Transform::from_parts(
+                Translation3::new(0.5 + 0.3 * a.cos(), 0.3 * a.sin(), 0.4),
+                UnitQuaternion::from_euler_angles(std::f64::consts::PI, 0.0, a),
+            )
+        };
+        // The search views' order: across the circle and back.
+        let azimuths = [180.0, 135.0, 225.0, 90.0, 270.0, 0.0];
+        let poses: Vec<Transform> = azimuths.iter().map(|&d| at(d)).collect();
+        let tour = shortest_tour(&at(170.0), &poses);
+        let visited: Vec<f64> = tour.iter().map(|&k| azimuths[k]).collect();
+        let total = |order: &[usize]| {
+            let mut from = at(170.0);
+            order.iter().fold(0.0, |sum, &k| {
+                let d = travel_m(&from, &poses[k]);
+                from = poses[k];
+                sum + d
+            })
+        };
+        assert_eq!(visited[0], 180.0, "{visited:?}");
+        // Round the circle one way, each neighbour once.
+        assert!(
+            visited == [180.0, 135.0, 90.0, 0.0, 270.0, 225.0]
+                || visited == [180.0, 225.0, 270.0, 0.0, 90.0, 135.0],
+            "{visited:?}"
+        );
+        assert!(total(&tour) < total(&[0, 1, 2, 3, 4, 5]));
+        let mut sorted = tour.clone();
+        sorted.sort_unstable();
+        assert_eq!(sorted, vec![0, 1, 2, 3, 4, 5]);
+    }
+
+    #[test]
+    fn a_straight_move_is_taken_only_over_what_may_be_unseen_and_clear_of_the_known() {
+        let moving = clearance::Moving::hand(&HandModel::paper_like(), 0.1);
+        let down = UnitQuaternion::from_euler_angles(std::f64::consts::PI, 0.0, 0.0);
+        let hand_at = |x: f64, z: f64| Transform::from_parts(Translation3::new(x, 0.0, z), down);
+        // Hand origin heights whose lowest point is 30 mm over, and 30 mm under, the limit.
+        let drop = 0.5 - moving.lowest_z(&hand_at(0.0, 0.5));
+        let (high, low) = (UNKNOWN_TOP_M + drop + 0.03, UNKNOWN_TOP_M + drop - 0.03);
+        let (a, b) = (hand_at(0.3, high), hand_at(0.7, high));
+        assert!(straight_over_unknown(&moving, &a, &b, &[]));
+        assert!(!straight_over_unknown(&moving, &a, &hand_at(0.7, low), &[]));
+        // A known box that reaches up into the way.
+        let tall = clearance::KnownBox {
+            robot_from_object: Transform::translation(0.5, 0.0, 0.0),
+            shape: BoxShape {
+                center_m: Vector3::new(0.0, 0.0, high / 2.0),
+                half_extents_m: Vector3::new(0.03, 0.03, high / 2.0),
+            },
+        };
+        assert!(!straight_over_unknown(&moving, &a, &b, &[tall]));
     }
 
     #[test]
