@@ -157,6 +157,7 @@ fn task_config(spec: &SceneSpec, args: &DemoArgs) -> anyhow::Result<TaskConfig> 
     let planner = PlannerConfig {
         approach_speed_m_s: 0.010,
         slow_speed_m_s: 0.005,
+        standoff_m: 0.060,
         ..PlannerConfig::default()
     };
     Ok(TaskConfig {

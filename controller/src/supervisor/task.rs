@@ -455,24 +455,34 @@ impl Task<'_> {
             }
             tracing::warn!("{what}: {why}; reset and again");
             self.rec.recoveries.push(format!("{what}: {why}"));
-            let procs = &mut *self.procs;
-            self.link
-                .idle(Duration::from_millis(100), &mut ProcWatch(procs))?;
-            let procs = &mut *self.procs;
-            let _ = self.link.reset(&mut ProcWatch(procs))?;
-            let procs = &mut *self.procs;
-            self.link
-                .wait_state(Duration::from_secs(5), &mut ProcWatch(procs), |s| {
-                    ControllerMode::from_raw(s.mode) == Some(ControllerMode::Holding)
-                        && (s.gripper.ready == 1 || s.gripper.present == 0)
-                })?;
-            // Fresh feedback of an arm that holds still before the request goes again (it
-            // is planned from where the arm is).
-            let mut last: Option<Transform> = None;
-            for _ in 0..20 {
+            // The waits are wall time, each millisecond 0.2 s of the cell's (at the default
+            // scale): the arm brakes to a stop in well under a second of cell time, and the
+            // reset is asked again while the arm was not still yet.
+            for _ in 0..10 {
                 let procs = &mut *self.procs;
                 self.link
-                    .idle(Duration::from_millis(50), &mut ProcWatch(procs))?;
+                    .idle(Duration::from_millis(10), &mut ProcWatch(procs))?;
+                let procs = &mut *self.procs;
+                let _ = self.link.reset(&mut ProcWatch(procs))?;
+                let procs = &mut *self.procs;
+                if self
+                    .link
+                    .wait_state(Duration::from_millis(500), &mut ProcWatch(procs), |s| {
+                        ControllerMode::from_raw(s.mode) == Some(ControllerMode::Holding)
+                            && (s.gripper.ready == 1 || s.gripper.present == 0)
+                    })?
+                {
+                    break;
+                }
+            }
+            // Fresh feedback of an arm that holds still before the request goes again (it
+            // is planned from where the arm is): two readings 10 ms apart (2 s of cell time
+            // at the default scale, ten feedback periods) within 0.1 mm.
+            let mut last: Option<Transform> = None;
+            for _ in 0..100 {
+                let procs = &mut *self.procs;
+                self.link
+                    .idle(Duration::from_millis(10), &mut ProcWatch(procs))?;
                 let here = self.hand_pose();
                 if let (Some(a), Some(b)) = (last, here)
                     && (a.translation.vector - b.translation.vector).norm() < 1e-4
@@ -641,12 +651,9 @@ impl Task<'_> {
         boxes
     }
 
-    /// [`Self::known_boxes`] without the unread spots near `spot` (the object looked at:
-    /// its other marks are seen there too).
-    fn known_boxes_except(&self, spot: &Vector3<f64>) -> Vec<clearance::KnownBox> {
-        let mut boxes = self.container_boxes();
-        let objects: Vec<clearance::KnownBox> = self
-            .estimates
+    /// The boxes of the objects perception has an estimate of.
+    fn object_boxes(&self) -> Vec<clearance::KnownBox> {
+        self.estimates
             .iter()
             .filter_map(|(name, e)| {
                 let d = self.described.get(name)?;
@@ -660,7 +667,24 @@ impl Task<'_> {
                     },
                 })
             })
-            .collect();
+            .collect()
+    }
+
+    /// Is the unread mark at `point` one of a known object's (its line of sight meets the
+    /// object where the mark can be: what is known is opaque)?
+    fn explained_spot(&self, point: &Vector3<f64>) -> bool {
+        let objects = self.object_boxes();
+        self.spots
+            .iter()
+            .filter(|s| (s.point - point).norm() < 1e-9)
+            .any(|s| objects.iter().any(|o| s.explained_by(o)))
+    }
+
+    /// [`Self::known_boxes`] without the unread spots near `spot` (the object looked at:
+    /// its other marks are seen there too).
+    fn known_boxes_except(&self, spot: &Vector3<f64>) -> Vec<clearance::KnownBox> {
+        let mut boxes = self.container_boxes();
+        let objects = self.object_boxes();
         // An unread mark: an unknown object around it, standing on the table — unless its
         // line of sight meets an object that is known where the mark can be (a mark of it
         // that did not read: what is known is opaque, the mark is on it).
@@ -893,7 +917,9 @@ impl Task<'_> {
                 .filter(|p| !self.in_container(&p.point))
                 .collect();
         }
-        // Centre on each target, merging duplicates.
+        // Centre on each target, merging duplicates; the read ones first (the objects they
+        // fuse explain unread marks of theirs).
+        targets.sort_by_key(|t| t.object.is_none());
         let mut measured: Vec<Vector3<f64>> = Vec::new();
         for Target {
             point,
@@ -911,6 +937,11 @@ impl Task<'_> {
                 .as_ref()
                 .is_some_and(|o| self.estimates.get(o).is_some_and(|e| e.marks_used_len >= 2))
             {
+                continue;
+            }
+            // An unread mark of an object known already: nothing more to learn from it (a
+            // mark of something that object hides shows when it is gone).
+            if object.is_none() && self.explained_spot(&point) {
                 continue;
             }
             // First along the very line of sight it was seen on (free of anything, or the
