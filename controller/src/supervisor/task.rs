@@ -168,6 +168,8 @@ struct Described {
     storage: String,
     shape: perception::description::BoxShape,
     grasps: Vec<perception::Pose>,
+    /// The marks read so far: index, centre in the object frame.
+    marks: Vec<(u8, Vector3<f64>)>,
 }
 
 /// Runs one trial until the table is empty or a step fails.
@@ -651,9 +653,34 @@ impl Task<'_> {
         boxes
     }
 
-    /// The boxes of the objects perception has an estimate of.
-    fn object_boxes(&self) -> Vec<clearance::KnownBox> {
+    /// Is the unread mark seen along `spot`'s line of sight a mark of an object known
+    /// already to within [`PRECISE_SIGMA_M`] and [`PRECISE_SIGMA_RAD`], one read before
+    /// (its centre, where the estimate puts it, within [`KNOWN_MARK_RAY_M`] of the line)?
+    fn known_mark_seen(&self, spot: &Spot) -> bool {
         self.estimates
+            .iter()
+            .filter(|(_, e)| precise(e))
+            .any(|(name, e)| {
+                let (Some(d), Some(pose)) = (
+                    self.described.get(name),
+                    transform_from_shm_pose(&e.robot_from_object),
+                ) else {
+                    return false;
+                };
+                d.marks.iter().any(|(_, c)| {
+                    let v = (pose * Point3::from(*c)).coords - spot.eye;
+                    let along = v.dot(&spot.dir);
+                    along > 0.0 && (v - spot.dir * along).norm() < KNOWN_MARK_RAY_M
+                })
+            })
+    }
+
+    /// [`Self::known_boxes`] without the unread spots near `spot` (the object looked at:
+    /// its other marks are seen there too).
+    fn known_boxes_except(&self, spot: &Vector3<f64>) -> Vec<clearance::KnownBox> {
+        let mut boxes = self.container_boxes();
+        let objects: Vec<clearance::KnownBox> = self
+            .estimates
             .iter()
             .filter_map(|(name, e)| {
                 let d = self.described.get(name)?;
@@ -667,24 +694,7 @@ impl Task<'_> {
                     },
                 })
             })
-            .collect()
-    }
-
-    /// Is the unread mark at `point` one of a known object's (its line of sight meets the
-    /// object where the mark can be: what is known is opaque)?
-    fn explained_spot(&self, point: &Vector3<f64>) -> bool {
-        let objects = self.object_boxes();
-        self.spots
-            .iter()
-            .filter(|s| (s.point - point).norm() < 1e-9)
-            .any(|s| objects.iter().any(|o| s.explained_by(o)))
-    }
-
-    /// [`Self::known_boxes`] without the unread spots near `spot` (the object looked at:
-    /// its other marks are seen there too).
-    fn known_boxes_except(&self, spot: &Vector3<f64>) -> Vec<clearance::KnownBox> {
-        let mut boxes = self.container_boxes();
-        let objects = self.object_boxes();
+            .collect();
         // An unread mark: an unknown object around it, standing on the table — unless its
         // line of sight meets an object that is known where the mark can be (a mark of it
         // that did not read: what is known is opaque, the mark is on it).
@@ -920,6 +930,16 @@ impl Task<'_> {
         // Centre on each target, merging duplicates; the read ones first (the objects they
         // fuse explain unread marks of theirs).
         targets.sort_by_key(|t| t.object.is_none());
+        for (name, e) in &self.estimates {
+            let c = &e.covariance;
+            tracing::debug!(
+                "timing: {name}: σ {:.3?} mm, {:.3?}°",
+                (0..3).map(|k| c[k * 7].sqrt() * 1e3).collect::<Vec<_>>(),
+                (3..6)
+                    .map(|k| c[k * 7].sqrt().to_degrees())
+                    .collect::<Vec<_>>()
+            );
+        }
         let mut measured: Vec<Vector3<f64>> = Vec::new();
         for Target {
             point,
@@ -939,9 +959,14 @@ impl Task<'_> {
             {
                 continue;
             }
-            // An unread mark of an object known already: nothing more to learn from it (a
-            // mark of something that object hides shows when it is gone).
-            if object.is_none() && self.explained_spot(&point) {
+            // An unread sighting of a mark read before, of an object known precisely
+            // already: nothing more to learn from it.
+            if object.is_none()
+                && self
+                    .spots
+                    .iter()
+                    .any(|s| (s.point - point).norm() < 1e-9 && self.known_mark_seen(s))
+            {
                 continue;
             }
             // First along the very line of sight it was seen on (free of anything, or the
@@ -1151,21 +1176,20 @@ impl Task<'_> {
         let _ = self.link.tick();
         for m in self.link.mark_inbox.drain(..) {
             let name = m.object_name.as_str().to_owned();
-            if self.described.contains_key(&name) {
-                continue;
-            }
             let len = (m.payload_len as usize).min(m.payload.len());
             if let Ok(p) = perception::MarkPayload::decode(&m.payload[..len])
                 && p.kind == perception::description::Kind::Object
             {
-                self.described.insert(
-                    name,
-                    Described {
-                        storage: p.container.clone(),
-                        shape: p.shape,
-                        grasps: p.grasps.clone(),
-                    },
-                );
+                let d = self.described.entry(name).or_insert_with(|| Described {
+                    storage: p.container.clone(),
+                    shape: p.shape,
+                    grasps: p.grasps.clone(),
+                    marks: Vec::new(),
+                });
+                if !d.marks.iter().any(|(k, _)| *k == p.mark_index) {
+                    let c = p.object_from_mark.translation.vector;
+                    d.marks.push((p.mark_index, c));
+                }
             }
         }
         let inbox = std::mem::take(&mut self.link.object_inbox);
@@ -1892,6 +1916,23 @@ fn raise_view(
 pub fn fingers_up(robot_from_camera: &Transform) -> Transform {
     robot_from_camera
         * UnitQuaternion::from_axis_angle(&Vector3::z_axis(), std::f64::consts::FRAC_PI_2)
+}
+
+/// An estimate this precise (largest standard deviation of its position, of its rotation)
+/// gains nothing from looking at unread marks of its object again.
+const PRECISE_SIGMA_M: f64 = 0.0001;
+const PRECISE_SIGMA_RAD: f64 = 0.1 * std::f64::consts::PI / 180.0;
+
+/// An unread sighting whose line of sight passes this close to the centre of a mark read
+/// before is taken for that mark (m; marks are 30–55 mm across).
+const KNOWN_MARK_RAY_M: f64 = 0.015;
+
+/// Is `e` within [`PRECISE_SIGMA_M`] and [`PRECISE_SIGMA_RAD`]?
+fn precise(e: &ObjectEstimate) -> bool {
+    let c = &e.covariance;
+    let var = |k: usize| c[k * 6 + k];
+    (0..3).all(|k| var(k) <= PRECISE_SIGMA_M * PRECISE_SIGMA_M)
+        && (3..6).all(|k| var(k) <= PRECISE_SIGMA_RAD * PRECISE_SIGMA_RAD)
 }
 
 /// Length a turn counts for when ordering moves (m per rad; as in the motion timeout).
