@@ -659,7 +659,7 @@ impl Task<'_> {
     fn known_mark_seen(&self, spot: &Spot) -> bool {
         self.estimates
             .iter()
-            .filter(|(_, e)| precise(e))
+            .filter(|(_, e)| precise(&e.covariance))
             .any(|(name, e)| {
                 let (Some(d), Some(pose)) = (
                     self.described.get(name),
@@ -667,11 +667,9 @@ impl Task<'_> {
                 ) else {
                     return false;
                 };
-                d.marks.iter().any(|(_, c)| {
-                    let v = (pose * Point3::from(*c)).coords - spot.eye;
-                    let along = v.dot(&spot.dir);
-                    along > 0.0 && (v - spot.dir * along).norm() < KNOWN_MARK_RAY_M
-                })
+                d.marks
+                    .iter()
+                    .any(|(_, c)| spot.passes_near(&(pose * Point3::from(*c)).coords))
             })
     }
 
@@ -933,7 +931,7 @@ impl Task<'_> {
         for (name, e) in &self.estimates {
             let c = &e.covariance;
             tracing::debug!(
-                "timing: {name}: σ {:.3?} mm, {:.3?}°",
+                "estimate of {name}: σ {:.3?} mm, {:.3?}°",
                 (0..3).map(|k| c[k * 7].sqrt() * 1e3).collect::<Vec<_>>(),
                 (3..6)
                     .map(|k| c[k * 7].sqrt().to_degrees())
@@ -1927,9 +1925,9 @@ const PRECISE_SIGMA_RAD: f64 = 0.1 * std::f64::consts::PI / 180.0;
 /// before is taken for that mark (m; marks are 30–55 mm across).
 const KNOWN_MARK_RAY_M: f64 = 0.015;
 
-/// Is `e` within [`PRECISE_SIGMA_M`] and [`PRECISE_SIGMA_RAD`]?
-fn precise(e: &ObjectEstimate) -> bool {
-    let c = &e.covariance;
+/// Is an estimate of covariance `c` (6x6 row-major, x y z rx ry rz) within
+/// [`PRECISE_SIGMA_M`] and [`PRECISE_SIGMA_RAD`]?
+fn precise(c: &[f64; 36]) -> bool {
     let var = |k: usize| c[k * 6 + k];
     (0..3).all(|k| var(k) <= PRECISE_SIGMA_M * PRECISE_SIGMA_M)
         && (3..6).all(|k| var(k) <= PRECISE_SIGMA_RAD * PRECISE_SIGMA_RAD)
@@ -2039,6 +2037,13 @@ const SPOT_DEPTH_RANGE: (f64, f64) = (0.5, 1.6);
 const SPOT_EXPLAIN_MARGIN_M: f64 = 0.015;
 
 impl Spot {
+    /// Does its line of sight pass within [`KNOWN_MARK_RAY_M`] of `p`, ahead of the camera?
+    fn passes_near(&self, p: &Vector3<f64>) -> bool {
+        let v = p - self.eye;
+        let along = v.dot(&self.dir);
+        along > 0.0 && (v - self.dir * along).norm() < KNOWN_MARK_RAY_M
+    }
+
     /// Does its line of sight meet `known` (grown by [`SPOT_EXPLAIN_MARGIN_M`]) within the
     /// depths the mark can be at?
     fn explained_by(&self, known: &clearance::KnownBox) -> bool {
@@ -2345,6 +2350,51 @@ mod tests {
             },
         };
         assert!(!straight_over_unknown(&moving, &a, &b, &[tall]));
+    }
+
+    #[test]
+    fn an_unread_sighting_is_a_known_mark_when_its_line_of_sight_passes_the_centre() {
+        let spot = Spot {
+            point: Vector3::new(0.5, 0.0, 0.05),
+            eye: Vector3::new(0.2, 0.0, 0.35),
+            dir: Vector3::new(0.3, 0.0, -0.3).normalize(),
+            depth_m: 0.3f64.hypot(0.3),
+        };
+        let across = Vector3::new(0.0, 1.0, 0.0);
+        // On the line of sight, nearer or farther than its depth from the size: the same.
+        assert!(spot.passes_near(&Vector3::new(0.45, 0.0, 0.1)));
+        assert!(spot.passes_near(&(Vector3::new(0.6, 0.0, -0.05) + across * 0.01)));
+        // Beside it, or behind the camera: another mark.
+        assert!(!spot.passes_near(&(Vector3::new(0.5, 0.0, 0.05) + across * 0.02)));
+        assert!(!spot.passes_near(&Vector3::new(0.1, 0.0, 0.45)));
+    }
+
+    #[test]
+    fn an_estimate_is_precise_when_every_standard_deviation_is_small() {
+        let deg = std::f64::consts::PI / 180.0;
+        let cov = |sigma: [f64; 6]| {
+            let mut c = [0.0; 36];
+            for (k, s) in sigma.iter().enumerate() {
+                c[k * 7] = s * s;
+            }
+            c
+        };
+        assert!(precise(&cov([
+            5e-5,
+            5e-5,
+            9e-5,
+            0.05 * deg,
+            0.05 * deg,
+            0.09 * deg
+        ])));
+        assert!(
+            !precise(&cov([5e-5, 2e-4, 5e-5, 0.05 * deg, 0.05 * deg, 0.05 * deg])),
+            "0.2 mm in y"
+        );
+        assert!(
+            !precise(&cov([5e-5, 5e-5, 5e-5, 0.05 * deg, 0.2 * deg, 0.05 * deg])),
+            "0.2° about y"
+        );
     }
 
     #[test]
