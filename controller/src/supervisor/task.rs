@@ -458,14 +458,16 @@ impl Task<'_> {
             tracing::warn!("{what}: {why}; reset and again");
             self.rec.recoveries.push(format!("{what}: {why}"));
             // The waits are wall time, each millisecond 0.2 s of the cell's (at the default
-            // scale): the arm brakes to a stop in well under a second of cell time, and the
-            // reset is asked again while the arm was not still yet.
-            for _ in 0..10 {
+            // scale): the arm brakes to a stop in well under a second of cell time; the
+            // reset is asked again while it is refused (the arm not still yet).
+            for _ in 0..50 {
                 let procs = &mut *self.procs;
                 self.link
                     .idle(Duration::from_millis(10), &mut ProcWatch(procs))?;
                 let procs = &mut *self.procs;
-                let _ = self.link.reset(&mut ProcWatch(procs))?;
+                if !matches!(self.link.reset(&mut ProcWatch(procs))?, Outcome::Done) {
+                    continue;
+                }
                 let procs = &mut *self.procs;
                 if self
                     .link
@@ -2341,12 +2343,13 @@ mod tests {
         let (a, b) = (hand_at(0.3, high), hand_at(0.7, high));
         assert!(straight_over_unknown(&moving, &a, &b, &[]));
         assert!(!straight_over_unknown(&moving, &a, &hand_at(0.7, low), &[]));
-        // A known box that reaches up into the way.
+        // A known box that reaches up into the way (over the fingertips, to the palm).
+        let top = high + 0.10;
         let tall = clearance::KnownBox {
             robot_from_object: Transform::translation(0.5, 0.0, 0.0),
             shape: BoxShape {
-                center_m: Vector3::new(0.0, 0.0, high / 2.0),
-                half_extents_m: Vector3::new(0.03, 0.03, high / 2.0),
+                center_m: Vector3::new(0.0, 0.0, top / 2.0),
+                half_extents_m: Vector3::new(0.06, 0.06, top / 2.0),
             },
         };
         assert!(!straight_over_unknown(&moving, &a, &b, &[tall]));
