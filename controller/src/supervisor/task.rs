@@ -967,6 +967,10 @@ impl Task<'_> {
                     .iter()
                     .any(|s| (s.point - point).norm() < 1e-9 && self.known_mark_seen(s))
             {
+                tracing::debug!(
+                    "unread at {:?}: a mark read before, not looked at again",
+                    point.as_slice()
+                );
                 continue;
             }
             // First along the very line of sight it was seen on (free of anything, or the
