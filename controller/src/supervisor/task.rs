@@ -168,6 +168,8 @@ struct Described {
     storage: String,
     shape: perception::description::BoxShape,
     grasps: Vec<perception::Pose>,
+    /// The marks read so far: index, centre in the object frame.
+    marks: Vec<(u8, Vector3<f64>)>,
 }
 
 /// Runs one trial until the table is empty or a step fails.
@@ -407,6 +409,11 @@ impl Task<'_> {
         let timeout = self.motion_timeout(d, self.cfg.speed_m_s);
         let outcome = self.execute_recovering(req, timeout, what);
         let cell = self.cell_s(t.elapsed());
+        tracing::debug!(
+            "timing: {what}: {cell:.2} s cell for {:.0} mm, {:.0}°",
+            (target.translation.vector - from.translation.vector).norm() * 1e3,
+            from.rotation.angle_to(&target.rotation).to_degrees()
+        );
         if search {
             self.rec.time.search_and_measurement_s += cell;
         } else {
@@ -450,24 +457,36 @@ impl Task<'_> {
             }
             tracing::warn!("{what}: {why}; reset and again");
             self.rec.recoveries.push(format!("{what}: {why}"));
-            let procs = &mut *self.procs;
-            self.link
-                .idle(Duration::from_millis(100), &mut ProcWatch(procs))?;
-            let procs = &mut *self.procs;
-            let _ = self.link.reset(&mut ProcWatch(procs))?;
-            let procs = &mut *self.procs;
-            self.link
-                .wait_state(Duration::from_secs(5), &mut ProcWatch(procs), |s| {
-                    ControllerMode::from_raw(s.mode) == Some(ControllerMode::Holding)
-                        && (s.gripper.ready == 1 || s.gripper.present == 0)
-                })?;
-            // Fresh feedback of an arm that holds still before the request goes again (it
-            // is planned from where the arm is).
-            let mut last: Option<Transform> = None;
-            for _ in 0..20 {
+            // The waits are wall time, each millisecond 0.2 s of the cell's (at the default
+            // scale): the arm brakes to a stop in well under a second of cell time; the
+            // reset is asked again while it is refused (the arm not still yet).
+            for _ in 0..50 {
                 let procs = &mut *self.procs;
                 self.link
-                    .idle(Duration::from_millis(50), &mut ProcWatch(procs))?;
+                    .idle(Duration::from_millis(10), &mut ProcWatch(procs))?;
+                let procs = &mut *self.procs;
+                if !matches!(self.link.reset(&mut ProcWatch(procs))?, Outcome::Done) {
+                    continue;
+                }
+                let procs = &mut *self.procs;
+                if self
+                    .link
+                    .wait_state(Duration::from_millis(500), &mut ProcWatch(procs), |s| {
+                        ControllerMode::from_raw(s.mode) == Some(ControllerMode::Holding)
+                            && (s.gripper.ready == 1 || s.gripper.present == 0)
+                    })?
+                {
+                    break;
+                }
+            }
+            // Fresh feedback of an arm that holds still before the request goes again (it
+            // is planned from where the arm is): two readings 10 ms apart (2 s of cell time
+            // at the default scale, ten feedback periods) within 0.1 mm.
+            let mut last: Option<Transform> = None;
+            for _ in 0..100 {
+                let procs = &mut *self.procs;
+                self.link
+                    .idle(Duration::from_millis(10), &mut ProcWatch(procs))?;
                 let here = self.hand_pose();
                 if let (Some(a), Some(b)) = (last, here)
                     && (a.translation.vector - b.translation.vector).norm() < 1e-4
@@ -530,9 +549,15 @@ impl Task<'_> {
             return Ok(false);
         }
         let link = &mut self.link;
-        let route = clearance::plan_route(moving, &now, target, obstacles, &spec, &mut || {
-            let _ = link.tick();
-        })
+        // Straight there when all that moves stays over what may stand on the table unseen
+        // and clear of what is known (no need to go up to the safe height and down again).
+        let route = if how == Way::Down && straight_over_unknown(moving, &now, target, obstacles) {
+            Some(vec![*target])
+        } else {
+            clearance::plan_route(moving, &now, target, obstacles, &spec, &mut || {
+                let _ = link.tick();
+            })
+        }
         .filter(|r| r.iter().all(inside));
         let Some(route) = route else {
             // Say what is in the way straight down.
@@ -630,6 +655,26 @@ impl Task<'_> {
         boxes
     }
 
+    /// Is the unread mark seen along `spot`'s line of sight a mark of an object known
+    /// already to within [`PRECISE_SIGMA_M`] and [`PRECISE_SIGMA_RAD`], one read before
+    /// (its centre, where the estimate puts it, within [`KNOWN_MARK_RAY_M`] of the line)?
+    fn known_mark_seen(&self, spot: &Spot) -> bool {
+        self.estimates
+            .iter()
+            .filter(|(_, e)| precise(&e.covariance))
+            .any(|(name, e)| {
+                let (Some(d), Some(pose)) = (
+                    self.described.get(name),
+                    transform_from_shm_pose(&e.robot_from_object),
+                ) else {
+                    return false;
+                };
+                d.marks
+                    .iter()
+                    .any(|(_, c)| spot.passes_near(&(pose * Point3::from(*c)).coords))
+            })
+    }
+
     /// [`Self::known_boxes`] without the unread spots near `spot` (the object looked at:
     /// its other marks are seen there too).
     fn known_boxes_except(&self, spot: &Vector3<f64>) -> Vec<clearance::KnownBox> {
@@ -682,6 +727,7 @@ impl Task<'_> {
         let t = Instant::now();
         let outcome = self.execute_recovering(req, Duration::from_secs(10), what)?;
         self.rec.time.motion_s += self.cell_s(t.elapsed());
+        tracing::debug!("timing: {what}: {:.2} s cell", self.cell_s(t.elapsed()));
         match outcome {
             Outcome::Done => Ok(self
                 .link
@@ -744,6 +790,7 @@ impl Task<'_> {
             {
                 Ok(reports) if !reports.is_empty() => {
                     self.rec.frames += reports.len() as u64;
+                    tracing::debug!("timing: capture {} frames at zoom {zoom}", reports.len());
                     for r in &reports {
                         let read = r.read_ns as f64 * 1e-9;
                         let qr = (r.qr_ns as f64 * 1e-9).min(read);
@@ -814,6 +861,7 @@ impl Task<'_> {
 
     /// Search: every viewpoint, then centre on and measure every mark seen.
     fn search(&mut self, elevation_deg: f64) -> Step<()> {
+        tracing::debug!("timing: search at {elevation_deg}°");
         let restarts = self.rec.perception_restarts;
         self.unreadable = 0;
         self.unreadable_at.clear();
@@ -824,6 +872,17 @@ impl Task<'_> {
             .iter()
             .map(|v| raise_view(v, &self.table_centre(), &|c| moving.lowest_z(&(c * inv))))
             .collect();
+        // Visited in the order of the shortest tour from where the hand is.
+        let views: Vec<Transform> = match self.hand_pose() {
+            Some(now) => {
+                let hands: Vec<Transform> = views.iter().map(|v| v * inv).collect();
+                shortest_tour(&now, &hands)
+                    .into_iter()
+                    .map(|k| views[k])
+                    .collect()
+            }
+            None => views,
+        };
         let mut targets: Vec<Target> = Vec::new();
         for view in &views {
             if !self.camera_to(view)? {
@@ -868,7 +927,19 @@ impl Task<'_> {
                 .filter(|p| !self.in_container(&p.point))
                 .collect();
         }
-        // Centre on each target, merging duplicates.
+        // Centre on each target, merging duplicates; the read ones first (the objects they
+        // fuse explain unread marks of theirs).
+        targets.sort_by_key(|t| t.object.is_none());
+        for (name, e) in &self.estimates {
+            let c = &e.covariance;
+            tracing::debug!(
+                "estimate of {name}: σ {:.3?} mm, {:.3?}°",
+                (0..3).map(|k| c[k * 7].sqrt() * 1e3).collect::<Vec<_>>(),
+                (3..6)
+                    .map(|k| c[k * 7].sqrt().to_degrees())
+                    .collect::<Vec<_>>()
+            );
+        }
         let mut measured: Vec<Vector3<f64>> = Vec::new();
         for Target {
             point,
@@ -886,6 +957,20 @@ impl Task<'_> {
                 .as_ref()
                 .is_some_and(|o| self.estimates.get(o).is_some_and(|e| e.marks_used_len >= 2))
             {
+                continue;
+            }
+            // An unread sighting of a mark read before, of an object known precisely
+            // already: nothing more to learn from it.
+            if object.is_none()
+                && self
+                    .spots
+                    .iter()
+                    .any(|s| (s.point - point).norm() < 1e-9 && self.known_mark_seen(s))
+            {
+                tracing::debug!(
+                    "unread at {:?}: a mark read before, not looked at again",
+                    point.as_slice()
+                );
                 continue;
             }
             // First along the very line of sight it was seen on (free of anything, or the
@@ -958,6 +1043,15 @@ impl Task<'_> {
             0.005,
         ) {
             return Ok(false);
+        }
+        // From where the hand is straight to the centring view when the whole way is over
+        // what may be unseen; else back to the search view and in along the line of sight.
+        let moving = clearance::Moving::hand(&HandModel::paper_like(), opening);
+        if let Some(now) = self.hand_pose()
+            && straight_over_unknown(&moving, &now, &hand_to, &obstacles)
+        {
+            self.move_to(&hand_to, true, "to the centring view")?;
+            return Ok(true);
         }
         if !self.transit_checked(&hand_from, opening, true, "back to the search view")? {
             return Ok(false);
@@ -1086,21 +1180,20 @@ impl Task<'_> {
         let _ = self.link.tick();
         for m in self.link.mark_inbox.drain(..) {
             let name = m.object_name.as_str().to_owned();
-            if self.described.contains_key(&name) {
-                continue;
-            }
             let len = (m.payload_len as usize).min(m.payload.len());
             if let Ok(p) = perception::MarkPayload::decode(&m.payload[..len])
                 && p.kind == perception::description::Kind::Object
             {
-                self.described.insert(
-                    name,
-                    Described {
-                        storage: p.container.clone(),
-                        shape: p.shape,
-                        grasps: p.grasps.clone(),
-                    },
-                );
+                let d = self.described.entry(name).or_insert_with(|| Described {
+                    storage: p.container.clone(),
+                    shape: p.shape,
+                    grasps: p.grasps.clone(),
+                    marks: Vec::new(),
+                });
+                if !d.marks.iter().any(|(k, _)| *k == p.mark_index) {
+                    let c = p.object_from_mark.translation.vector;
+                    d.marks.push((p.mark_index, c));
+                }
             }
         }
         let inbox = std::mem::take(&mut self.link.object_inbox);
@@ -1224,10 +1317,11 @@ impl Task<'_> {
     /// Rises to the safe height first when the jaw is to change while the hand is low
     /// (the fingers widen and narrow where they are).
     fn set_opening(&mut self, opening_m: f64, what: &str) -> Step<()> {
-        if (opening_m - self.opening()).abs() > 0.002 {
-            let moving = clearance::Moving::hand(&HandModel::paper_like(), self.opening());
-            self.rise(&moving, what)?;
+        if (opening_m - self.opening()).abs() <= 0.002 {
+            return Ok(()); // there already (the next candidate of the same object)
         }
+        let moving = clearance::Moving::hand(&HandModel::paper_like(), self.opening());
+        self.rise(&moving, what)?;
         self.gripper(opening_m, what)?;
         Ok(())
     }
@@ -1375,6 +1469,7 @@ impl Task<'_> {
                 }
             }
             self.rec.time.motion_s += self.cell_s(t.elapsed());
+            tracing::debug!("timing: approach: {:.2} s cell", self.cell_s(t.elapsed()));
             let mut record = ApproachRecord {
                 object: name.to_owned(),
                 candidate: a.candidate_name.clone(),
@@ -1827,6 +1922,107 @@ pub fn fingers_up(robot_from_camera: &Transform) -> Transform {
         * UnitQuaternion::from_axis_angle(&Vector3::z_axis(), std::f64::consts::FRAC_PI_2)
 }
 
+/// An estimate this precise (largest standard deviation of its position, of its rotation)
+/// gains nothing from looking at unread marks of its object again.
+const PRECISE_SIGMA_M: f64 = 0.0001;
+const PRECISE_SIGMA_RAD: f64 = 0.1 * std::f64::consts::PI / 180.0;
+
+/// An unread sighting whose line of sight passes this close to the centre of a mark read
+/// before is taken for that mark (m; marks are 30–55 mm across).
+const KNOWN_MARK_RAY_M: f64 = 0.015;
+
+/// Is an estimate of covariance `c` (6x6 row-major, x y z rx ry rz) within
+/// [`PRECISE_SIGMA_M`] and [`PRECISE_SIGMA_RAD`]?
+fn precise(c: &[f64; 36]) -> bool {
+    let var = |k: usize| c[k * 6 + k];
+    (0..3).all(|k| var(k) <= PRECISE_SIGMA_M * PRECISE_SIGMA_M)
+        && (3..6).all(|k| var(k) <= PRECISE_SIGMA_RAD * PRECISE_SIGMA_RAD)
+}
+
+/// Length a turn counts for when ordering moves (m per rad; as in the motion timeout).
+const TURN_LENGTH_M_PER_RAD: f64 = 0.2;
+
+/// The travel of a straight move `a` → `b` as the controller's profile sees it: the larger
+/// of the distance and the turn as a length.
+fn travel_m(a: &Transform, b: &Transform) -> f64 {
+    (b.translation.vector - a.translation.vector)
+        .norm()
+        .max(a.rotation.angle_to(&b.rotation) * TURN_LENGTH_M_PER_RAD)
+}
+
+/// The order of visiting every pose of `poses` from `start` with the least total travel
+/// ([`travel_m`]); exhaustive, with pruning (a handful of views).
+fn shortest_tour(start: &Transform, poses: &[Transform]) -> Vec<usize> {
+    fn extend(
+        at: &Transform,
+        poses: &[Transform],
+        used: &mut Vec<bool>,
+        path: &mut Vec<usize>,
+        so_far: f64,
+        best: &mut (f64, Vec<usize>),
+    ) {
+        if so_far >= best.0 {
+            return;
+        }
+        if path.len() == poses.len() {
+            *best = (so_far, path.clone());
+            return;
+        }
+        for k in 0..poses.len() {
+            if used[k] {
+                continue;
+            }
+            used[k] = true;
+            path.push(k);
+            extend(
+                &poses[k],
+                poses,
+                used,
+                path,
+                so_far + travel_m(at, &poses[k]),
+                best,
+            );
+            path.pop();
+            used[k] = false;
+        }
+    }
+    if poses.len() > 9 {
+        return (0..poses.len()).collect();
+    }
+    let mut best = (f64::INFINITY, (0..poses.len()).collect());
+    extend(
+        start,
+        poses,
+        &mut vec![false; poses.len()],
+        &mut Vec::new(),
+        0.0,
+        &mut best,
+    );
+    best.1
+}
+
+/// True when the straight move `from` → `to` keeps all that moves over [`UNKNOWN_TOP_M`]
+/// (nothing unseen can stand in its way) and clear of the known boxes by [`CLEARANCE_M`].
+fn straight_over_unknown(
+    moving: &clearance::Moving,
+    from: &Transform,
+    to: &Transform,
+    obstacles: &[clearance::KnownBox],
+) -> bool {
+    let length = (to.translation.vector - from.translation.vector).norm()
+        + 0.1 * from.rotation.angle_to(&to.rotation);
+    let steps = ((length / ROUTE_STEP_M).ceil() as usize).clamp(1, 2000);
+    (0..=steps)
+        .all(|k| moving.lowest_z(&from.lerp_slerp(to, k as f64 / steps as f64)) >= UNKNOWN_TOP_M)
+        && clearance::path_clear_moving(
+            moving,
+            from,
+            to,
+            obstacles,
+            &clearance::Margins::uniform(CLEARANCE_M, ROUTE_STEP_M),
+        )
+}
+
 /// A mark seen but not read: somewhere along its line of sight.
 #[derive(Debug, Clone, Copy)]
 struct Spot {
@@ -1847,6 +2043,13 @@ const SPOT_DEPTH_RANGE: (f64, f64) = (0.5, 1.6);
 const SPOT_EXPLAIN_MARGIN_M: f64 = 0.015;
 
 impl Spot {
+    /// Does its line of sight pass within [`KNOWN_MARK_RAY_M`] of `p`, ahead of the camera?
+    fn passes_near(&self, p: &Vector3<f64>) -> bool {
+        let v = p - self.eye;
+        let along = v.dot(&self.dir);
+        along > 0.0 && (v - self.dir * along).norm() < KNOWN_MARK_RAY_M
+    }
+
     /// Does its line of sight meet `known` (grown by [`SPOT_EXPLAIN_MARGIN_M`]) within the
     /// depths the mark can be at?
     fn explained_by(&self, known: &clearance::KnownBox) -> bool {
@@ -2096,6 +2299,109 @@ mod tests {
             ));
             placed.push(d.landed);
         }
+    }
+
+    #[test]
+    fn the_shortest_tour_goes_round_the_circle_from_the_nearest_view() {
+        let at = |deg: f64| {
+            let a = deg.to_radians();
+            Transform::from_parts(
+                Translation3::new(0.5 + 0.3 * a.cos(), 0.3 * a.sin(), 0.4),
+                UnitQuaternion::from_euler_angles(std::f64::consts::PI, 0.0, a),
+            )
+        };
+        // The search views' order: across the circle and back.
+        let azimuths = [180.0, 135.0, 225.0, 90.0, 270.0, 0.0];
+        let poses: Vec<Transform> = azimuths.iter().map(|&d| at(d)).collect();
+        let tour = shortest_tour(&at(170.0), &poses);
+        let visited: Vec<f64> = tour.iter().map(|&k| azimuths[k]).collect();
+        let total = |order: &[usize]| {
+            let mut from = at(170.0);
+            order.iter().fold(0.0, |sum, &k| {
+                let d = travel_m(&from, &poses[k]);
+                from = poses[k];
+                sum + d
+            })
+        };
+        assert_eq!(visited[0], 180.0, "{visited:?}");
+        // Round the circle one way, each neighbour once.
+        assert!(
+            visited == [180.0, 135.0, 90.0, 0.0, 270.0, 225.0]
+                || visited == [180.0, 225.0, 270.0, 0.0, 90.0, 135.0],
+            "{visited:?}"
+        );
+        assert!(total(&tour) < total(&[0, 1, 2, 3, 4, 5]));
+        let mut sorted = tour.clone();
+        sorted.sort_unstable();
+        assert_eq!(sorted, vec![0, 1, 2, 3, 4, 5]);
+    }
+
+    #[test]
+    fn a_straight_move_is_taken_only_over_what_may_be_unseen_and_clear_of_the_known() {
+        let moving = clearance::Moving::hand(&HandModel::paper_like(), 0.1);
+        let down = UnitQuaternion::from_euler_angles(std::f64::consts::PI, 0.0, 0.0);
+        let hand_at = |x: f64, z: f64| Transform::from_parts(Translation3::new(x, 0.0, z), down);
+        // Hand origin heights whose lowest point is 30 mm over, and 30 mm under, the limit.
+        let drop = 0.5 - moving.lowest_z(&hand_at(0.0, 0.5));
+        let (high, low) = (UNKNOWN_TOP_M + drop + 0.03, UNKNOWN_TOP_M + drop - 0.03);
+        let (a, b) = (hand_at(0.3, high), hand_at(0.7, high));
+        assert!(straight_over_unknown(&moving, &a, &b, &[]));
+        assert!(!straight_over_unknown(&moving, &a, &hand_at(0.7, low), &[]));
+        // A known box that reaches up into the way (over the fingertips, to the palm).
+        let top = high + 0.10;
+        let tall = clearance::KnownBox {
+            robot_from_object: Transform::translation(0.5, 0.0, 0.0),
+            shape: BoxShape {
+                center_m: Vector3::new(0.0, 0.0, top / 2.0),
+                half_extents_m: Vector3::new(0.06, 0.06, top / 2.0),
+            },
+        };
+        assert!(!straight_over_unknown(&moving, &a, &b, &[tall]));
+    }
+
+    #[test]
+    fn an_unread_sighting_is_a_known_mark_when_its_line_of_sight_passes_the_centre() {
+        let spot = Spot {
+            point: Vector3::new(0.5, 0.0, 0.05),
+            eye: Vector3::new(0.2, 0.0, 0.35),
+            dir: Vector3::new(0.3, 0.0, -0.3).normalize(),
+            depth_m: 0.3f64.hypot(0.3),
+        };
+        let across = Vector3::new(0.0, 1.0, 0.0);
+        // On the line of sight, nearer or farther than its depth from the size: the same.
+        assert!(spot.passes_near(&Vector3::new(0.45, 0.0, 0.1)));
+        assert!(spot.passes_near(&(Vector3::new(0.6, 0.0, -0.05) + across * 0.01)));
+        // Beside it, or behind the camera: another mark.
+        assert!(!spot.passes_near(&(Vector3::new(0.5, 0.0, 0.05) + across * 0.02)));
+        assert!(!spot.passes_near(&Vector3::new(0.1, 0.0, 0.45)));
+    }
+
+    #[test]
+    fn an_estimate_is_precise_when_every_standard_deviation_is_small() {
+        let deg = std::f64::consts::PI / 180.0;
+        let cov = |sigma: [f64; 6]| {
+            let mut c = [0.0; 36];
+            for (k, s) in sigma.iter().enumerate() {
+                c[k * 7] = s * s;
+            }
+            c
+        };
+        assert!(precise(&cov([
+            5e-5,
+            5e-5,
+            9e-5,
+            0.05 * deg,
+            0.05 * deg,
+            0.09 * deg
+        ])));
+        assert!(
+            !precise(&cov([5e-5, 2e-4, 5e-5, 0.05 * deg, 0.05 * deg, 0.05 * deg])),
+            "0.2 mm in y"
+        );
+        assert!(
+            !precise(&cov([5e-5, 5e-5, 5e-5, 0.05 * deg, 0.2 * deg, 0.05 * deg])),
+            "0.2° about y"
+        );
     }
 
     #[test]
