@@ -34,7 +34,9 @@ pub struct DemoArgs {
     /// stays at 10 mm/s.
     #[arg(long, default_value_t = 70.0)]
     pub speed: f64,
-    /// `paper` (Fig. 8), `random` (2–8 objects per trial, seeded) or a scene file (TOML).
+    /// `paper` (Fig. 8), `random` (2–8 objects per trial, seeded), `random:N` (random
+    /// scene N in every trial: trial k of `--scene random --seed S` is scene S·1000 + k) or
+    /// a scene file (TOML).
     #[arg(long, default_value = "paper")]
     pub scene: String,
     /// Cell time per wall time of the virtual cell (1–1000).
@@ -122,6 +124,18 @@ fn scene_of(args: &DemoArgs, k: usize) -> anyhow::Result<(SceneSpec, Vec<String>
                     "--scene-seed".into(),
                     s.to_string(),
                 ],
+            ))
+        }
+        random
+            if random
+                .strip_prefix("random:")
+                .is_some_and(|n| n.parse::<u64>().is_ok()) =>
+        {
+            let s = random.trim_start_matches("random:").to_owned();
+            let seed: u64 = s.parse()?;
+            Ok((
+                SceneSpec::random(seed),
+                vec!["--scene".into(), "random".into(), "--scene-seed".into(), s],
             ))
         }
         path => {

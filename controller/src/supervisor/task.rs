@@ -189,6 +189,8 @@ pub fn run_trial(
         placed: BTreeMap::new(),
         spots: Vec::new(),
         unreadable_at: Vec::new(),
+        felt: Vec::new(),
+        standoff_watch: None,
     };
     let result = task.run();
     let mut rec = std::mem::take(&mut task.rec);
@@ -254,6 +256,12 @@ struct Task<'a> {
     spots: Vec<Spot>,
     /// Where the marks of the last search that stayed unread are (robot frame).
     unreadable_at: Vec<Vector3<f64>>,
+    /// Where a proximity sensor saw something no known object explains (robot frame):
+    /// an object not known yet stands there.
+    felt: Vec<Vector3<f64>>,
+    /// The sensors (mask, trip distance) to watch on the way straight down to the standoff
+    /// being gone to, when the hand points down.
+    standoff_watch: Option<(u32, f64)>,
 }
 
 /// A watch that forwards to the processes.
@@ -280,19 +288,16 @@ impl Task<'_> {
             .perception_command(PerceptionCommandKind::Reset, "")?;
         let open = HandModel::paper_like().max_opening_m;
         self.gripper(open, "open the gripper")?;
-        // Nothing could be picked of what is known: search once more (a neighbour gone may
-        // show marks not seen before, and measuring again from closer views may free a
-        // candidate) before giving up.
+        // Nothing could be picked of what is known: search once more (measuring again from
+        // closer views may free a candidate) before giving up.
         let mut stuck = false;
         for round in 0..self.cfg.max_rounds {
             self.rec.rounds = round + 1;
-            // Search when nothing known is left to pick (the objects still known were not
-            // touched by the last pick; a hidden one shows once its cover is gone).
-            let searched = self.estimates.is_empty() || round == 0 || stuck;
-            if searched {
-                self.search(SEARCH_ELEVATION_DEG)?;
-                self.absorb_perception();
-            }
+            // Search at every round: the object picked last may have hidden another one
+            // (its marks, or the object itself, behind it), and the way down to a side
+            // standoff is not watched by the sensors: what stands there must be known.
+            self.search(SEARCH_ELEVATION_DEG)?;
+            self.absorb_perception();
             if self.estimates.is_empty() {
                 // Nothing found: look once more, lower (an object may lie flat and low, or
                 // its mark face sideways), before calling the table empty.
@@ -340,7 +345,7 @@ impl Task<'_> {
                 }
                 blocked.push(object.name.clone());
             }
-            if !picked && !searched {
+            if !picked && !stuck {
                 stuck = true;
                 continue;
             }
@@ -561,10 +566,138 @@ impl Task<'_> {
             );
             return Ok(false);
         };
-        for p in &route {
+        let watch = self
+            .standoff_watch
+            .filter(|_| matches!(how, Way::ToStandoff));
+        let mut from = now;
+        for (k, p) in route.iter().enumerate() {
+            let last = k + 1 == route.len();
+            if let Some((mask, trip)) = watch
+                && last
+                && watched_descent(&from, p)
+            {
+                // Down to a standoff below what may stand on the table unseen: the last
+                // part watched by the fingertip sensors, which look down along the way.
+                let mut high = *p;
+                high.translation.z = (UNKNOWN_TOP_M + trip + DESCENT_WATCH_EXTRA_M)
+                    .min(from.translation.z)
+                    .max(p.translation.z);
+                if high.translation.z < from.translation.z - 0.005 {
+                    self.move_to(&high, search, what)?;
+                }
+                if !self.descend_watched(&from, p, mask, trip, what)? {
+                    return Ok(false);
+                }
+                continue;
+            }
             self.move_to(p, search, what)?;
+            from = *p;
         }
         Ok(true)
+    }
+
+    /// The hand from where it is straight down to `target` watching the sensors of `mask`
+    /// (trip at `trip_m`). A sensor that sees a known object is left out and the way goes
+    /// on; one that sees something no known object explains stops it: that place is
+    /// recorded in [`Self::felt`], the hand goes back up to `back` and `Ok(false)`.
+    fn descend_watched(
+        &mut self,
+        back: &Transform,
+        target: &Transform,
+        mut mask: u32,
+        trip_m: f64,
+        what: &str,
+    ) -> Step<bool> {
+        let hand = HandModel::paper_like();
+        let opening = self.opening();
+        for _ in 0..8 {
+            // What the sensors see before it starts (the controller refuses to start with
+            // a watched one under the trip distance).
+            let Some(here) = self.hand_pose() else {
+                return Err(Failure("no controller state".into()));
+            };
+            let mut unknown = None;
+            if let Some(st) = &self.link.last_state {
+                for i in 0..(st.sensor_count as usize).min(st.sensors.len()) {
+                    let d = f64::from(st.sensors[i].distance_m);
+                    if mask & (1 << i) != 0 && d < trip_m + STANDOFF_SENSOR_MARGIN_M {
+                        match felt_point(&hand, opening, &here, i, d) {
+                            Some(p) if !self.explained(&p) => unknown = Some(p),
+                            _ => mask &= !(1 << i),
+                        }
+                    }
+                }
+            }
+            if unknown.is_none() && mask != 0 {
+                let mut req = request(MotionKind::Approach, shm_pose_from_transform(target));
+                req.speed_m_s = DESCENT_WATCH_SPEED_M_S;
+                req.watched_sensors = mask;
+                req.trip_distance_m = trip_m;
+                let d = (target.translation.vector - here.translation.vector).norm();
+                let t = Instant::now();
+                let timeout = self.motion_timeout(d, DESCENT_WATCH_SPEED_M_S);
+                let outcome = self.execute_recovering(req, timeout, what);
+                self.rec.time.motion_s += self.cell_s(t.elapsed());
+                match outcome? {
+                    Outcome::Done => return Ok(true),
+                    Outcome::Aborted {
+                        cause: Some(AbortCause::Proximity),
+                        sensor,
+                        distance_m,
+                        tcp,
+                    } => {
+                        let procs = &mut *self.procs;
+                        match self.link.reset(&mut ProcWatch(procs))? {
+                            Outcome::Done => {}
+                            other => {
+                                return Err(Failure(format!("reset after a trip: {other:?}")));
+                            }
+                        }
+                        let at = transform_from_shm_pose(&tcp).unwrap_or(here);
+                        match felt_point(&hand, opening, &at, sensor as usize, distance_m) {
+                            Some(p) if !self.explained(&p) => unknown = Some(p),
+                            _ => {
+                                mask &= !(1u32 << sensor.min(31));
+                                continue;
+                            }
+                        }
+                    }
+                    other => return Err(Failure(format!("{what}: {other:?}"))),
+                }
+            }
+            if let Some(p) = unknown {
+                tracing::debug!(
+                    "{what}: a sensor sees something not known at {:?}",
+                    p.as_slice()
+                );
+                self.feel(p);
+            }
+            // Back the way it came.
+            self.move_to(back, false, "back up")?;
+            return Ok(false);
+        }
+        self.move_to(back, false, "back up")?;
+        Ok(false)
+    }
+
+    /// Records a place a sensor saw something not known at.
+    fn feel(&mut self, p: Vector3<f64>) {
+        if !self.felt.iter().any(|q| (q - p).norm() < FELT_MERGE_M) {
+            self.felt.push(p);
+        }
+    }
+
+    /// Is `p` on or near a known object, a container or what stands in one?
+    fn explained(&self, p: &Vector3<f64>) -> bool {
+        self.object_boxes()
+            .iter()
+            .chain(self.container_boxes().iter())
+            .any(|b| {
+                let q =
+                    (b.robot_from_object.inverse() * Point3::from(*p)).coords - b.shape.center_m;
+                (0..3).all(|k| q[k].abs() <= b.shape.half_extents_m[k] + FELT_EXPLAIN_MARGIN_M)
+            })
+            || p.z < FELT_EXPLAIN_MARGIN_M
     }
 
     /// Up to the safe height, across, down, every leg checked against the known boxes with
@@ -634,22 +767,7 @@ impl Task<'_> {
     /// its other marks are seen there too).
     fn known_boxes_except(&self, spot: &Vector3<f64>) -> Vec<clearance::KnownBox> {
         let mut boxes = self.container_boxes();
-        let objects: Vec<clearance::KnownBox> = self
-            .estimates
-            .iter()
-            .filter_map(|(name, e)| {
-                let d = self.described.get(name)?;
-                let pose = transform_from_shm_pose(&e.robot_from_object)?;
-                let (lo, hi) = (Vector3::from(d.shape.min), Vector3::from(d.shape.max));
-                Some(clearance::KnownBox {
-                    robot_from_object: pose,
-                    shape: BoxShape {
-                        center_m: (lo + hi) / 2.0,
-                        half_extents_m: (hi - lo) / 2.0,
-                    },
-                })
-            })
-            .collect();
+        let objects = self.object_boxes();
         // An unread mark: an unknown object around it, standing on the table — unless its
         // line of sight meets an object that is known where the mark can be (a mark of it
         // that did not read: what is known is opaque, the mark is on it).
@@ -672,8 +790,37 @@ impl Task<'_> {
                     }
                 }),
         );
+        // Where a sensor saw something not known: an unknown object, as tall as any may be.
+        boxes.extend(self.felt.iter().filter(|p| !self.explained(p)).map(|p| {
+            clearance::KnownBox {
+                robot_from_object: Transform::translation(p.x, p.y, 0.0),
+                shape: BoxShape {
+                    center_m: Vector3::new(0.0, 0.0, UNKNOWN_TOP_M / 2.0),
+                    half_extents_m: Vector3::new(SPOT_HALF_M, SPOT_HALF_M, UNKNOWN_TOP_M / 2.0),
+                },
+            }
+        }));
         boxes.extend(objects);
         boxes
+    }
+
+    /// The boxes of every object perception has an estimate of.
+    fn object_boxes(&self) -> Vec<clearance::KnownBox> {
+        self.estimates
+            .iter()
+            .filter_map(|(name, e)| {
+                let d = self.described.get(name)?;
+                let pose = transform_from_shm_pose(&e.robot_from_object)?;
+                let (lo, hi) = (Vector3::from(d.shape.min), Vector3::from(d.shape.max));
+                Some(clearance::KnownBox {
+                    robot_from_object: pose,
+                    shape: BoxShape {
+                        center_m: (lo + hi) / 2.0,
+                        half_extents_m: (hi - lo) / 2.0,
+                    },
+                })
+            })
+            .collect()
     }
 
     fn gripper(&mut self, opening_m: f64, what: &str) -> Step<GripperObjectStatus> {
@@ -815,15 +962,31 @@ impl Task<'_> {
     /// Search: every viewpoint, then centre on and measure every mark seen.
     fn search(&mut self, elevation_deg: f64) -> Step<()> {
         let restarts = self.rec.perception_restarts;
+        // Objects measured in an earlier search (they stand where they stood) need no more
+        // looks; a search after a pick is for what it may have uncovered.
+        let known_before: Vec<String> = self.estimates.keys().cloned().collect();
         self.unreadable = 0;
         self.unreadable_at.clear();
         self.spots.clear();
         let inv = self.cfg.hand_from_camera.inverse();
         let moving = clearance::Moving::hand(&HandModel::paper_like(), self.opening());
-        let views: Vec<Transform> = search_views(&self.cfg.table, elevation_deg)
+        let mut views: Vec<Transform> = search_views(&self.cfg.table, elevation_deg)
             .iter()
             .map(|v| raise_view(v, &self.table_centre(), &|c| moving.lowest_z(&(c * inv))))
             .collect();
+        // And of every place a sensor saw something not known.
+        let felt: Vec<Vector3<f64>> = (self.felt.iter().copied())
+            .filter(|p| !self.explained(p))
+            .collect();
+        self.felt = felt;
+        for f in &self.felt {
+            let c = Vector3::new(f.x, f.y, f.z.min(0.1));
+            views.extend(
+                views_of(f, elevation_deg)
+                    .iter()
+                    .map(|v| raise_view(v, &c, &|c| moving.lowest_z(&(c * inv)))),
+            );
+        }
         let mut targets: Vec<Target> = Vec::new();
         for view in &views {
             if !self.camera_to(view)? {
@@ -882,20 +1045,28 @@ impl Task<'_> {
             }
             measured.push(point);
             // An object already fused from two marks or more needs no more looks.
-            if object
-                .as_ref()
-                .is_some_and(|o| self.estimates.get(o).is_some_and(|e| e.marks_used_len >= 2))
-            {
+            if object.as_ref().is_some_and(|o| {
+                known_before.contains(o)
+                    || self.estimates.get(o).is_some_and(|e| e.marks_used_len >= 2)
+            }) {
                 continue;
             }
             // First along the very line of sight it was seen on (free of anything, or the
             // mark would not have been seen), moving the camera straight in from that view.
             // When that would take the hand low over what may not be known yet, or there
             // is no clear way in, it is looked at again from the search view, zoomed.
+            // Else the camera is turned, where it saw the mark, to put the mark in the middle
+            // of the image (seen at the image's edge it may be cut off, and zooming would lose
+            // it): its line of sight is free, and its direction is known whatever its depth.
             let (on_ray, high) = self.centring_view(&point, &towards_camera);
             let mut outcome = Measured::Unread;
             let mut looking = false;
             if high && self.zoom_in(&seen_from, &on_ray, &point)? {
+                looking = true;
+                outcome = self.measure_here(1.0)?;
+            } else if let Some(turned) = self.turned_view(&seen_from, &point)
+                && self.camera_to_except(&turned, &point, "turn to a mark")?
+            {
                 looking = true;
                 outcome = self.measure_here(1.0)?;
             } else if self.camera_to_except(&seen_from, &point, "back to the search view")? {
@@ -964,6 +1135,16 @@ impl Task<'_> {
         }
         self.move_to(&hand_to, true, "zoom in on a mark")?;
         Ok(true)
+    }
+
+    /// The camera where it was at `seen_from`, turned to look at `point` (a mark on its line
+    /// of sight: in the middle of the image, however far along it is), raised in steps of
+    /// 20 mm (at most 100 mm) until the whole hand is over [`UNKNOWN_TOP_M`]; `None` when
+    /// it does not get there.
+    fn turned_view(&self, seen_from: &Transform, point: &Vector3<f64>) -> Option<Transform> {
+        let inv = self.cfg.hand_from_camera.inverse();
+        let moving = clearance::Moving::hand(&HandModel::paper_like(), self.opening());
+        turned_view(seen_from, point, &|c| moving.lowest_z(&(c * inv)))
     }
 
     /// The view to centre on a mark seen from `towards_camera`: on that line of sight at the
@@ -1295,21 +1476,30 @@ impl Task<'_> {
             self.set_opening(a.jaw_opening_m, "set the jaw opening")?;
             let obstacles = self.known_boxes();
             let moving = clearance::Moving::hand(&hand, a.jaw_opening_m);
-            if !self.go(
+            let felt = self.felt.len();
+            self.standoff_watch = Some((a.watched_sensors, a.trip_distance_m));
+            let reached = self.go(
                 &standoff,
                 &moving,
                 &obstacles,
                 Way::ToStandoff,
                 false,
                 "move to the standoff",
-            )? {
+            );
+            self.standoff_watch = None;
+            if !reached? {
                 self.rec.approaches.push(ApproachRecord {
                     object: name.to_owned(),
                     candidate: a.candidate_name.clone(),
                     from_m: arr(&standoff.translation.vector),
                     to_m: arr(&grasp.translation.vector),
-                    outcome: "skipped: no clear way to the standoff".into(),
-                    trip_at_m: None,
+                    outcome: if self.felt.len() > felt {
+                        "skipped: on the way down to the standoff a sensor saw something not known"
+                            .into()
+                    } else {
+                        "skipped: no clear way to the standoff".into()
+                    },
+                    trip_at_m: self.felt.get(felt).map(arr),
                 });
                 continue;
             }
@@ -1404,6 +1594,16 @@ impl Task<'_> {
                     );
                     record.trip_at_m = Some(arr(&vec3(&tcp)));
                     self.rec.approaches.push(record);
+                    // What the sensor saw, if no known object explains it, is an object not
+                    // known yet: an obstacle from now on, and the next search looks at it.
+                    if cause == Some(AbortCause::Proximity)
+                        && let Some(at) = transform_from_shm_pose(&tcp)
+                        && let Some(p) =
+                            felt_point(&hand, a.jaw_opening_m, &at, sensor as usize, distance_m)
+                        && !self.explained(&p)
+                    {
+                        self.feel(p);
+                    }
                     let procs = &mut *self.procs;
                     match self.link.reset(&mut ProcWatch(procs))? {
                         Outcome::Done => {}
@@ -1772,6 +1972,59 @@ const MAX_PERCEPTION_RESTARTS: u32 = 3;
 /// Controller faults acknowledged within one trial before it fails.
 const MAX_RECOVERIES: usize = 12;
 
+/// Below [`UNKNOWN_TOP_M`] plus the trip distance plus this, the way down to a standoff is
+/// watched (m).
+const DESCENT_WATCH_EXTRA_M: f64 = 0.02;
+/// Speed of the watched way down (m/s): its stopping distance (≈ 1.5 mm) is far under the
+/// trip distance.
+const DESCENT_WATCH_SPEED_M_S: f64 = 0.04;
+/// Places felt this close are one (m).
+const FELT_MERGE_M: f64 = 0.03;
+/// A felt place this close to a known box is that box (m): a sensor's cone is 30° wide.
+const FELT_EXPLAIN_MARGIN_M: f64 = 0.03;
+
+/// Is the straight move `from` → `to` a way down (over 5 cm, straight) of a hand pointing
+/// down (its fingertip sensors look along it)?
+fn watched_descent(from: &Transform, to: &Transform) -> bool {
+    let d = to.translation.vector - from.translation.vector;
+    let approach = to.rotation * Vector3::z();
+    d.z < -0.05
+        && d.xy().norm() < 0.005
+        && approach.z < -0.9
+        && from.rotation.angle_to(&to.rotation) < 1e-3
+}
+
+/// Where sensor `sensor` of `hand` (jaw at `opening_m`, the hand at `robot_from_hand`) sees
+/// something at `distance_m`: on its axis (robot frame).
+fn felt_point(
+    hand: &HandModel,
+    opening_m: f64,
+    robot_from_hand: &Transform,
+    sensor: usize,
+    distance_m: f64,
+) -> Option<Vector3<f64>> {
+    let s = hand.sensors.get(sensor)?;
+    if !distance_m.is_finite() {
+        return None;
+    }
+    let p = hand.sensor_apex(s, opening_m) + s.direction.into_inner() * distance_m;
+    Some((robot_from_hand * Point3::from(p)).coords)
+}
+
+/// Views of a place felt but not known: the camera 420 mm away, `elevation_deg` down, from
+/// four directions (to find a mark of what stands there).
+fn views_of(point: &Vector3<f64>, elevation_deg: f64) -> Vec<Transform> {
+    let c = Vector3::new(point.x, point.y, point.z.min(0.1));
+    [45.0f64, 135.0, 225.0, 315.0]
+        .iter()
+        .map(|az| {
+            let (s, e) = (az.to_radians(), elevation_deg.to_radians());
+            let dir = Vector3::new(s.cos() * e.cos(), s.sin() * e.cos(), e.sin());
+            look_at(&(c + dir * 0.42), &c)
+        })
+        .collect()
+}
+
 /// The search viewpoints: the camera 420 mm from the table's centre, `elevation_deg` down,
 /// from six directions around it, and one from above. Not turned [`fingers_up`]: the
 /// image's wide side stays across the table (the hand is over the table's edge there).
@@ -1816,6 +2069,29 @@ fn raise_view(
         }
     }
     *view
+}
+
+/// The camera at `seen_from`'s eye (raised by up to 100 mm in 20 mm steps while the hand's
+/// lowest point, `lowest` of the camera pose, is under [`UNKNOWN_TOP_M`]) looking at
+/// `point`, the image's x axis kept as horizontal as [`look_at`] keeps it (as the search
+/// views). `None` when the hand is still too low, or the camera is already looking at it
+/// (within 2°).
+fn turned_view(
+    seen_from: &Transform,
+    point: &Vector3<f64>,
+    lowest: &dyn Fn(&Transform) -> f64,
+) -> Option<Transform> {
+    let eye = seen_from.translation.vector;
+    let axis = seen_from.rotation * Vector3::z();
+    let to = (point - eye).try_normalize(1e-9)?;
+    if axis.dot(&to) > 2f64.to_radians().cos() {
+        return None;
+    }
+    (0..=5).find_map(|k| {
+        let e = eye + Vector3::new(0.0, 0.0, 0.02 * f64::from(k));
+        let v = look_at(&e, point);
+        (lowest(&v) >= UNKNOWN_TOP_M).then_some(v)
+    })
 }
 
 /// A camera pose from [`look_at`] (image x horizontal, y down the view) turned a quarter
@@ -2006,6 +2282,30 @@ mod tests {
         // High enough already: unchanged.
         let high = |v: &Transform| v.translation.z;
         assert_eq!(raise_view(&view, &centre, &high), view);
+    }
+
+    #[test]
+    fn a_view_turned_to_a_mark_keeps_its_eye_and_centres_the_mark() {
+        let centre = Vector3::new(0.6, 0.0, 0.06);
+        let eye = Vector3::new(0.3, 0.0, 0.30);
+        let view = look_at(&eye, &centre);
+        // A mark near the image's edge, on its line of sight from `eye`.
+        let mark = Vector3::new(0.55, 0.15, 0.05);
+        // "Lowest point": the camera's own height less 100 mm (the eye must be ≥ 315 mm).
+        let lowest = |v: &Transform| v.translation.z - 0.10;
+        let turned = turned_view(&view, &mark, &lowest).expect("a view");
+        let e = turned.translation.vector;
+        assert!((e.xy() - eye.xy()).norm() < 1e-12);
+        assert!((e.z - 0.32).abs() < 1e-9, "{e:?}");
+        assert!(lowest(&turned) >= UNKNOWN_TOP_M);
+        let axis = turned.rotation * Vector3::z();
+        assert!(axis.dot(&(mark - e).normalize()) > 0.99999);
+        // Its image x axis stays horizontal, as the search views'.
+        assert!((turned.rotation * Vector3::x()).z.abs() < 1e-9);
+        // Already looking at it: nothing to turn.
+        assert!(turned_view(&view, &centre, &lowest).is_none());
+        // The hand cannot get high enough: none.
+        assert!(turned_view(&view, &mark, &|v: &Transform| v.translation.z - 0.3).is_none());
     }
 
     #[test]
