@@ -191,6 +191,8 @@ pub fn run_trial(
         unreadable_at: Vec::new(),
         felt: Vec::new(),
         standoff_watch: None,
+        looked: Vec::new(),
+        replan: false,
     };
     let result = task.run();
     let mut rec = std::mem::take(&mut task.rec);
@@ -262,6 +264,10 @@ struct Task<'a> {
     /// The sensors (mask, trip distance) to watch on the way straight down to the standoff
     /// being gone to, when the hand points down.
     standoff_watch: Option<(u32, f64)>,
+    /// Standoffs looked at before going down to them since the last pick.
+    looked: Vec<Vector3<f64>>,
+    /// A look found an object not known: the plan is to be made again.
+    replan: bool,
 }
 
 /// A watch that forwards to the processes.
@@ -333,6 +339,7 @@ impl Task<'_> {
             // now (each aborted, or no clear way to its standoff) waits for the next round,
             // when its neighbours may be gone.
             let mut picked = false;
+            let mut replanned = false;
             let mut blocked = Vec::new();
             for &next in &plan.pick_sequence {
                 let object = plan.objects[next].clone();
@@ -344,6 +351,14 @@ impl Task<'_> {
                     break;
                 }
                 blocked.push(object.name.clone());
+                if std::mem::take(&mut self.replan) {
+                    replanned = true;
+                    break;
+                }
+            }
+            if !picked && replanned {
+                // A look found an object not known: plan again with it.
+                continue;
             }
             if !picked && !stuck {
                 stuck = true;
@@ -961,25 +976,42 @@ impl Task<'_> {
 
     /// Search: every viewpoint, then centre on and measure every mark seen.
     fn search(&mut self, elevation_deg: f64) -> Step<()> {
+        self.search_at(elevation_deg, None)
+    }
+
+    /// [`Self::search`], or with `around` only the views of that place (a look before the
+    /// hand goes down there), keeping what the last search found.
+    fn search_at(&mut self, elevation_deg: f64, around: Option<Vector3<f64>>) -> Step<()> {
         let restarts = self.rec.perception_restarts;
         // Objects measured in an earlier search (they stand where they stood) need no more
         // looks; a search after a pick is for what it may have uncovered.
         let known_before: Vec<String> = self.estimates.keys().cloned().collect();
-        self.unreadable = 0;
-        self.unreadable_at.clear();
-        self.spots.clear();
         let inv = self.cfg.hand_from_camera.inverse();
         let moving = clearance::Moving::hand(&HandModel::paper_like(), self.opening());
-        let mut views: Vec<Transform> = search_views(&self.cfg.table, elevation_deg)
-            .iter()
-            .map(|v| raise_view(v, &self.table_centre(), &|c| moving.lowest_z(&(c * inv))))
-            .collect();
+        let mut views: Vec<Transform> = Vec::new();
+        if let Some(p) = around {
+            let c = Vector3::new(p.x, p.y, p.z.min(0.1));
+            views.extend(
+                views_of(&p, elevation_deg)
+                    .iter()
+                    .map(|v| raise_view(v, &c, &|c| moving.lowest_z(&(c * inv)))),
+            );
+        } else {
+            self.unreadable = 0;
+            self.unreadable_at.clear();
+            self.spots.clear();
+            views.extend(
+                search_views(&self.cfg.table, elevation_deg)
+                    .iter()
+                    .map(|v| raise_view(v, &self.table_centre(), &|c| moving.lowest_z(&(c * inv)))),
+            );
+        }
         // And of every place a sensor saw something not known.
         let felt: Vec<Vector3<f64>> = (self.felt.iter().copied())
             .filter(|p| !self.explained(p))
             .collect();
         self.felt = felt;
-        for f in &self.felt {
+        for f in self.felt.iter().filter(|_| around.is_none()) {
             let c = Vector3::new(f.x, f.y, f.z.min(0.1));
             views.extend(
                 views_of(f, elevation_deg)
@@ -1474,6 +1506,31 @@ impl Task<'_> {
                 continue;
             }
             self.set_opening(a.jaw_opening_m, "set the jaw opening")?;
+            // The way down to a standoff of a hand not pointing down is not watched by its
+            // sensors (they look ahead, across the way): look at that place first, from
+            // closer and four sides, for what the search did not see there.
+            let down = (standoff.rotation * Vector3::z()).z < -0.9;
+            let near = standoff.translation.vector;
+            if !down && !self.looked.iter().any(|q| (q - near).norm() < LOOK_REUSE_M) {
+                self.looked.push(near);
+                let known = self.estimates.len();
+                self.search_at(SEARCH_ELEVATION_DEG, Some(near))?;
+                self.absorb_perception();
+                if self.estimates.len() != known || !self.estimates.contains_key(name) {
+                    // Something new is known there: plan again with it.
+                    self.rec.approaches.push(ApproachRecord {
+                        object: name.to_owned(),
+                        candidate: a.candidate_name.clone(),
+                        from_m: arr(&standoff.translation.vector),
+                        to_m: arr(&grasp.translation.vector),
+                        outcome: "skipped: the look at the standoff found an object not known"
+                            .into(),
+                        trip_at_m: None,
+                    });
+                    self.replan = true;
+                    return Ok(false);
+                }
+            }
             let obstacles = self.known_boxes();
             let moving = clearance::Moving::hand(&hand, a.jaw_opening_m);
             let felt = self.felt.len();
@@ -1664,6 +1721,7 @@ impl Task<'_> {
             self.link
                 .perception_command(PerceptionCommandKind::Forget, name)?;
             self.rec.picked.push(name.to_owned());
+            self.looked.clear();
             return Ok(true);
         }
         Ok(false)
@@ -1978,6 +2036,8 @@ const DESCENT_WATCH_EXTRA_M: f64 = 0.02;
 /// Speed of the watched way down (m/s): its stopping distance (≈ 1.5 mm) is far under the
 /// trip distance.
 const DESCENT_WATCH_SPEED_M_S: f64 = 0.04;
+/// A look at a standoff also serves standoffs this close to it (m).
+const LOOK_REUSE_M: f64 = 0.10;
 /// Places felt this close are one (m).
 const FELT_MERGE_M: f64 = 0.03;
 /// A felt place this close to a known box is that box (m): a sensor's cone is 30° wide.
@@ -2306,6 +2366,59 @@ mod tests {
         assert!(turned_view(&view, &centre, &lowest).is_none());
         // The hand cannot get high enough: none.
         assert!(turned_view(&view, &mark, &|v: &Transform| v.translation.z - 0.3).is_none());
+    }
+
+    #[test]
+    fn only_a_straight_way_down_of_a_hand_pointing_down_is_watched() {
+        let down = UnitQuaternion::from_euler_angles(std::f64::consts::PI, 0.0, 0.0);
+        let side = UnitQuaternion::from_euler_angles(0.0, std::f64::consts::FRAC_PI_2, 0.0);
+        let at = |x: f64, z: f64, r: UnitQuaternion<f64>| {
+            Transform::from_parts(Translation3::new(x, 0.0, z), r)
+        };
+        assert!(watched_descent(&at(0.5, 0.38, down), &at(0.5, 0.13, down)));
+        // Up, across, too short, or a hand pointing sideways: not.
+        assert!(!watched_descent(&at(0.5, 0.13, down), &at(0.5, 0.38, down)));
+        assert!(!watched_descent(&at(0.4, 0.38, down), &at(0.5, 0.13, down)));
+        assert!(!watched_descent(&at(0.5, 0.16, down), &at(0.5, 0.13, down)));
+        assert!(!watched_descent(&at(0.5, 0.38, side), &at(0.5, 0.13, side)));
+    }
+
+    #[test]
+    fn a_felt_point_lies_ahead_of_the_sensor_along_its_axis() {
+        let hand = HandModel::paper_like();
+        // Hand pointing down, fingertips at 200 mm: a sensor reading 40 mm sees a point
+        // about 40 mm lower, near the fingertip.
+        let at = Transform::from_parts(
+            Translation3::new(0.5, 0.0, 0.20),
+            UnitQuaternion::from_euler_angles(std::f64::consts::PI, 0.0, 0.0),
+        );
+        for i in 0..hand.sensors.len() {
+            let p = felt_point(&hand, 0.09, &at, i, 0.04).expect("a sensor");
+            assert!(p.z < 0.20 - 0.025 && p.z > 0.20 - 0.045, "{i}: {p:?}");
+            assert!(
+                (p.xy() - Vector3::new(0.5, 0.0, 0.0).xy()).norm() < 0.09,
+                "{i}: {p:?}"
+            );
+        }
+        assert!(felt_point(&hand, 0.09, &at, 99, 0.04).is_none());
+        assert!(felt_point(&hand, 0.09, &at, 0, f64::NAN).is_none());
+    }
+
+    #[test]
+    fn views_of_a_place_look_at_it_from_four_sides() {
+        let p = Vector3::new(0.6, 0.1, 0.15);
+        let views = views_of(&p, 35.0);
+        assert_eq!(views.len(), 4);
+        let c = Vector3::new(0.6, 0.1, 0.1);
+        let mut sum = Vector3::zeros();
+        for v in &views {
+            let to = (c - v.translation.vector).normalize();
+            assert!((v.rotation * Vector3::z()).dot(&to) > 0.99999);
+            assert!(((v.translation.vector - c).norm() - 0.42).abs() < 1e-9);
+            sum += v.translation.vector - c;
+        }
+        // Around it: the horizontal offsets cancel.
+        assert!(sum.xy().norm() < 1e-9);
     }
 
     #[test]
