@@ -135,6 +135,9 @@ pub struct TrialRecord {
     pub final_state: BTreeMap<String, String>,
     pub collisions: u32,
     pub first_collision: Option<String>,
+    /// The step during which the simulator first reported a collision (for the report only:
+    /// the task never reads the simulator's truth).
+    pub collision_during: Option<String>,
     /// Marks still seen but never read when the table was declared empty (robot frame, mm).
     pub unread_marks_at_end: Vec<[f64; 3]>,
     /// Controller faults not of the request's doing (watchdogs on a starved machine) that
@@ -452,6 +455,7 @@ impl Task<'_> {
         loop {
             let procs = &mut *self.procs;
             let outcome = self.link.execute(req, timeout, &mut ProcWatch(procs))?;
+            self.note_collision(what);
             let why = match &outcome {
                 Outcome::Fault(w) => w.clone(),
                 Outcome::Refused(w)
@@ -496,6 +500,15 @@ impl Task<'_> {
                 }
                 last = here;
             }
+        }
+    }
+
+    /// For the report: the first step the simulator saw a collision in.
+    fn note_collision(&mut self, what: &str) {
+        if self.rec.collision_during.is_none()
+            && self.link.last_truth.is_some_and(|t| t.collisions > 0)
+        {
+            self.rec.collision_during = Some(what.to_owned());
         }
     }
 
@@ -704,7 +717,18 @@ impl Task<'_> {
 
     /// Is `p` on or near a known object, a container or what stands in one?
     fn explained(&self, p: &Vector3<f64>) -> bool {
-        self.object_boxes()
+        self.explained_but(p, "")
+    }
+
+    /// [`Self::explained`] by anything but the object `except`.
+    fn explained_but(&self, p: &Vector3<f64>, except: &str) -> bool {
+        let others: BTreeMap<String, ObjectEstimate> = self
+            .estimates
+            .iter()
+            .filter(|(n, _)| n.as_str() != except)
+            .map(|(n, e)| (n.clone(), *e))
+            .collect();
+        self.boxes_of(&others)
             .iter()
             .chain(self.container_boxes().iter())
             .any(|b| {
@@ -821,7 +845,12 @@ impl Task<'_> {
 
     /// The boxes of every object perception has an estimate of.
     fn object_boxes(&self) -> Vec<clearance::KnownBox> {
-        self.estimates
+        self.boxes_of(&self.estimates)
+    }
+
+    /// The boxes of `estimates`.
+    fn boxes_of(&self, estimates: &BTreeMap<String, ObjectEstimate>) -> Vec<clearance::KnownBox> {
+        estimates
             .iter()
             .filter_map(|(name, e)| {
                 let d = self.described.get(name)?;
@@ -1603,9 +1632,11 @@ impl Task<'_> {
             let timeout = self.motion_timeout(a.approach_length_m, a.speed_m_s);
             let mut outcome;
             let mut tries = 0;
+            let mut passed = 0;
             loop {
                 let procs = &mut *self.procs;
                 outcome = self.link.execute(req, timeout, &mut ProcWatch(procs))?;
+                self.note_collision("approach");
                 // A sensor or the arm's stream late for a moment on a starved machine: the
                 // controller refuses to start; wait a little and ask again.
                 match &outcome {
@@ -1617,6 +1648,66 @@ impl Task<'_> {
                         let procs = &mut *self.procs;
                         self.link
                             .idle(Duration::from_millis(200), &mut ProcWatch(procs))?;
+                    }
+                    // A trip on another known object (not the target): the planner checked
+                    // the approach clear of it; that sensor is left out and the approach
+                    // goes on from where it stopped, if every other watched sensor sees
+                    // nothing under the trip distance that is not known.
+                    Outcome::Aborted {
+                        cause: Some(AbortCause::Proximity),
+                        sensor,
+                        distance_m,
+                        tcp,
+                    } if passed < 3
+                        && req.watched_sensors & !(1u32 << (*sensor).min(31)) != 0
+                        && transform_from_shm_pose(tcp)
+                            .and_then(|at| {
+                                felt_point(
+                                    &hand,
+                                    a.jaw_opening_m,
+                                    &at,
+                                    *sensor as usize,
+                                    *distance_m,
+                                )
+                            })
+                            .is_some_and(|p| self.explained_but(&p, name)) =>
+                    {
+                        passed += 1;
+                        let (sensor, distance_m) = (*sensor, *distance_m);
+                        let procs = &mut *self.procs;
+                        match self.link.reset(&mut ProcWatch(procs))? {
+                            Outcome::Done => {}
+                            other => return Err(Failure(format!("reset after a trip: {other:?}"))),
+                        }
+                        let procs = &mut *self.procs;
+                        self.link
+                            .idle(Duration::from_millis(20), &mut ProcWatch(procs))?;
+                        let mut mask = req.watched_sensors & !(1u32 << sensor);
+                        let mut clear = true;
+                        if let (Some(st), Some(here)) = (self.link.last_state, self.hand_pose()) {
+                            for i in 0..(st.sensor_count as usize).min(st.sensors.len()) {
+                                let d = f64::from(st.sensors[i].distance_m);
+                                if mask & (1 << i) != 0
+                                    && d < req.trip_distance_m + STANDOFF_SENSOR_MARGIN_M
+                                {
+                                    if felt_point(&hand, a.jaw_opening_m, &here, i, d)
+                                        .is_some_and(|p| self.explained_but(&p, name))
+                                    {
+                                        mask &= !(1 << i);
+                                    } else {
+                                        clear = false;
+                                    }
+                                }
+                            }
+                        }
+                        if !clear || mask == 0 {
+                            break;
+                        }
+                        req.watched_sensors = mask;
+                        unwatched.push(format!(
+                            "sensor {sensor} (tripped at {:.0} mm on a known neighbour)",
+                            distance_m * 1e3
+                        ));
                     }
                     _ => break,
                 }
@@ -2040,8 +2131,9 @@ const DESCENT_WATCH_SPEED_M_S: f64 = 0.04;
 const LOOK_REUSE_M: f64 = 0.10;
 /// Places felt this close are one (m).
 const FELT_MERGE_M: f64 = 0.03;
-/// A felt place this close to a known box is that box (m): a sensor's cone is 30° wide.
-const FELT_EXPLAIN_MARGIN_M: f64 = 0.03;
+/// A felt place this close to a known box is that box (m): a sensor sees the nearest
+/// point in its 30° cone, up to d·sin 30° from its axis (20 mm at the 40 mm trip distance).
+const FELT_EXPLAIN_MARGIN_M: f64 = 0.02;
 
 /// Is the straight move `from` → `to` a way down (over 5 cm, straight) of a hand pointing
 /// down (its fingertip sensors look along it)?
