@@ -1092,6 +1092,19 @@ impl Task<'_> {
                 .filter(|p| !self.in_container(&p.point))
                 .collect();
         }
+        // An unread mark seen from two views is where their lines of sight meet (its depth
+        // from its size is rough: a mark cut off at the image's edge, or seen obliquely,
+        // looks small and far).
+        let moved = triangulate(&mut targets);
+        for s in &mut self.spots {
+            if let Some((_, to)) = moved
+                .iter()
+                .find(|(from, _)| (from - s.point).norm() < 1e-9)
+            {
+                s.point = *to;
+                s.depth_m = (to - s.eye).norm();
+            }
+        }
         // Centre on each target, merging duplicates.
         let mut measured: Vec<Vector3<f64>> = Vec::new();
         for Target {
@@ -2313,6 +2326,69 @@ struct Target {
     object: Option<String>,
 }
 
+/// Lines of sight of unread marks this close are one mark's (m).
+const MEET_M: f64 = 0.015;
+/// Lines of sight this close to parallel do not fix a depth (rad).
+const MIN_MEET_ANGLE_RAD: f64 = 0.25;
+
+/// Unread targets whose lines of sight from two different cameras pass within [`MEET_M`],
+/// both at a depth their size allows ([`SPOT_DEPTH_RANGE`]), are moved to where the lines
+/// meet (the middle of their closest points), and look back along their own line of sight.
+/// Returns (old point, new point) of every target moved.
+fn triangulate(targets: &mut [Target]) -> Vec<(Vector3<f64>, Vector3<f64>)> {
+    let ray = |t: &Target| {
+        let eye = t.seen_from.translation.vector;
+        (eye, -t.towards_camera, (t.point - eye).norm())
+    };
+    let mut moved = Vec::new();
+    let n = targets.len();
+    let mut new_points: Vec<Option<Vector3<f64>>> = vec![None; n];
+    for i in 0..n {
+        if targets[i].object.is_some() {
+            continue;
+        }
+        let (e1, d1, r1) = ray(&targets[i]);
+        let mut best: Option<(f64, Vector3<f64>)> = None;
+        for j in 0..n {
+            if j == i || targets[j].object.is_some() {
+                continue;
+            }
+            let (e2, d2, r2) = ray(&targets[j]);
+            if (e1 - e2).norm() < 0.05 || d1.dot(&d2) > MIN_MEET_ANGLE_RAD.cos() {
+                continue;
+            }
+            // Closest points of the two lines.
+            let w = e1 - e2;
+            let (b, d, e) = (d1.dot(&d2), d1.dot(&w), d2.dot(&w));
+            let den = 1.0 - b * b;
+            let t1 = (b * e - d) / den;
+            let t2 = (e - b * d) / den;
+            let in_range =
+                |t: f64, r: f64| t >= r * SPOT_DEPTH_RANGE.0 && t <= r * SPOT_DEPTH_RANGE.1;
+            let (p1, p2) = (e1 + d1 * t1, e2 + d2 * t2);
+            let gap = (p1 - p2).norm();
+            if gap < MEET_M
+                && in_range(t1, r1)
+                && in_range(t2, r2)
+                && best.is_none_or(|(g, _)| gap < g)
+            {
+                best = Some((gap, (p1 + p2) / 2.0));
+            }
+        }
+        new_points[i] = best.map(|(_, p)| p);
+    }
+    for (t, p) in targets.iter_mut().zip(new_points) {
+        if let Some(p) = p
+            && let Some(back) = (t.seen_from.translation.vector - p).try_normalize(1e-9)
+        {
+            moved.push((t.point, p));
+            t.point = p;
+            t.towards_camera = back;
+        }
+    }
+    moved
+}
+
 /// Mark points to centre on, with the direction back to the camera that saw them.
 fn collect_targets(
     r: &FrameReport,
@@ -2458,6 +2534,41 @@ mod tests {
         assert!(turned_view(&view, &centre, &lowest).is_none());
         // The hand cannot get high enough: none.
         assert!(turned_view(&view, &mark, &|v: &Transform| v.translation.z - 0.3).is_none());
+    }
+
+    #[test]
+    fn unread_marks_seen_from_two_views_are_where_their_lines_of_sight_meet() {
+        let mark = Vector3::new(0.6, 0.05, 0.10);
+        let target = |eye: Vector3<f64>, depth_factor: f64, object: Option<&str>| {
+            let dir = (mark - eye).normalize();
+            let point = eye + dir * (mark - eye).norm() * depth_factor;
+            Target {
+                point,
+                towards_camera: -dir,
+                seen_from: look_at(&eye, &mark),
+                object: object.map(str::to_owned),
+            }
+        };
+        let (e1, e2) = (Vector3::new(0.3, 0.0, 0.36), Vector3::new(0.6, 0.35, 0.36));
+        // Sizes said 1.3× and 0.8× the true depth; a read mark elsewhere stays put.
+        let read = target(Vector3::new(0.9, 0.0, 0.36), 1.0, Some("juice"));
+        let mut targets = vec![target(e1, 1.3, None), target(e2, 0.8, None), read.clone()];
+        let moved = triangulate(&mut targets);
+        assert_eq!(moved.len(), 2);
+        for t in &targets[..2] {
+            assert!((t.point - mark).norm() < 1e-9, "{:?}", t.point);
+            let back = (t.seen_from.translation.vector - mark).normalize();
+            assert!((t.towards_camera - back).norm() < 1e-9);
+        }
+        assert_eq!(targets[2].point, read.point);
+        // Seen from one view only (or from two nearly the same way): nothing to meet.
+        let mut one = vec![target(e1, 1.3, None)];
+        assert!(triangulate(&mut one).is_empty());
+        let mut parallel = vec![
+            target(e1, 1.3, None),
+            target(e1 + Vector3::new(0.0, 0.0, 0.06), 0.8, None),
+        ];
+        assert!(triangulate(&mut parallel).is_empty());
     }
 
     #[test]
