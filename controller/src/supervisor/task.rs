@@ -1181,7 +1181,10 @@ impl Task<'_> {
     fn zoom_in(&mut self, from: &Transform, to: &Transform, mark: &Vector3<f64>) -> Step<bool> {
         let inv = self.cfg.hand_from_camera.inverse();
         let (hand_from, hand_to) = (from * inv, to * inv);
-        if hand_to.translation.z < MIN_VIEW_HAND_Z_M {
+        let v = hand_to.translation.vector;
+        let inside = (0..3)
+            .all(|k| v[k] >= CONTROLLER_WORKSPACE_M.0[k] && v[k] <= CONTROLLER_WORKSPACE_M.1[k]);
+        if hand_to.translation.z < MIN_VIEW_HAND_Z_M || !inside {
             return Ok(false);
         }
         let opening = self
@@ -1614,16 +1617,39 @@ impl Task<'_> {
                 self.link
                     .idle(Duration::from_millis(20), &mut ProcWatch(procs))?;
             }
-            if let Some(st) = &self.link.last_state {
+            // One that sees something no known object (nor the table) explains sees an object
+            // not known, right by the hand: no approach past it.
+            let mut unknown = None;
+            if let (Some(st), Some(here)) = (self.link.last_state, self.hand_pose()) {
                 for i in 0..(st.sensor_count as usize).min(st.sensors.len()) {
                     let d = f64::from(st.sensors[i].distance_m);
                     if req.watched_sensors & (1 << i) != 0
                         && d < req.trip_distance_m + STANDOFF_SENSOR_MARGIN_M
                     {
+                        if let Some(p) = felt_point(&hand, a.jaw_opening_m, &here, i, d)
+                            && !self.explained(&p)
+                        {
+                            unknown = Some((i, d, p));
+                        }
                         req.watched_sensors &= !(1 << i);
                         unwatched.push(format!("sensor {i} ({:.0} mm)", d * 1e3));
                     }
                 }
+            }
+            if let Some((i, d, p)) = unknown {
+                self.feel(p);
+                self.rec.approaches.push(ApproachRecord {
+                    object: name.to_owned(),
+                    candidate: a.candidate_name.clone(),
+                    from_m: arr(&standoff.translation.vector),
+                    to_m: arr(&grasp.translation.vector),
+                    outcome: format!(
+                        "skipped: at the standoff sensor {i} sees something not known at {:.0} mm",
+                        d * 1e3
+                    ),
+                    trip_at_m: Some(arr(&p)),
+                });
+                continue;
             }
             if req.watched_sensors == 0 {
                 // Every sensor it would watch already sees something: it cannot approach
