@@ -2375,11 +2375,11 @@ fn triangulate(targets: &mut [Target]) -> Vec<(Vector3<f64>, Vector3<f64>)> {
         }
         let (e1, d1, r1) = ray(&targets[i]);
         let mut best: Option<(f64, Vector3<f64>)> = None;
-        for j in 0..n {
-            if j == i || targets[j].object.is_some() {
+        for (j, other) in targets.iter().enumerate() {
+            if j == i || other.object.is_some() {
                 continue;
             }
-            let (e2, d2, r2) = ray(&targets[j]);
+            let (e2, d2, r2) = ray(other);
             if (e1 - e2).norm() < 0.05 || d1.dot(&d2) > MIN_MEET_ANGLE_RAD.cos() {
                 continue;
             }
