@@ -135,6 +135,9 @@ pub struct TrialRecord {
     pub final_state: BTreeMap<String, String>,
     pub collisions: u32,
     pub first_collision: Option<String>,
+    /// The step during which the simulator first reported a collision (for the report only:
+    /// the task never reads the simulator's truth).
+    pub collision_during: Option<String>,
     /// Marks still seen but never read when the table was declared empty (robot frame, mm).
     pub unread_marks_at_end: Vec<[f64; 3]>,
     /// Controller faults not of the request's doing (watchdogs on a starved machine) that
@@ -191,6 +194,10 @@ pub fn run_trial(
         placed: BTreeMap::new(),
         spots: Vec::new(),
         unreadable_at: Vec::new(),
+        felt: Vec::new(),
+        standoff_watch: None,
+        looked: Vec::new(),
+        replan: false,
     };
     let result = task.run();
     let mut rec = std::mem::take(&mut task.rec);
@@ -256,6 +263,16 @@ struct Task<'a> {
     spots: Vec<Spot>,
     /// Where the marks of the last search that stayed unread are (robot frame).
     unreadable_at: Vec<Vector3<f64>>,
+    /// Where a proximity sensor saw something no known object explains (robot frame):
+    /// an object not known yet stands there.
+    felt: Vec<Vector3<f64>>,
+    /// The sensors (mask, trip distance) to watch on the way straight down to the standoff
+    /// being gone to, when the hand points down.
+    standoff_watch: Option<(u32, f64)>,
+    /// Standoffs looked at before going down to them since the last pick.
+    looked: Vec<Vector3<f64>>,
+    /// A look found an object not known: the plan is to be made again.
+    replan: bool,
 }
 
 /// A watch that forwards to the processes.
@@ -282,19 +299,16 @@ impl Task<'_> {
             .perception_command(PerceptionCommandKind::Reset, "")?;
         let open = HandModel::paper_like().max_opening_m;
         self.gripper(open, "open the gripper")?;
-        // Nothing could be picked of what is known: search once more (a neighbour gone may
-        // show marks not seen before, and measuring again from closer views may free a
-        // candidate) before giving up.
+        // Nothing could be picked of what is known: search once more (measuring again from
+        // closer views may free a candidate) before giving up.
         let mut stuck = false;
         for round in 0..self.cfg.max_rounds {
             self.rec.rounds = round + 1;
-            // Search when nothing known is left to pick (the objects still known were not
-            // touched by the last pick; a hidden one shows once its cover is gone).
-            let searched = self.estimates.is_empty() || round == 0 || stuck;
-            if searched {
-                self.search(SEARCH_ELEVATION_DEG)?;
-                self.absorb_perception();
-            }
+            // Search at every round: the object picked last may have hidden another one
+            // (its marks, or the object itself, behind it), and the way down to a side
+            // standoff is not watched by the sensors: what stands there must be known.
+            self.search(SEARCH_ELEVATION_DEG)?;
+            self.absorb_perception();
             if self.estimates.is_empty() {
                 // Nothing found: look once more, lower (an object may lie flat and low, or
                 // its mark face sideways), before calling the table empty.
@@ -330,6 +344,7 @@ impl Task<'_> {
             // now (each aborted, or no clear way to its standoff) waits for the next round,
             // when its neighbours may be gone.
             let mut picked = false;
+            let mut replanned = false;
             let mut blocked = Vec::new();
             for &next in &plan.pick_sequence {
                 let object = plan.objects[next].clone();
@@ -341,8 +356,16 @@ impl Task<'_> {
                     break;
                 }
                 blocked.push(object.name.clone());
+                if std::mem::take(&mut self.replan) {
+                    replanned = true;
+                    break;
+                }
             }
-            if !picked && !searched {
+            if !picked && replanned {
+                // A look found an object not known: plan again with it.
+                continue;
+            }
+            if !picked && !stuck {
                 stuck = true;
                 continue;
             }
@@ -439,6 +462,7 @@ impl Task<'_> {
         loop {
             let procs = &mut *self.procs;
             let outcome = self.link.execute(req, timeout, &mut ProcWatch(procs))?;
+            self.note_collision(what);
             let why = match &outcome {
                 Outcome::Fault(w) => w.clone(),
                 Outcome::Refused(w)
@@ -495,6 +519,15 @@ impl Task<'_> {
                 }
                 last = here;
             }
+        }
+    }
+
+    /// For the report: the first step the simulator saw a collision in.
+    fn note_collision(&mut self, what: &str) {
+        if self.rec.collision_during.is_none()
+            && self.link.last_truth.is_some_and(|t| t.collisions > 0)
+        {
+            self.rec.collision_during = Some(what.to_owned());
         }
     }
 
@@ -586,10 +619,149 @@ impl Task<'_> {
             );
             return Ok(false);
         };
-        for p in &route {
+        let watch = self
+            .standoff_watch
+            .filter(|_| matches!(how, Way::ToStandoff));
+        let mut from = now;
+        for (k, p) in route.iter().enumerate() {
+            let last = k + 1 == route.len();
+            if let Some((mask, trip)) = watch
+                && last
+                && watched_descent(&from, p)
+            {
+                // Down to a standoff below what may stand on the table unseen: the last
+                // part watched by the fingertip sensors, which look down along the way.
+                let mut high = *p;
+                high.translation.z = (UNKNOWN_TOP_M + trip + DESCENT_WATCH_EXTRA_M)
+                    .min(from.translation.z)
+                    .max(p.translation.z);
+                if high.translation.z < from.translation.z - 0.005 {
+                    self.move_to(&high, search, what)?;
+                }
+                if !self.descend_watched(&from, p, mask, trip, what)? {
+                    return Ok(false);
+                }
+                continue;
+            }
             self.move_to(p, search, what)?;
+            from = *p;
         }
         Ok(true)
+    }
+
+    /// The hand from where it is straight down to `target` watching the sensors of `mask`
+    /// (trip at `trip_m`). A sensor that sees a known object is left out and the way goes
+    /// on; one that sees something no known object explains stops it: that place is
+    /// recorded in [`Self::felt`], the hand goes back up to `back` and `Ok(false)`.
+    fn descend_watched(
+        &mut self,
+        back: &Transform,
+        target: &Transform,
+        mut mask: u32,
+        trip_m: f64,
+        what: &str,
+    ) -> Step<bool> {
+        let hand = HandModel::paper_like();
+        let opening = self.opening();
+        for _ in 0..8 {
+            // What the sensors see before it starts (the controller refuses to start with
+            // a watched one under the trip distance).
+            let Some(here) = self.hand_pose() else {
+                return Err(Failure("no controller state".into()));
+            };
+            let mut unknown = None;
+            if let Some(st) = &self.link.last_state {
+                for i in 0..(st.sensor_count as usize).min(st.sensors.len()) {
+                    let d = f64::from(st.sensors[i].distance_m);
+                    if mask & (1 << i) != 0 && d < trip_m + STANDOFF_SENSOR_MARGIN_M {
+                        match felt_point(&hand, opening, &here, i, d) {
+                            Some(p) if !self.explained(&p) => unknown = Some(p),
+                            _ => mask &= !(1 << i),
+                        }
+                    }
+                }
+            }
+            if unknown.is_none() && mask != 0 {
+                let mut req = request(MotionKind::Approach, shm_pose_from_transform(target));
+                req.speed_m_s = DESCENT_WATCH_SPEED_M_S;
+                req.watched_sensors = mask;
+                req.trip_distance_m = trip_m;
+                let d = (target.translation.vector - here.translation.vector).norm();
+                let t = Instant::now();
+                let timeout = self.motion_timeout(d, DESCENT_WATCH_SPEED_M_S);
+                let outcome = self.execute_recovering(req, timeout, what);
+                self.rec.time.motion_s += self.cell_s(t.elapsed());
+                match outcome? {
+                    Outcome::Done => return Ok(true),
+                    Outcome::Aborted {
+                        cause: Some(AbortCause::Proximity),
+                        sensor,
+                        distance_m,
+                        tcp,
+                    } => {
+                        let procs = &mut *self.procs;
+                        match self.link.reset(&mut ProcWatch(procs))? {
+                            Outcome::Done => {}
+                            other => {
+                                return Err(Failure(format!("reset after a trip: {other:?}")));
+                            }
+                        }
+                        let at = transform_from_shm_pose(&tcp).unwrap_or(here);
+                        match felt_point(&hand, opening, &at, sensor as usize, distance_m) {
+                            Some(p) if !self.explained(&p) => unknown = Some(p),
+                            _ => {
+                                mask &= !(1u32 << sensor.min(31));
+                                continue;
+                            }
+                        }
+                    }
+                    other => return Err(Failure(format!("{what}: {other:?}"))),
+                }
+            }
+            if let Some(p) = unknown {
+                tracing::debug!(
+                    "{what}: a sensor sees something not known at {:?}",
+                    p.as_slice()
+                );
+                self.feel(p);
+            }
+            // Back the way it came.
+            self.move_to(back, false, "back up")?;
+            return Ok(false);
+        }
+        self.move_to(back, false, "back up")?;
+        Ok(false)
+    }
+
+    /// Records a place a sensor saw something not known at.
+    fn feel(&mut self, p: Vector3<f64>) {
+        if !self.felt.iter().any(|q| (q - p).norm() < FELT_MERGE_M) {
+            self.felt.push(p);
+        }
+    }
+
+    /// Is `p` on or near a known object, a container or what stands in one?
+    fn explained(&self, p: &Vector3<f64>) -> bool {
+        self.explained_but(p, "")
+    }
+
+    /// [`Self::explained`] by anything but the object `except`.
+    fn explained_but(&self, p: &Vector3<f64>, except: &str) -> bool {
+        let others: BTreeMap<String, ObjectEstimate> = self
+            .estimates
+            .iter()
+            .filter(|(n, _)| n.as_str() != except)
+            .map(|(n, e)| (n.clone(), *e))
+            .collect();
+        self.boxes_of(&others)
+            .iter()
+            .chain(self.container_boxes().iter())
+            .any(|b| {
+                let q =
+                    (b.robot_from_object.inverse() * Point3::from(*p)).coords - b.shape.center_m;
+                (0..3).all(|k| q[k].abs() <= b.shape.half_extents_m[k] + FELT_EXPLAIN_MARGIN_M)
+            })
+            || p.z < FELT_EXPLAIN_MARGIN_M
     }
 
     /// Up to the safe height, across, down, every leg checked against the known boxes with
@@ -679,22 +851,7 @@ impl Task<'_> {
     /// its other marks are seen there too).
     fn known_boxes_except(&self, spot: &Vector3<f64>) -> Vec<clearance::KnownBox> {
         let mut boxes = self.container_boxes();
-        let objects: Vec<clearance::KnownBox> = self
-            .estimates
-            .iter()
-            .filter_map(|(name, e)| {
-                let d = self.described.get(name)?;
-                let pose = transform_from_shm_pose(&e.robot_from_object)?;
-                let (lo, hi) = (Vector3::from(d.shape.min), Vector3::from(d.shape.max));
-                Some(clearance::KnownBox {
-                    robot_from_object: pose,
-                    shape: BoxShape {
-                        center_m: (lo + hi) / 2.0,
-                        half_extents_m: (hi - lo) / 2.0,
-                    },
-                })
-            })
-            .collect();
+        let objects = self.object_boxes();
         // An unread mark: an unknown object around it, standing on the table — unless its
         // line of sight meets an object that is known where the mark can be (a mark of it
         // that did not read: what is known is opaque, the mark is on it).
@@ -717,8 +874,42 @@ impl Task<'_> {
                     }
                 }),
         );
+        // Where a sensor saw something not known: an unknown object, as tall as any may be.
+        boxes.extend(self.felt.iter().filter(|p| !self.explained(p)).map(|p| {
+            clearance::KnownBox {
+                robot_from_object: Transform::translation(p.x, p.y, 0.0),
+                shape: BoxShape {
+                    center_m: Vector3::new(0.0, 0.0, UNKNOWN_TOP_M / 2.0),
+                    half_extents_m: Vector3::new(SPOT_HALF_M, SPOT_HALF_M, UNKNOWN_TOP_M / 2.0),
+                },
+            }
+        }));
         boxes.extend(objects);
         boxes
+    }
+
+    /// The boxes of every object perception has an estimate of.
+    fn object_boxes(&self) -> Vec<clearance::KnownBox> {
+        self.boxes_of(&self.estimates)
+    }
+
+    /// The boxes of `estimates`.
+    fn boxes_of(&self, estimates: &BTreeMap<String, ObjectEstimate>) -> Vec<clearance::KnownBox> {
+        estimates
+            .iter()
+            .filter_map(|(name, e)| {
+                let d = self.described.get(name)?;
+                let pose = transform_from_shm_pose(&e.robot_from_object)?;
+                let (lo, hi) = (Vector3::from(d.shape.min), Vector3::from(d.shape.max));
+                Some(clearance::KnownBox {
+                    robot_from_object: pose,
+                    shape: BoxShape {
+                        center_m: (lo + hi) / 2.0,
+                        half_extents_m: (hi - lo) / 2.0,
+                    },
+                })
+            })
+            .collect()
     }
 
     fn gripper(&mut self, opening_m: f64, what: &str) -> Step<GripperObjectStatus> {
@@ -861,17 +1052,50 @@ impl Task<'_> {
 
     /// Search: every viewpoint, then centre on and measure every mark seen.
     fn search(&mut self, elevation_deg: f64) -> Step<()> {
-        tracing::debug!("timing: search at {elevation_deg}°");
+        self.search_at(elevation_deg, None)
+    }
+
+    /// [`Self::search`], or with `around` only the views of that place (a look before the
+    /// hand goes down there), keeping what the last search found.
+    fn search_at(&mut self, elevation_deg: f64, around: Option<Vector3<f64>>) -> Step<()> {
+        tracing::debug!("timing: search at {elevation_deg}° (around {around:?})");
         let restarts = self.rec.perception_restarts;
-        self.unreadable = 0;
-        self.unreadable_at.clear();
-        self.spots.clear();
+        // Objects measured in an earlier search (they stand where they stood) need no more
+        // looks; a search after a pick is for what it may have uncovered.
+        let known_before: Vec<String> = self.estimates.keys().cloned().collect();
         let inv = self.cfg.hand_from_camera.inverse();
         let moving = clearance::Moving::hand(&HandModel::paper_like(), self.opening());
-        let views: Vec<Transform> = search_views(&self.cfg.table, elevation_deg)
-            .iter()
-            .map(|v| raise_view(v, &self.table_centre(), &|c| moving.lowest_z(&(c * inv))))
+        let mut views: Vec<Transform> = Vec::new();
+        if let Some(p) = around {
+            let c = Vector3::new(p.x, p.y, p.z.min(0.1));
+            views.extend(
+                views_of(&p, elevation_deg)
+                    .iter()
+                    .map(|v| raise_view(v, &c, &|c| moving.lowest_z(&(c * inv)))),
+            );
+        } else {
+            self.unreadable = 0;
+            self.unreadable_at.clear();
+            self.spots.clear();
+            views.extend(
+                search_views(&self.cfg.table, elevation_deg)
+                    .iter()
+                    .map(|v| raise_view(v, &self.table_centre(), &|c| moving.lowest_z(&(c * inv)))),
+            );
+        }
+        // And of every place a sensor saw something not known.
+        let felt: Vec<Vector3<f64>> = (self.felt.iter().copied())
+            .filter(|p| !self.explained(p))
             .collect();
+        self.felt = felt;
+        for f in self.felt.iter().filter(|_| around.is_none()) {
+            let c = Vector3::new(f.x, f.y, f.z.min(0.1));
+            views.extend(
+                views_of(f, elevation_deg)
+                    .iter()
+                    .map(|v| raise_view(v, &c, &|c| moving.lowest_z(&(c * inv)))),
+            );
+        }
         // Visited in the order of the shortest tour from where the hand is.
         let views: Vec<Transform> = match self.hand_pose() {
             Some(now) => {
@@ -927,6 +1151,19 @@ impl Task<'_> {
                 .filter(|p| !self.in_container(&p.point))
                 .collect();
         }
+        // An unread mark seen from two views is where their lines of sight meet (its depth
+        // from its size is rough: a mark cut off at the image's edge, or seen obliquely,
+        // looks small and far).
+        let moved = triangulate(&mut targets);
+        for s in &mut self.spots {
+            if let Some((_, to)) = moved
+                .iter()
+                .find(|(from, _)| (from - s.point).norm() < 1e-9)
+            {
+                s.point = *to;
+                s.depth_m = (to - s.eye).norm();
+            }
+        }
         // Centre on each target, merging duplicates; the read ones first (the objects they
         // fuse explain unread marks of theirs).
         targets.sort_by_key(|t| t.object.is_none());
@@ -953,10 +1190,10 @@ impl Task<'_> {
             }
             measured.push(point);
             // An object already fused from two marks or more needs no more looks.
-            if object
-                .as_ref()
-                .is_some_and(|o| self.estimates.get(o).is_some_and(|e| e.marks_used_len >= 2))
-            {
+            if object.as_ref().is_some_and(|o| {
+                known_before.contains(o)
+                    || self.estimates.get(o).is_some_and(|e| e.marks_used_len >= 2)
+            }) {
                 continue;
             }
             // An unread sighting of a mark read before, of an object known precisely
@@ -977,10 +1214,18 @@ impl Task<'_> {
             // mark would not have been seen), moving the camera straight in from that view.
             // When that would take the hand low over what may not be known yet, or there
             // is no clear way in, it is looked at again from the search view, zoomed.
+            // Else the camera is turned, where it saw the mark, to put the mark in the middle
+            // of the image (seen at the image's edge it may be cut off, and zooming would lose
+            // it): its line of sight is free, and its direction is known whatever its depth.
             let (on_ray, high) = self.centring_view(&point, &towards_camera);
             let mut outcome = Measured::Unread;
             let mut looking = false;
             if high && self.zoom_in(&seen_from, &on_ray, &point)? {
+                looking = true;
+                outcome = self.measure_here(1.0)?;
+            } else if let Some(turned) = self.turned_view(&seen_from, &point)
+                && self.camera_to_except(&turned, &point, "turn to a mark")?
+            {
                 looking = true;
                 outcome = self.measure_here(1.0)?;
             } else if self.camera_to_except(&seen_from, &point, "back to the search view")? {
@@ -1021,7 +1266,10 @@ impl Task<'_> {
     fn zoom_in(&mut self, from: &Transform, to: &Transform, mark: &Vector3<f64>) -> Step<bool> {
         let inv = self.cfg.hand_from_camera.inverse();
         let (hand_from, hand_to) = (from * inv, to * inv);
-        if hand_to.translation.z < MIN_VIEW_HAND_Z_M {
+        let v = hand_to.translation.vector;
+        let inside = (0..3)
+            .all(|k| v[k] >= CONTROLLER_WORKSPACE_M.0[k] && v[k] <= CONTROLLER_WORKSPACE_M.1[k]);
+        if hand_to.translation.z < MIN_VIEW_HAND_Z_M || !inside {
             return Ok(false);
         }
         let opening = self
@@ -1058,6 +1306,16 @@ impl Task<'_> {
         }
         self.move_to(&hand_to, true, "zoom in on a mark")?;
         Ok(true)
+    }
+
+    /// The camera where it was at `seen_from`, turned to look at `point` (a mark on its line
+    /// of sight: in the middle of the image, however far along it is), raised in steps of
+    /// 20 mm (at most 100 mm) until the whole hand is over [`UNKNOWN_TOP_M`]; `None` when
+    /// it does not get there.
+    fn turned_view(&self, seen_from: &Transform, point: &Vector3<f64>) -> Option<Transform> {
+        let inv = self.cfg.hand_from_camera.inverse();
+        let moving = clearance::Moving::hand(&HandModel::paper_like(), self.opening());
+        turned_view(seen_from, point, &|c| moving.lowest_z(&(c * inv)))
     }
 
     /// The view to centre on a mark seen from `towards_camera`: on that line of sight at the
@@ -1387,23 +1645,57 @@ impl Task<'_> {
                 continue;
             }
             self.set_opening(a.jaw_opening_m, "set the jaw opening")?;
+            // The way down to a standoff of a hand not pointing down is not watched by its
+            // sensors (they look ahead, across the way): look at that place first, from
+            // closer and four sides, for what the search did not see there.
+            let down = (standoff.rotation * Vector3::z()).z < -0.9;
+            let near = standoff.translation.vector;
+            if !down && !self.looked.iter().any(|q| (q - near).norm() < LOOK_REUSE_M) {
+                self.looked.push(near);
+                let known = self.estimates.len();
+                self.search_at(SEARCH_ELEVATION_DEG, Some(near))?;
+                self.absorb_perception();
+                if self.estimates.len() != known || !self.estimates.contains_key(name) {
+                    // Something new is known there: plan again with it.
+                    self.rec.approaches.push(ApproachRecord {
+                        object: name.to_owned(),
+                        candidate: a.candidate_name.clone(),
+                        from_m: arr(&standoff.translation.vector),
+                        to_m: arr(&grasp.translation.vector),
+                        outcome: "skipped: the look at the standoff found an object not known"
+                            .into(),
+                        trip_at_m: None,
+                    });
+                    self.replan = true;
+                    return Ok(false);
+                }
+            }
             let obstacles = self.known_boxes();
             let moving = clearance::Moving::hand(&hand, a.jaw_opening_m);
-            if !self.go(
+            let felt = self.felt.len();
+            self.standoff_watch = Some((a.watched_sensors, a.trip_distance_m));
+            let reached = self.go(
                 &standoff,
                 &moving,
                 &obstacles,
                 Way::ToStandoff,
                 false,
                 "move to the standoff",
-            )? {
+            );
+            self.standoff_watch = None;
+            if !reached? {
                 self.rec.approaches.push(ApproachRecord {
                     object: name.to_owned(),
                     candidate: a.candidate_name.clone(),
                     from_m: arr(&standoff.translation.vector),
                     to_m: arr(&grasp.translation.vector),
-                    outcome: "skipped: no clear way to the standoff".into(),
-                    trip_at_m: None,
+                    outcome: if self.felt.len() > felt {
+                        "skipped: on the way down to the standoff a sensor saw something not known"
+                            .into()
+                    } else {
+                        "skipped: no clear way to the standoff".into()
+                    },
+                    trip_at_m: self.felt.get(felt).map(arr),
                 });
                 continue;
             }
@@ -1419,16 +1711,39 @@ impl Task<'_> {
                 self.link
                     .idle(Duration::from_millis(20), &mut ProcWatch(procs))?;
             }
-            if let Some(st) = &self.link.last_state {
+            // One that sees something no known object (nor the table) explains sees an object
+            // not known, right by the hand: no approach past it.
+            let mut unknown = None;
+            if let (Some(st), Some(here)) = (self.link.last_state, self.hand_pose()) {
                 for i in 0..(st.sensor_count as usize).min(st.sensors.len()) {
                     let d = f64::from(st.sensors[i].distance_m);
                     if req.watched_sensors & (1 << i) != 0
                         && d < req.trip_distance_m + STANDOFF_SENSOR_MARGIN_M
                     {
+                        if let Some(p) = felt_point(&hand, a.jaw_opening_m, &here, i, d)
+                            && !self.explained(&p)
+                        {
+                            unknown = Some((i, d, p));
+                        }
                         req.watched_sensors &= !(1 << i);
                         unwatched.push(format!("sensor {i} ({:.0} mm)", d * 1e3));
                     }
                 }
+            }
+            if let Some((i, d, p)) = unknown {
+                self.feel(p);
+                self.rec.approaches.push(ApproachRecord {
+                    object: name.to_owned(),
+                    candidate: a.candidate_name.clone(),
+                    from_m: arr(&standoff.translation.vector),
+                    to_m: arr(&grasp.translation.vector),
+                    outcome: format!(
+                        "skipped: at the standoff sensor {i} sees something not known at {:.0} mm",
+                        d * 1e3
+                    ),
+                    trip_at_m: Some(arr(&p)),
+                });
+                continue;
             }
             if req.watched_sensors == 0 {
                 // Every sensor it would watch already sees something: it cannot approach
@@ -1450,9 +1765,11 @@ impl Task<'_> {
             let timeout = self.motion_timeout(a.approach_length_m, a.speed_m_s);
             let mut outcome;
             let mut tries = 0;
+            let mut passed = 0;
             loop {
                 let procs = &mut *self.procs;
                 outcome = self.link.execute(req, timeout, &mut ProcWatch(procs))?;
+                self.note_collision("approach");
                 // A sensor or the arm's stream late for a moment on a starved machine: the
                 // controller refuses to start; wait a little and ask again.
                 match &outcome {
@@ -1464,6 +1781,66 @@ impl Task<'_> {
                         let procs = &mut *self.procs;
                         self.link
                             .idle(Duration::from_millis(200), &mut ProcWatch(procs))?;
+                    }
+                    // A trip on another known object (not the target): the planner checked
+                    // the approach clear of it; that sensor is left out and the approach
+                    // goes on from where it stopped, if every other watched sensor sees
+                    // nothing under the trip distance that is not known.
+                    Outcome::Aborted {
+                        cause: Some(AbortCause::Proximity),
+                        sensor,
+                        distance_m,
+                        tcp,
+                    } if passed < 3
+                        && req.watched_sensors & !(1u32 << (*sensor).min(31)) != 0
+                        && transform_from_shm_pose(tcp)
+                            .and_then(|at| {
+                                felt_point(
+                                    &hand,
+                                    a.jaw_opening_m,
+                                    &at,
+                                    *sensor as usize,
+                                    *distance_m,
+                                )
+                            })
+                            .is_some_and(|p| self.explained_but(&p, name)) =>
+                    {
+                        passed += 1;
+                        let (sensor, distance_m) = (*sensor, *distance_m);
+                        let procs = &mut *self.procs;
+                        match self.link.reset(&mut ProcWatch(procs))? {
+                            Outcome::Done => {}
+                            other => return Err(Failure(format!("reset after a trip: {other:?}"))),
+                        }
+                        let procs = &mut *self.procs;
+                        self.link
+                            .idle(Duration::from_millis(20), &mut ProcWatch(procs))?;
+                        let mut mask = req.watched_sensors & !(1u32 << sensor);
+                        let mut clear = true;
+                        if let (Some(st), Some(here)) = (self.link.last_state, self.hand_pose()) {
+                            for i in 0..(st.sensor_count as usize).min(st.sensors.len()) {
+                                let d = f64::from(st.sensors[i].distance_m);
+                                if mask & (1 << i) != 0
+                                    && d < req.trip_distance_m + STANDOFF_SENSOR_MARGIN_M
+                                {
+                                    if felt_point(&hand, a.jaw_opening_m, &here, i, d)
+                                        .is_some_and(|p| self.explained_but(&p, name))
+                                    {
+                                        mask &= !(1 << i);
+                                    } else {
+                                        clear = false;
+                                    }
+                                }
+                            }
+                        }
+                        if !clear || mask == 0 {
+                            break;
+                        }
+                        req.watched_sensors = mask;
+                        unwatched.push(format!(
+                            "sensor {sensor} (tripped at {:.0} mm on a known neighbour)",
+                            distance_m * 1e3
+                        ));
                     }
                     _ => break,
                 }
@@ -1499,6 +1876,16 @@ impl Task<'_> {
                     );
                     record.trip_at_m = Some(arr(&vec3(&tcp)));
                     self.rec.approaches.push(record);
+                    // What the sensor saw, if no known object explains it, is an object not
+                    // known yet: an obstacle from now on, and the next search looks at it.
+                    if cause == Some(AbortCause::Proximity)
+                        && let Some(at) = transform_from_shm_pose(&tcp)
+                        && let Some(p) =
+                            felt_point(&hand, a.jaw_opening_m, &at, sensor as usize, distance_m)
+                        && !self.explained(&p)
+                    {
+                        self.feel(p);
+                    }
                     let procs = &mut *self.procs;
                     match self.link.reset(&mut ProcWatch(procs))? {
                         Outcome::Done => {}
@@ -1559,6 +1946,7 @@ impl Task<'_> {
             self.link
                 .perception_command(PerceptionCommandKind::Forget, name)?;
             self.rec.picked.push(name.to_owned());
+            self.looked.clear();
             return Ok(true);
         }
         Ok(false)
@@ -1867,6 +2255,62 @@ const MAX_PERCEPTION_RESTARTS: u32 = 3;
 /// Controller faults acknowledged within one trial before it fails.
 const MAX_RECOVERIES: usize = 12;
 
+/// Below [`UNKNOWN_TOP_M`] plus the trip distance plus this, the way down to a standoff is
+/// watched (m).
+const DESCENT_WATCH_EXTRA_M: f64 = 0.02;
+/// Speed of the watched way down (m/s): its stopping distance (≈ 1.5 mm) is far under the
+/// trip distance.
+const DESCENT_WATCH_SPEED_M_S: f64 = 0.04;
+/// A look at a standoff also serves standoffs this close to it (m).
+const LOOK_REUSE_M: f64 = 0.10;
+/// Places felt this close are one (m).
+const FELT_MERGE_M: f64 = 0.03;
+/// A felt place this close to a known box is that box (m): a sensor sees the nearest
+/// point in its 30° cone, up to d·sin 30° from its axis (20 mm at the 40 mm trip distance).
+const FELT_EXPLAIN_MARGIN_M: f64 = 0.02;
+
+/// Is the straight move `from` → `to` a way down (over 5 cm, straight) of a hand pointing
+/// down (its fingertip sensors look along it)?
+fn watched_descent(from: &Transform, to: &Transform) -> bool {
+    let d = to.translation.vector - from.translation.vector;
+    let approach = to.rotation * Vector3::z();
+    d.z < -0.05
+        && d.xy().norm() < 0.005
+        && approach.z < -0.9
+        && from.rotation.angle_to(&to.rotation) < 1e-3
+}
+
+/// Where sensor `sensor` of `hand` (jaw at `opening_m`, the hand at `robot_from_hand`) sees
+/// something at `distance_m`: on its axis (robot frame).
+fn felt_point(
+    hand: &HandModel,
+    opening_m: f64,
+    robot_from_hand: &Transform,
+    sensor: usize,
+    distance_m: f64,
+) -> Option<Vector3<f64>> {
+    let s = hand.sensors.get(sensor)?;
+    if !distance_m.is_finite() {
+        return None;
+    }
+    let p = hand.sensor_apex(s, opening_m) + s.direction.into_inner() * distance_m;
+    Some((robot_from_hand * Point3::from(p)).coords)
+}
+
+/// Views of a place felt but not known: the camera 420 mm away, `elevation_deg` down, from
+/// four directions (to find a mark of what stands there).
+fn views_of(point: &Vector3<f64>, elevation_deg: f64) -> Vec<Transform> {
+    let c = Vector3::new(point.x, point.y, point.z.min(0.1));
+    [45.0f64, 135.0, 225.0, 315.0]
+        .iter()
+        .map(|az| {
+            let (s, e) = (az.to_radians(), elevation_deg.to_radians());
+            let dir = Vector3::new(s.cos() * e.cos(), s.sin() * e.cos(), e.sin());
+            look_at(&(c + dir * 0.42), &c)
+        })
+        .collect()
+}
+
 /// The search viewpoints: the camera 420 mm from the table's centre, `elevation_deg` down,
 /// from six directions around it, and one from above. Not turned [`fingers_up`]: the
 /// image's wide side stays across the table (the hand is over the table's edge there).
@@ -1913,6 +2357,29 @@ fn raise_view(
     *view
 }
 
+/// The camera at `seen_from`'s eye (raised by up to 100 mm in 20 mm steps while the hand's
+/// lowest point, `lowest` of the camera pose, is under [`UNKNOWN_TOP_M`]) looking at
+/// `point`, the image's x axis kept as horizontal as [`look_at`] keeps it (as the search
+/// views). `None` when the hand is still too low, or the camera is already looking at it
+/// (within 2°).
+fn turned_view(
+    seen_from: &Transform,
+    point: &Vector3<f64>,
+    lowest: &dyn Fn(&Transform) -> f64,
+) -> Option<Transform> {
+    let eye = seen_from.translation.vector;
+    let axis = seen_from.rotation * Vector3::z();
+    let to = (point - eye).try_normalize(1e-9)?;
+    if axis.dot(&to) > 2f64.to_radians().cos() {
+        return None;
+    }
+    (0..=5).find_map(|k| {
+        let e = eye + Vector3::new(0.0, 0.0, 0.02 * f64::from(k));
+        let v = look_at(&e, point);
+        (lowest(&v) >= UNKNOWN_TOP_M).then_some(v)
+    })
+}
+
 /// A camera pose from [`look_at`] (image x horizontal, y down the view) turned a quarter
 /// about the optical axis: image x down the view, so the hand, mounted on the camera's −x
 /// side, is above the line of sight rather than beside it and its lower finger under it (a
@@ -1951,7 +2418,7 @@ fn travel_m(a: &Transform, b: &Transform) -> f64 {
 }
 
 /// The order of visiting every pose of `poses` from `start` with the least total travel
-/// ([`travel_m`]); exhaustive, with pruning (a handful of views).
+/// ([`travel_m`]); exhaustive, with pruning, up to 9 poses, else nearest next.
 fn shortest_tour(start: &Transform, poses: &[Transform]) -> Vec<usize> {
     fn extend(
         at: &Transform,
@@ -1987,7 +2454,20 @@ fn shortest_tour(start: &Transform, poses: &[Transform]) -> Vec<usize> {
         }
     }
     if poses.len() > 9 {
-        return (0..poses.len()).collect();
+        // Too many for the exhaustive search (9! orders): the nearest one next.
+        let (mut at, mut left): (Transform, Vec<usize>) = (*start, (0..poses.len()).collect());
+        let mut order = Vec::with_capacity(poses.len());
+        while !left.is_empty() {
+            let i = (0..left.len())
+                .min_by(|&a, &b| {
+                    travel_m(&at, &poses[left[a]]).total_cmp(&travel_m(&at, &poses[left[b]]))
+                })
+                .unwrap_or(0);
+            let k = left.swap_remove(i);
+            order.push(k);
+            at = poses[k];
+        }
+        return order;
     }
     let mut best = (f64::INFINITY, (0..poses.len()).collect());
     extend(
@@ -2086,6 +2566,69 @@ struct Target {
     seen_from: Transform,
     /// The object its payload names, when it was read.
     object: Option<String>,
+}
+
+/// Lines of sight of unread marks this close are one mark's (m).
+const MEET_M: f64 = 0.015;
+/// Lines of sight this close to parallel do not fix a depth (rad).
+const MIN_MEET_ANGLE_RAD: f64 = 0.25;
+
+/// Unread targets whose lines of sight from two different cameras pass within [`MEET_M`],
+/// both at a depth their size allows ([`SPOT_DEPTH_RANGE`]), are moved to where the lines
+/// meet (the middle of their closest points), and look back along their own line of sight.
+/// Returns (old point, new point) of every target moved.
+fn triangulate(targets: &mut [Target]) -> Vec<(Vector3<f64>, Vector3<f64>)> {
+    let ray = |t: &Target| {
+        let eye = t.seen_from.translation.vector;
+        (eye, -t.towards_camera, (t.point - eye).norm())
+    };
+    let mut moved = Vec::new();
+    let n = targets.len();
+    let mut new_points: Vec<Option<Vector3<f64>>> = vec![None; n];
+    for i in 0..n {
+        if targets[i].object.is_some() {
+            continue;
+        }
+        let (e1, d1, r1) = ray(&targets[i]);
+        let mut best: Option<(f64, Vector3<f64>)> = None;
+        for (j, other) in targets.iter().enumerate() {
+            if j == i || other.object.is_some() {
+                continue;
+            }
+            let (e2, d2, r2) = ray(other);
+            if (e1 - e2).norm() < 0.05 || d1.dot(&d2) > MIN_MEET_ANGLE_RAD.cos() {
+                continue;
+            }
+            // Closest points of the two lines.
+            let w = e1 - e2;
+            let (b, d, e) = (d1.dot(&d2), d1.dot(&w), d2.dot(&w));
+            let den = 1.0 - b * b;
+            let t1 = (b * e - d) / den;
+            let t2 = (e - b * d) / den;
+            let in_range =
+                |t: f64, r: f64| t >= r * SPOT_DEPTH_RANGE.0 && t <= r * SPOT_DEPTH_RANGE.1;
+            let (p1, p2) = (e1 + d1 * t1, e2 + d2 * t2);
+            let gap = (p1 - p2).norm();
+            if gap < MEET_M
+                && in_range(t1, r1)
+                && in_range(t2, r2)
+                && best.is_none_or(|(g, _)| gap < g)
+            {
+                best = Some((gap, (p1 + p2) / 2.0));
+            }
+        }
+        new_points[i] = best.map(|(_, p)| p);
+    }
+    for (t, p) in targets.iter_mut().zip(new_points) {
+        if let Some(p) = p
+            && let Some(back) = (t.seen_from.translation.vector - p).try_normalize(1e-9)
+        {
+            moved.push((t.point, p));
+            t.point = p;
+            t.towards_camera = back;
+        }
+    }
+    moved
 }
 
 /// Mark points to centre on, with the direction back to the camera that saw them.
@@ -2212,6 +2755,118 @@ mod tests {
     }
 
     #[test]
+    fn a_view_turned_to_a_mark_keeps_its_eye_and_centres_the_mark() {
+        let centre = Vector3::new(0.6, 0.0, 0.06);
+        let eye = Vector3::new(0.3, 0.0, 0.30);
+        let view = look_at(&eye, &centre);
+        // A mark near the image's edge, on its line of sight from `eye`.
+        let mark = Vector3::new(0.55, 0.15, 0.05);
+        // "Lowest point": the camera's own height less 100 mm (the eye must be ≥ 315 mm).
+        let lowest = |v: &Transform| v.translation.z - 0.10;
+        let turned = turned_view(&view, &mark, &lowest).expect("a view");
+        let e = turned.translation.vector;
+        assert!((e.xy() - eye.xy()).norm() < 1e-12);
+        assert!((e.z - 0.32).abs() < 1e-9, "{e:?}");
+        assert!(lowest(&turned) >= UNKNOWN_TOP_M);
+        let axis = turned.rotation * Vector3::z();
+        assert!(axis.dot(&(mark - e).normalize()) > 0.99999);
+        // Its image x axis stays horizontal, as the search views'.
+        assert!((turned.rotation * Vector3::x()).z.abs() < 1e-9);
+        // Already looking at it: nothing to turn.
+        assert!(turned_view(&view, &centre, &lowest).is_none());
+        // The hand cannot get high enough: none.
+        assert!(turned_view(&view, &mark, &|v: &Transform| v.translation.z - 0.3).is_none());
+    }
+
+    #[test]
+    fn unread_marks_seen_from_two_views_are_where_their_lines_of_sight_meet() {
+        let mark = Vector3::new(0.6, 0.05, 0.10);
+        let target = |eye: Vector3<f64>, depth_factor: f64, object: Option<&str>| {
+            let dir = (mark - eye).normalize();
+            let point = eye + dir * (mark - eye).norm() * depth_factor;
+            Target {
+                point,
+                towards_camera: -dir,
+                seen_from: look_at(&eye, &mark),
+                object: object.map(str::to_owned),
+            }
+        };
+        let (e1, e2) = (Vector3::new(0.3, 0.0, 0.36), Vector3::new(0.6, 0.35, 0.36));
+        // Sizes said 1.3× and 0.8× the true depth; a read mark elsewhere stays put.
+        let read = target(Vector3::new(0.9, 0.0, 0.36), 1.0, Some("juice"));
+        let mut targets = vec![target(e1, 1.3, None), target(e2, 0.8, None), read.clone()];
+        let moved = triangulate(&mut targets);
+        assert_eq!(moved.len(), 2);
+        for t in &targets[..2] {
+            assert!((t.point - mark).norm() < 1e-9, "{:?}", t.point);
+            let back = (t.seen_from.translation.vector - mark).normalize();
+            assert!((t.towards_camera - back).norm() < 1e-9);
+        }
+        assert_eq!(targets[2].point, read.point);
+        // Seen from one view only (or from two nearly the same way): nothing to meet.
+        let mut one = vec![target(e1, 1.3, None)];
+        assert!(triangulate(&mut one).is_empty());
+        let mut parallel = vec![
+            target(e1, 1.3, None),
+            target(e1 + Vector3::new(0.0, 0.0, 0.06), 0.8, None),
+        ];
+        assert!(triangulate(&mut parallel).is_empty());
+    }
+
+    #[test]
+    fn only_a_straight_way_down_of_a_hand_pointing_down_is_watched() {
+        let down = UnitQuaternion::from_euler_angles(std::f64::consts::PI, 0.0, 0.0);
+        let side = UnitQuaternion::from_euler_angles(0.0, std::f64::consts::FRAC_PI_2, 0.0);
+        let at = |x: f64, z: f64, r: UnitQuaternion<f64>| {
+            Transform::from_parts(Translation3::new(x, 0.0, z), r)
+        };
+        assert!(watched_descent(&at(0.5, 0.38, down), &at(0.5, 0.13, down)));
+        // Up, across, too short, or a hand pointing sideways: not.
+        assert!(!watched_descent(&at(0.5, 0.13, down), &at(0.5, 0.38, down)));
+        assert!(!watched_descent(&at(0.4, 0.38, down), &at(0.5, 0.13, down)));
+        assert!(!watched_descent(&at(0.5, 0.16, down), &at(0.5, 0.13, down)));
+        assert!(!watched_descent(&at(0.5, 0.38, side), &at(0.5, 0.13, side)));
+    }
+
+    #[test]
+    fn a_felt_point_lies_ahead_of_the_sensor_along_its_axis() {
+        let hand = HandModel::paper_like();
+        // Hand pointing down, fingertips at 200 mm: a sensor reading 40 mm sees a point
+        // about 40 mm lower, near the fingertip.
+        let at = Transform::from_parts(
+            Translation3::new(0.5, 0.0, 0.20),
+            UnitQuaternion::from_euler_angles(std::f64::consts::PI, 0.0, 0.0),
+        );
+        for i in 0..hand.sensors.len() {
+            let p = felt_point(&hand, 0.09, &at, i, 0.04).expect("a sensor");
+            assert!(p.z < 0.20 - 0.025 && p.z > 0.20 - 0.045, "{i}: {p:?}");
+            assert!(
+                (p.xy() - Vector3::new(0.5, 0.0, 0.0).xy()).norm() < 0.09,
+                "{i}: {p:?}"
+            );
+        }
+        assert!(felt_point(&hand, 0.09, &at, 99, 0.04).is_none());
+        assert!(felt_point(&hand, 0.09, &at, 0, f64::NAN).is_none());
+    }
+
+    #[test]
+    fn views_of_a_place_look_at_it_from_four_sides() {
+        let p = Vector3::new(0.6, 0.1, 0.15);
+        let views = views_of(&p, 35.0);
+        assert_eq!(views.len(), 4);
+        let c = Vector3::new(0.6, 0.1, 0.1);
+        let mut sum = Vector3::zeros();
+        for v in &views {
+            let to = (c - v.translation.vector).normalize();
+            assert!((v.rotation * Vector3::z()).dot(&to) > 0.99999);
+            assert!(((v.translation.vector - c).norm() - 0.42).abs() < 1e-9);
+            sum += v.translation.vector - c;
+        }
+        // Around it: the horizontal offsets cancel.
+        assert!(sum.xy().norm() < 1e-9);
+    }
+
+    #[test]
     fn a_spot_is_explained_by_a_known_box_its_line_of_sight_meets() {
         let known = clearance::KnownBox {
             robot_from_object: Transform::translation(0.6, 0.0, 0.0),
@@ -2299,6 +2954,23 @@ mod tests {
             ));
             placed.push(d.landed);
         }
+    }
+
+    #[test]
+    fn a_tour_of_many_views_visits_each_once_nearest_first() {
+        let at = |x: f64| {
+            Transform::from_parts(
+                Translation3::new(x, 0.0, 0.4),
+                UnitQuaternion::from_euler_angles(std::f64::consts::PI, 0.0, 0.0),
+            )
+        };
+        let xs = [0.9, 0.1, 0.5, 0.3, 0.7, 0.2, 0.8, 0.4, 0.6, 1.0, 0.0, 1.1];
+        let poses: Vec<Transform> = xs.iter().map(|&x| at(x)).collect();
+        let tour = shortest_tour(&at(-0.05), &poses);
+        let visited: Vec<f64> = tour.iter().map(|&k| xs[k]).collect();
+        let mut sorted = xs.to_vec();
+        sorted.sort_by(f64::total_cmp);
+        assert_eq!(visited, sorted);
     }
 
     #[test]
