@@ -180,7 +180,10 @@ pub fn run(args: &AbortBenchArgs) -> anyhow::Result<()> {
             100.0 * steal * 1e-3 / (report.trips_wall_s * super::host::cpus() as f64).max(1e-9)
         );
     }
-    println!("kernel      {}", rt_throttling_text(crate::rt::rt_throttling_share()));
+    println!(
+        "kernel      {}",
+        rt_throttling_text(crate::rt::rt_throttling_share())
+    );
     if let Some(f) = report.floor {
         println!(
             "floor       p50 {:.1} µs   p99 {:.1} µs   p99.9 {:.1} µs   max {:.1} µs  ({} echoes, no controller)",
