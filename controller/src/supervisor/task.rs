@@ -1599,6 +1599,15 @@ impl Task<'_> {
             ) else {
                 continue;
             };
+            // A record of this candidate that was not tried, and why.
+            let skipped = |why: String, trip_at_m: Option<[f64; 3]>| ApproachRecord {
+                object: name.to_owned(),
+                candidate: a.candidate_name.clone(),
+                from_m: arr(&standoff.translation.vector),
+                to_m: arr(&grasp.translation.vector),
+                outcome: format!("skipped: {why}"),
+                trip_at_m,
+            };
             let object = self
                 .estimates
                 .get(name)
@@ -1634,14 +1643,10 @@ impl Task<'_> {
                 },
             );
             if drops.is_empty() {
-                self.rec.approaches.push(ApproachRecord {
-                    object: name.to_owned(),
-                    candidate: a.candidate_name.clone(),
-                    from_m: arr(&standoff.translation.vector),
-                    to_m: arr(&grasp.translation.vector),
-                    outcome: format!("skipped: no room left in {storage} for it held this way"),
-                    trip_at_m: None,
-                });
+                self.rec.approaches.push(skipped(
+                    format!("no room left in {storage} for it held this way"),
+                    None,
+                ));
                 continue;
             }
             self.set_opening(a.jaw_opening_m, "set the jaw opening")?;
@@ -1657,15 +1662,10 @@ impl Task<'_> {
                 self.absorb_perception();
                 if self.estimates.len() != known || !self.estimates.contains_key(name) {
                     // Something new is known there: plan again with it.
-                    self.rec.approaches.push(ApproachRecord {
-                        object: name.to_owned(),
-                        candidate: a.candidate_name.clone(),
-                        from_m: arr(&standoff.translation.vector),
-                        to_m: arr(&grasp.translation.vector),
-                        outcome: "skipped: the look at the standoff found an object not known"
-                            .into(),
-                        trip_at_m: None,
-                    });
+                    self.rec.approaches.push(skipped(
+                        "the look at the standoff found an object not known".into(),
+                        None,
+                    ));
                     self.replan = true;
                     return Ok(false);
                 }
@@ -1684,19 +1684,14 @@ impl Task<'_> {
             );
             self.standoff_watch = None;
             if !reached? {
-                self.rec.approaches.push(ApproachRecord {
-                    object: name.to_owned(),
-                    candidate: a.candidate_name.clone(),
-                    from_m: arr(&standoff.translation.vector),
-                    to_m: arr(&grasp.translation.vector),
-                    outcome: if self.felt.len() > felt {
-                        "skipped: on the way down to the standoff a sensor saw something not known"
-                            .into()
+                self.rec.approaches.push(skipped(
+                    if self.felt.len() > felt {
+                        "on the way down to the standoff a sensor saw something not known".into()
                     } else {
-                        "skipped: no clear way to the standoff".into()
+                        "no clear way to the standoff".into()
                     },
-                    trip_at_m: self.felt.get(felt).map(arr),
-                });
+                    self.felt.get(felt).map(arr),
+                ));
                 continue;
             }
             let mut req = a.approach_request(0, shm_schema::Stamp::default());
@@ -1732,33 +1727,25 @@ impl Task<'_> {
             }
             if let Some((i, d, p)) = unknown {
                 self.feel(p);
-                self.rec.approaches.push(ApproachRecord {
-                    object: name.to_owned(),
-                    candidate: a.candidate_name.clone(),
-                    from_m: arr(&standoff.translation.vector),
-                    to_m: arr(&grasp.translation.vector),
-                    outcome: format!(
-                        "skipped: at the standoff sensor {i} sees something not known at {:.0} mm",
+                self.rec.approaches.push(skipped(
+                    format!(
+                        "at the standoff sensor {i} sees something not known at {:.0} mm",
                         d * 1e3
                     ),
-                    trip_at_m: Some(arr(&p)),
-                });
+                    Some(arr(&p)),
+                ));
                 continue;
             }
             if req.watched_sensors == 0 {
                 // Every sensor it would watch already sees something: it cannot approach
                 // watching; the next candidate.
-                self.rec.approaches.push(ApproachRecord {
-                    object: name.to_owned(),
-                    candidate: a.candidate_name.clone(),
-                    from_m: arr(&standoff.translation.vector),
-                    to_m: arr(&grasp.translation.vector),
-                    outcome: format!(
-                        "skipped: every watched sensor reads under the trip distance at the standoff ({})",
+                self.rec.approaches.push(skipped(
+                    format!(
+                        "every watched sensor reads under the trip distance at the standoff ({})",
                         unwatched.join(", ")
                     ),
-                    trip_at_m: None,
-                });
+                    None,
+                ));
                 continue;
             }
             let t = Instant::now();
