@@ -7,11 +7,13 @@
 //! | [`processes`] | starting, watching and restarting `cell-sim`, `cell-controller`, `cell-perception` |
 //! | [`task`] | the task sequence of one trial: search, centre, measure, fuse, plan, approach, grasp, convey, release |
 //! | [`clearance`] | is a hand pose, or a straight move, clear of the boxes the cell knows |
+//! | `drops` | where a held object can go in its container, clear of the walls and of what is there |
 //! | [`demo`] | `cell demo`: trials, tables, `summary.json` |
 //! | [`report`] | the SVG top view of a trial |
 
 pub mod clearance;
 pub mod demo;
+mod drops;
 pub mod heartbeat;
 pub mod link;
 pub mod processes;
