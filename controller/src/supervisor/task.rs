@@ -1083,13 +1083,6 @@ impl Task<'_> {
                     .iter()
                     .map(|v| raise_view(v, &self.table_centre(), &|c| moving.lowest_z(&(c * inv)))),
             );
-            // The views from the table's centre look steeply down at its near strip (raised
-            // over the unknown top there): a mark there facing the robot is too oblique.
-            // Low views over the free space in front of the near edge look at it.
-            let table = &self.cfg.table;
-            views.extend(edge_views(table, elevation_deg, &|c| {
-                in_free_space(table, &moving.corners_at(&(c * inv)))
-            }));
         }
         // And of every place a sensor saw something not known.
         let felt: Vec<Vector3<f64>> = (self.felt.iter().copied())
@@ -2116,58 +2109,6 @@ pub fn search_views(table: &Table, elevation_deg: f64) -> Vec<Transform> {
     views
 }
 
-/// Fraction of the table's depth (from its near, robot-side edge) the edge views look at.
-const EDGE_VIEW_DEPTH: f64 = 0.15;
-
-/// Camera distance of the edge views from the point looked at (m).
-const EDGE_VIEW_DISTANCE_M: f64 = 0.30;
-
-/// Margin around the table's footprint inside which the hand counts as over it (m).
-const TABLE_MARGIN_M: f64 = 0.03;
-
-/// Views of the table's near strip (the side facing the robot base, table-local x small)
-/// from the robot's side: the camera [`EDGE_VIEW_DISTANCE_M`] from three points of the
-/// strip (a sixth, a half and five sixths across), at `elevation_deg` down or, where the
-/// hand would not be in known free space (`free` of the camera pose), up to 25° steeper in
-/// 5° steps; a point with no free view is left out. The search views, all aimed at the
-/// table's centre from over it, see that strip nearly from above.
-pub fn edge_views(
-    table: &Table,
-    elevation_deg: f64,
-    free: &dyn Fn(&Transform) -> bool,
-) -> Vec<Transform> {
-    // Towards the robot in the table's frame: table-local -x.
-    let back = (table.robot_from_table.rotation * Vector3::new(-1.0, 0.0, 0.0)).normalize();
-    [1.0 / 6.0, 0.5, 5.0 / 6.0]
-        .iter()
-        .filter_map(|f| {
-            let c = (table.robot_from_table
-                * Point3::new(table.size_m[0] * EDGE_VIEW_DEPTH, table.size_m[1] * f, 0.06))
-            .coords;
-            (0..=5).find_map(|k| {
-                let e = (elevation_deg + 5.0 * f64::from(k)).to_radians();
-                let dir = back * e.cos() + Vector3::z() * e.sin();
-                let v = look_at(&(c + dir * EDGE_VIEW_DISTANCE_M), &c);
-                free(&v).then_some(v)
-            })
-        })
-        .collect()
-}
-
-/// Are `points` (the hand's corners) in space known free before anything is known: over
-/// the table's top by [`TABLE_MARGIN_M`] at least, and over [`UNKNOWN_TOP_M`] where over
-/// the table's footprint (grown by [`TABLE_MARGIN_M`]; objects stand only on the table)?
-pub fn in_free_space(table: &Table, points: &[Point3<f64>]) -> bool {
-    points.iter().all(|p| {
-        let l = table.robot_from_table.inverse_transform_point(p);
-        let over = l.x > -TABLE_MARGIN_M
-            && l.x < table.size_m[0] + TABLE_MARGIN_M
-            && l.y > -TABLE_MARGIN_M
-            && l.y < table.size_m[1] + TABLE_MARGIN_M;
-        l.z >= TABLE_MARGIN_M && (!over || p.z >= UNKNOWN_TOP_M)
-    })
-}
-
 /// `view` (looking at `centre`) turned up about `centre` in steps of 2° (at most 20°) until
 /// the hand's lowest point (`lowest` of the camera pose) is over [`UNKNOWN_TOP_M`]: the
 /// search views come before anything is known.
@@ -2851,66 +2792,6 @@ mod tests {
             !precise(&cov([5e-5, 5e-5, 5e-5, 0.05 * deg, 0.2 * deg, 0.05 * deg])),
             "0.2° about y"
         );
-    }
-
-    #[test]
-    fn edge_views_look_at_the_near_strip_from_the_robot_side() {
-        let table = Table {
-            robot_from_table: Transform::translation(0.3, -0.2, 0.0),
-            size_m: [0.6, 0.4],
-            thickness_m: 0.02,
-            sigma_m: 0.001,
-        };
-        let views = edge_views(&table, 35.0, &|_| true);
-        assert_eq!(views.len(), 3);
-        for v in &views {
-            let eye = v.translation.vector;
-            assert!(eye.x < 0.3, "in front of the near edge: {eye:?}");
-            let axis = v.rotation * Vector3::z();
-            // Where the axis meets z = 0.06: in the near strip.
-            let t = (0.06 - eye.z) / axis.z;
-            let hit = eye + axis * t;
-            assert!((hit.x - (0.3 + 0.6 * EDGE_VIEW_DEPTH)).abs() < 1e-9);
-            assert!((-0.2..=0.2).contains(&hit.y));
-            assert!(((hit - eye).norm() - EDGE_VIEW_DISTANCE_M).abs() < 1e-9);
-            assert!((axis.z.asin().to_degrees() + 35.0).abs() < 1e-6);
-        }
-        // Steeper where the lower one is not free; left out where none is.
-        let steep = edge_views(&table, 35.0, &|v| v.translation.z > 0.25);
-        assert_eq!(steep.len(), 3);
-        for v in &steep {
-            assert!(v.translation.z > 0.25);
-            let axis = v.rotation * Vector3::z();
-            let down = -axis.z.asin().to_degrees();
-            assert!(down > 35.0 + 1e-6 && down <= 60.0 + 1e-6, "{down}");
-        }
-        assert!(edge_views(&table, 35.0, &|_| false).is_empty());
-    }
-
-    #[test]
-    fn free_space_is_off_the_table_or_over_the_unknown_top() {
-        let table = Table {
-            robot_from_table: Transform::translation(0.3, -0.2, 0.0),
-            size_m: [0.6, 0.4],
-            thickness_m: 0.02,
-            sigma_m: 0.001,
-        };
-        let p = |x, y, z| Point3::new(x, y, z);
-        // In front of the near edge, low: free.
-        assert!(in_free_space(
-            &table,
-            &[p(0.2, 0.0, 0.1), p(0.25, 0.1, 0.05)]
-        ));
-        // Low over the table (or its margin): not free.
-        assert!(!in_free_space(
-            &table,
-            &[p(0.2, 0.0, 0.1), p(0.35, 0.0, 0.1)]
-        ));
-        assert!(!in_free_space(&table, &[p(0.28, 0.0, 0.1)]));
-        // High over the table: free.
-        assert!(in_free_space(&table, &[p(0.5, 0.0, UNKNOWN_TOP_M + 0.01)]));
-        // Under the table's top, even off it: not free.
-        assert!(!in_free_space(&table, &[p(0.1, 0.0, 0.01)]));
     }
 
     #[test]
