@@ -1047,8 +1047,7 @@ impl Task<'_> {
 
     /// The point the search views look at.
     fn table_centre(&self) -> Vector3<f64> {
-        let t = &self.cfg.table;
-        (t.robot_from_table * Point3::new(t.size_m[0] / 2.0, t.size_m[1] / 2.0, 0.06)).coords
+        table_centre(&self.cfg.table)
     }
 
     /// Search: every viewpoint, then centre on and measure every mark seen.
@@ -2084,27 +2083,33 @@ fn views_of(point: &Vector3<f64>, elevation_deg: f64) -> Vec<Transform> {
     let c = Vector3::new(point.x, point.y, point.z.min(0.1));
     [45.0f64, 135.0, 225.0, 315.0]
         .iter()
-        .map(|az| {
-            let (s, e) = (az.to_radians(), elevation_deg.to_radians());
-            let dir = Vector3::new(s.cos() * e.cos(), s.sin() * e.cos(), e.sin());
-            look_at(&(c + dir * 0.42), &c)
-        })
+        .map(|&az| view_towards(&c, az, elevation_deg))
         .collect()
+}
+
+/// The camera 420 mm from `centre`, looking at it from azimuth `azimuth_deg`, `elevation_deg`
+/// down.
+fn view_towards(centre: &Vector3<f64>, azimuth_deg: f64, elevation_deg: f64) -> Transform {
+    let (s, e) = (azimuth_deg.to_radians(), elevation_deg.to_radians());
+    let dir = Vector3::new(s.cos() * e.cos(), s.sin() * e.cos(), e.sin());
+    look_at(&(centre + dir * 0.42), centre)
+}
+
+/// The point the search views look at: the table's centre, 60 mm up.
+fn table_centre(table: &Table) -> Vector3<f64> {
+    (table.robot_from_table * Point3::new(table.size_m[0] / 2.0, table.size_m[1] / 2.0, 0.06))
+        .coords
 }
 
 /// The search viewpoints: the camera 420 mm from the table's centre, `elevation_deg` down,
 /// from six directions around it, and one from above. Not turned [`fingers_up`]: the
 /// image's wide side stays across the table (the hand is over the table's edge there).
 pub fn search_views(table: &Table, elevation_deg: f64) -> Vec<Transform> {
-    let c =
-        table.robot_from_table * Point3::new(table.size_m[0] / 2.0, table.size_m[1] / 2.0, 0.06);
-    let c = c.coords;
-    let mut views = Vec::new();
-    for az in [180.0f64, 135.0, 225.0, 90.0, 270.0, 0.0] {
-        let (s, e) = (az.to_radians(), elevation_deg.to_radians());
-        let dir = Vector3::new(s.cos() * e.cos(), s.sin() * e.cos(), e.sin());
-        views.push(look_at(&(c + dir * 0.42), &c));
-    }
+    let c = table_centre(table);
+    let mut views: Vec<Transform> = [180.0f64, 135.0, 225.0, 90.0, 270.0, 0.0]
+        .iter()
+        .map(|&az| view_towards(&c, az, elevation_deg))
+        .collect();
     views.push(look_at(&(c + Vector3::new(-0.05, 0.0, 0.45)), &c));
     views
 }
