@@ -331,6 +331,8 @@ pub struct Resolved {
     /// [`crate::hard_loop::SpinNap`].
     pub spin_fraction: f64,
     pub nap_ns: u64,
+    /// The kernel's RT throttling share when the configuration was resolved (`None`: off).
+    pub rt_throttling_share: Option<f64>,
     pub instance: String,
     pub sensor_bus: String,
     pub arm_bus: String,
@@ -405,10 +407,11 @@ impl ControllerConfig {
                 "below 10 Hz the sensor-abort path is too slow",
             ));
         }
+        let rt_throttling_share = crate::rt::rt_throttling_share();
         let spin_fraction = self
             .loop_
             .spin_fraction
-            .unwrap_or_else(|| auto_spin_fraction(crate::rt::rt_throttling_share()));
+            .unwrap_or_else(|| auto_spin_fraction(rt_throttling_share));
         if !(0.0..=1.0).contains(&spin_fraction) {
             return Err(invalid(
                 "loop.spin_fraction",
@@ -526,6 +529,7 @@ impl ControllerConfig {
             lock_memory: self.loop_.lock_memory,
             nap_ns: if spin_fraction >= 1.0 { 0 } else { nap_ns },
             spin_fraction,
+            rt_throttling_share,
             instance: self.bus.instance.clone(),
             sensor_bus: self.bus.sensor_bus.clone(),
             arm_bus: self.bus.arm_bus.clone(),
@@ -651,10 +655,7 @@ mod tests {
         assert!(auto_spin_fraction(Some(0.95)) < 0.95);
         assert!(auto_spin_fraction(None) > auto_spin_fraction(Some(0.95)));
         let r = ControllerConfig::default().resolve().unwrap();
-        assert_eq!(
-            r.spin_fraction,
-            auto_spin_fraction(crate::rt::rt_throttling_share())
-        );
+        assert_eq!(r.spin_fraction, auto_spin_fraction(r.rt_throttling_share));
         let c = ControllerConfig::parse("[loop]\nspin_fraction = 0.5\n", "t").unwrap();
         assert_eq!(c.resolve().unwrap().spin_fraction, 0.5);
         assert!(resolve_err("[loop]\nspin_fraction = 1.5\n").contains("loop.spin_fraction"));

@@ -199,7 +199,7 @@ fn main() -> anyhow::Result<()> {
     }
     if rt.fifo.is_ok()
         && cfg.wait == WaitStrategy::SpinPoll
-        && let Some(share) = controller::rt::rt_throttling_share()
+        && let Some(share) = cfg.rt_throttling_share
     {
         let spin = if cfg.nap_ns == 0 {
             1.0
