@@ -1063,15 +1063,14 @@ impl Task<'_> {
         // Objects measured in an earlier search (they stand where they stood) need no more
         // looks; a search after a pick is for what it may have uncovered.
         let known_before: Vec<String> = self.estimates.keys().cloned().collect();
-        let inv = self.cfg.hand_from_camera.inverse();
-        let moving = clearance::Moving::hand(&HandModel::paper_like(), self.opening());
+        let hand_lowest_z = self.hand_lowest_z();
         let mut views: Vec<Transform> = Vec::new();
         if let Some(p) = around {
             let c = Vector3::new(p.x, p.y, p.z.min(0.1));
             views.extend(
                 views_of(&p, elevation_deg)
                     .iter()
-                    .map(|v| raise_view(v, &c, &|c| moving.lowest_z(&(c * inv)))),
+                    .map(|v| raise_view(v, &c, &hand_lowest_z)),
             );
         } else {
             self.unreadable = 0;
@@ -1080,7 +1079,7 @@ impl Task<'_> {
             views.extend(
                 search_views(&self.cfg.table, elevation_deg)
                     .iter()
-                    .map(|v| raise_view(v, &self.table_centre(), &|c| moving.lowest_z(&(c * inv)))),
+                    .map(|v| raise_view(v, &self.table_centre(), &hand_lowest_z)),
             );
         }
         // And of every place a sensor saw something not known.
@@ -1093,12 +1092,13 @@ impl Task<'_> {
             views.extend(
                 views_of(f, elevation_deg)
                     .iter()
-                    .map(|v| raise_view(v, &c, &|c| moving.lowest_z(&(c * inv)))),
+                    .map(|v| raise_view(v, &c, &hand_lowest_z)),
             );
         }
         // Visited in the order of the shortest tour from where the hand is.
         let views: Vec<Transform> = match self.hand_pose() {
             Some(now) => {
+                let inv = self.cfg.hand_from_camera.inverse();
                 let hands: Vec<Transform> = views.iter().map(|v| v * inv).collect();
                 shortest_tour(&now, &hands)
                     .into_iter()
@@ -1308,14 +1308,21 @@ impl Task<'_> {
         Ok(true)
     }
 
+    /// The height of the lowest point of the hand, at the current jaw opening, for a camera
+    /// pose.
+    fn hand_lowest_z(&self) -> impl Fn(&Transform) -> f64 + use<> {
+        let inv = self.cfg.hand_from_camera.inverse();
+        let moving = clearance::Moving::hand(&HandModel::paper_like(), self.opening());
+        move |camera| moving.lowest_z(&(camera * inv))
+    }
+
     /// The camera where it was at `seen_from`, turned to look at `point` (a mark on its line
     /// of sight: in the middle of the image, however far along it is), raised in steps of
     /// 20 mm (at most 100 mm) until the whole hand is over [`UNKNOWN_TOP_M`]; `None` when
     /// it does not get there.
     fn turned_view(&self, seen_from: &Transform, point: &Vector3<f64>) -> Option<Transform> {
-        let inv = self.cfg.hand_from_camera.inverse();
-        let moving = clearance::Moving::hand(&HandModel::paper_like(), self.opening());
-        turned_view(seen_from, point, &|c| moving.lowest_z(&(c * inv)))
+        let hand_lowest_z = self.hand_lowest_z();
+        turned_view(seen_from, point, &hand_lowest_z)
     }
 
     /// The view to centre on a mark seen from `towards_camera`: on that line of sight at the
@@ -1327,8 +1334,7 @@ impl Task<'_> {
         point: &Vector3<f64>,
         towards_camera: &Vector3<f64>,
     ) -> (Transform, bool) {
-        let inv = self.cfg.hand_from_camera.inverse();
-        let moving = clearance::Moving::hand(&HandModel::paper_like(), self.opening());
+        let hand_lowest_z = self.hand_lowest_z();
         let mut best: Option<(f64, Transform)> = None;
         let axis = towards_camera.cross(&Vector3::z()).try_normalize(1e-9);
         for boost_deg in [0.0f64, 10.0, 20.0] {
@@ -1350,7 +1356,7 @@ impl Task<'_> {
                     &(point + dir * (self.cfg.centre_distance_m + extra)),
                     point,
                 ));
-                let lowest = moving.lowest_z(&(view * inv));
+                let lowest = hand_lowest_z(&view);
                 if lowest >= UNKNOWN_TOP_M {
                     return (view, true);
                 }
@@ -1376,12 +1382,11 @@ impl Task<'_> {
     /// The camera straight over `point`, looking down from the centring distance (higher
     /// when the hand would come under [`UNKNOWN_TOP_M`]), if the way there is clear.
     fn look_from_above(&mut self, point: &Vector3<f64>) -> Step<bool> {
-        let inv = self.cfg.hand_from_camera.inverse();
-        let moving = clearance::Moving::hand(&HandModel::paper_like(), self.opening());
+        let hand_lowest_z = self.hand_lowest_z();
         let mut eye = point + Vector3::new(-0.02, 0.0, self.cfg.centre_distance_m);
         let view = loop {
             let v = fingers_up(&look_at(&eye, point));
-            if moving.lowest_z(&(v * inv)) >= UNKNOWN_TOP_M || eye.z > 0.6 {
+            if hand_lowest_z(&v) >= UNKNOWN_TOP_M || eye.z > 0.6 {
                 break v;
             }
             eye.z += 0.02;
