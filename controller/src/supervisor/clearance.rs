@@ -85,6 +85,20 @@ impl Moving {
             .push((hand_from_box.translation.vector, hand_from_box, half));
     }
 
+    /// The corners of every box at `robot_from_hand` (robot frame, m).
+    pub fn corners_at(&self, robot_from_hand: &Transform) -> Vec<Point3<f64>> {
+        self.boxes
+            .iter()
+            .flat_map(|(_, p, h)| {
+                let shape = BoxShape {
+                    center_m: Vector3::zeros(),
+                    half_extents_m: *h,
+                };
+                corners(&shape).map(|c| robot_from_hand * p * Point3::from(c))
+            })
+            .collect()
+    }
+
     /// Lowest point of every box at `robot_from_hand` (robot z, m).
     pub fn lowest_z(&self, robot_from_hand: &Transform) -> f64 {
         self.boxes

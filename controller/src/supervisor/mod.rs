@@ -6,6 +6,7 @@
 //! | [`link`] | its ports on the bus and the blocking steps (move, approach, grip, capture) |
 //! | [`processes`] | starting, watching and restarting `cell-sim`, `cell-controller`, `cell-perception` |
 //! | [`task`] | the task sequence of one trial: search, centre, measure, fuse, plan, approach, grasp, convey, release |
+//! | [`views`] | where the camera looks from: search, edge and place views, turned over the unseen |
 //! | [`clearance`] | is a hand pose, or a straight move, clear of the boxes the cell knows |
 //! | `drops` | where a held object can go in its container, clear of the walls and of what is there |
 //! | [`demo`] | `cell demo`: trials, tables, `summary.json` |
@@ -19,3 +20,4 @@ pub mod link;
 pub mod processes;
 pub mod report;
 pub mod task;
+pub mod views;

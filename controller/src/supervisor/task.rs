@@ -23,6 +23,10 @@ use perception::geometry::look_at;
 use super::clearance;
 use super::drops::{Bin, container_walls, drop_candidates};
 use super::link::{Outcome, SupervisorLink, WaitError, Watch, request};
+use super::views::{
+    EdgeView, UNKNOWN_TOP_M, edge_views, fingers_up, in_free_space, raise_view, search_views,
+    table_centre, turned_view, views_of,
+};
 use crate::planning::frames::{Transform, shm_pose_from_transform, transform_from_shm_pose};
 use crate::planning::{
     Approach, BoxShape, GraspCandidate, HandModel, KnownObject, PlannerConfig, Scene, Table,
@@ -198,6 +202,7 @@ pub fn run_trial(
         felt: Vec::new(),
         standoff_watch: None,
         looked: Vec::new(),
+        edges_seen: Vec::new(),
         replan: false,
     };
     let result = task.run();
@@ -272,6 +277,8 @@ struct Task<'a> {
     standoff_watch: Option<(u32, f64)>,
     /// Standoffs looked at before going down to them since the last pick.
     looked: Vec<Vector3<f64>>,
+    /// The edge views taken that nothing picked since could have hidden a mark from.
+    edges_seen: Vec<EdgeView>,
     /// A look found an object not known: the plan is to be made again.
     replan: bool,
 }
@@ -1035,6 +1042,7 @@ impl Task<'_> {
         self.rec.perception_restarts += 1;
         // Its fusion state is gone: what it knew must be measured again.
         self.estimates.clear();
+        self.edges_seen.clear();
         self.link.object_inbox.clear();
         if self.rec.perception_restarts > MAX_PERCEPTION_RESTARTS {
             return Err(Failure(format!(
@@ -1065,6 +1073,7 @@ impl Task<'_> {
         let known_before: Vec<String> = self.estimates.keys().cloned().collect();
         let hand_lowest_z = self.hand_lowest_z();
         let mut views: Vec<Transform> = Vec::new();
+        let mut edges_looked: Vec<EdgeView> = Vec::new();
         if let Some(p) = around {
             let c = Vector3::new(p.x, p.y, p.z.min(0.1));
             views.extend(
@@ -1081,6 +1090,26 @@ impl Task<'_> {
                     .iter()
                     .map(|v| raise_view(v, &self.table_centre(), &hand_lowest_z)),
             );
+            // The views from the table's centre look steeply down at the strips along its
+            // edges (raised over the unknown top there): a mark there facing out of the
+            // table is too oblique. Low views from the free space beside the edges look at
+            // them, once, and again where something was picked since (it may have hidden a
+            // mark there).
+            let table = &self.cfg.table;
+            let inv = self.cfg.hand_from_camera.inverse();
+            let moving = clearance::Moving::hand(&HandModel::paper_like(), self.opening());
+            for e in edge_views(table, elevation_deg, &|c| {
+                in_free_space(table, &moving.corners_at(&(c * inv)))
+            }) {
+                if !self
+                    .edges_seen
+                    .iter()
+                    .any(|p| (p.looks_at - e.looks_at).norm() < 1e-6)
+                {
+                    views.push(e.robot_from_camera);
+                    edges_looked.push(e);
+                }
+            }
         }
         // And of every place a sensor saw something not known.
         let felt: Vec<Vector3<f64>> = (self.felt.iter().copied())
@@ -1258,6 +1287,7 @@ impl Task<'_> {
             // Perception restarted mid-search: search again with a fresh fusion.
             return self.search(elevation_deg);
         }
+        self.edges_seen.extend(edges_looked);
         Ok(())
     }
 
@@ -1900,6 +1930,12 @@ impl Task<'_> {
             }
             // Held: no longer an obstacle, but part of what moves.
             let estimate = self.estimates.remove(name);
+            if let Some(e) = &estimate {
+                // What stood here may have hidden a mark from the edge views near it.
+                let at = vec3(&e.robot_from_object);
+                let table = &self.cfg.table;
+                self.edges_seen.retain(|v| !v.may_be_hidden_by(table, &at));
+            }
             let held =
                 clearance::Moving::hand(&hand, self.opening()).carrying(&hand_from_object, &shape);
             // Lift straight up first, then convey.
@@ -2022,11 +2058,6 @@ const ROUTE_STEP_M: f64 = 0.005;
 /// Margin kept around known boxes by the supervisor's own moves (m).
 pub(super) const CLEARANCE_M: f64 = 0.005;
 
-/// Nothing on the table stands higher than this (the tallest object the cell handles, the
-/// 205 mm bottle, and a margin): measuring views keep the whole hand above it where they
-/// can, since what is not yet known may stand under it (m).
-const UNKNOWN_TOP_M: f64 = 0.215;
-
 /// The controller's workspace for the hand origin (its default limits, less 20 mm), min
 /// and max corner (m).
 const CONTROLLER_WORKSPACE_M: ([f64; 3], [f64; 3]) = ([-0.88, -0.88, -0.03], [0.88, 0.88, 0.98]);
@@ -2080,104 +2111,6 @@ fn felt_point(
     }
     let p = hand.sensor_apex(s, opening_m) + s.direction.into_inner() * distance_m;
     Some((robot_from_hand * Point3::from(p)).coords)
-}
-
-/// Views of a place felt but not known: the camera 420 mm away, `elevation_deg` down, from
-/// four directions (to find a mark of what stands there).
-fn views_of(point: &Vector3<f64>, elevation_deg: f64) -> Vec<Transform> {
-    let c = Vector3::new(point.x, point.y, point.z.min(0.1));
-    [45.0f64, 135.0, 225.0, 315.0]
-        .iter()
-        .map(|&az| view_towards(&c, az, elevation_deg))
-        .collect()
-}
-
-/// The camera 420 mm from `centre`, looking at it from azimuth `azimuth_deg`, `elevation_deg`
-/// down.
-fn view_towards(centre: &Vector3<f64>, azimuth_deg: f64, elevation_deg: f64) -> Transform {
-    let (s, e) = (azimuth_deg.to_radians(), elevation_deg.to_radians());
-    let dir = Vector3::new(s.cos() * e.cos(), s.sin() * e.cos(), e.sin());
-    look_at(&(centre + dir * 0.42), centre)
-}
-
-/// The point the search views look at: the table's centre, 60 mm up.
-fn table_centre(table: &Table) -> Vector3<f64> {
-    (table.robot_from_table * Point3::new(table.size_m[0] / 2.0, table.size_m[1] / 2.0, 0.06))
-        .coords
-}
-
-/// The search viewpoints: the camera 420 mm from the table's centre, `elevation_deg` down,
-/// from six directions around it, and one from above. Not turned [`fingers_up`]: the
-/// image's wide side stays across the table (the hand is over the table's edge there).
-pub fn search_views(table: &Table, elevation_deg: f64) -> Vec<Transform> {
-    let c = table_centre(table);
-    let mut views: Vec<Transform> = [180.0f64, 135.0, 225.0, 90.0, 270.0, 0.0]
-        .iter()
-        .map(|&az| view_towards(&c, az, elevation_deg))
-        .collect();
-    views.push(look_at(&(c + Vector3::new(-0.05, 0.0, 0.45)), &c));
-    views
-}
-
-/// `view` (looking at `centre`) turned up about `centre` in steps of 2° (at most 20°) until
-/// the hand's lowest point (`lowest` of the camera pose) is over [`UNKNOWN_TOP_M`]: the
-/// search views come before anything is known.
-fn raise_view(
-    view: &Transform,
-    centre: &Vector3<f64>,
-    lowest: &dyn Fn(&Transform) -> f64,
-) -> Transform {
-    let offset = view.translation.vector - centre;
-    let Some(axis) = offset.cross(&Vector3::z()).try_normalize(1e-9) else {
-        return *view;
-    };
-    for k in 0..=10 {
-        let turn = UnitQuaternion::from_axis_angle(
-            &nalgebra::Unit::new_unchecked(axis),
-            f64::from(k) * 2f64.to_radians(),
-        );
-        let eye = centre + turn * offset;
-        if eye.z > centre.z + offset.norm() * 0.97 {
-            break;
-        }
-        let v = look_at(&eye, centre);
-        if lowest(&v) >= UNKNOWN_TOP_M {
-            return v;
-        }
-    }
-    *view
-}
-
-/// The camera at `seen_from`'s eye (raised by up to 100 mm in 20 mm steps while the hand's
-/// lowest point, `lowest` of the camera pose, is under [`UNKNOWN_TOP_M`]) looking at
-/// `point`, the image's x axis kept as horizontal as [`look_at`] keeps it (as the search
-/// views). `None` when the hand is still too low, or the camera is already looking at it
-/// (within 2°).
-fn turned_view(
-    seen_from: &Transform,
-    point: &Vector3<f64>,
-    lowest: &dyn Fn(&Transform) -> f64,
-) -> Option<Transform> {
-    let eye = seen_from.translation.vector;
-    let axis = seen_from.rotation * Vector3::z();
-    let to = (point - eye).try_normalize(1e-9)?;
-    if axis.dot(&to) > 2f64.to_radians().cos() {
-        return None;
-    }
-    (0..=5).find_map(|k| {
-        let e = eye + Vector3::new(0.0, 0.0, 0.02 * f64::from(k));
-        let v = look_at(&e, point);
-        (lowest(&v) >= UNKNOWN_TOP_M).then_some(v)
-    })
-}
-
-/// A camera pose from [`look_at`] (image x horizontal, y down the view) turned a quarter
-/// about the optical axis: image x down the view, so the hand, mounted on the camera's −x
-/// side, is above the line of sight rather than beside it and its lower finger under it (a
-/// finger under the line of sight meets what the camera looks over).
-pub fn fingers_up(robot_from_camera: &Transform) -> Transform {
-    robot_from_camera
-        * UnitQuaternion::from_axis_angle(&Vector3::z_axis(), std::f64::consts::FRAC_PI_2)
 }
 
 /// An estimate this precise (largest standard deviation of its position, of its rotation)
@@ -2525,51 +2458,6 @@ mod tests {
     }
 
     #[test]
-    fn a_low_search_view_is_turned_up_until_the_hand_is_high_enough() {
-        let centre = Vector3::new(0.6, 0.0, 0.06);
-        let view = look_at(&(centre + Vector3::new(-0.34, 0.0, 0.24)), &centre);
-        // "Lowest point": the camera's own height less 150 mm.
-        let lowest = |v: &Transform| v.translation.z - 0.15;
-        assert!(lowest(&view) < UNKNOWN_TOP_M);
-        let raised = raise_view(&view, &centre, &lowest);
-        assert!(lowest(&raised) >= UNKNOWN_TOP_M, "{raised:?}");
-        // Same distance from the centre, still looking at it.
-        let d0 = (view.translation.vector - centre).norm();
-        let d1 = (raised.translation.vector - centre).norm();
-        assert!((d0 - d1).abs() < 1e-9);
-        let axis = raised.rotation * Vector3::z();
-        let to_centre = (centre - raised.translation.vector).normalize();
-        assert!(axis.dot(&to_centre) > 0.9999);
-        // High enough already: unchanged.
-        let high = |v: &Transform| v.translation.z;
-        assert_eq!(raise_view(&view, &centre, &high), view);
-    }
-
-    #[test]
-    fn a_view_turned_to_a_mark_keeps_its_eye_and_centres_the_mark() {
-        let centre = Vector3::new(0.6, 0.0, 0.06);
-        let eye = Vector3::new(0.3, 0.0, 0.30);
-        let view = look_at(&eye, &centre);
-        // A mark near the image's edge, on its line of sight from `eye`.
-        let mark = Vector3::new(0.55, 0.15, 0.05);
-        // "Lowest point": the camera's own height less 100 mm (the eye must be ≥ 315 mm).
-        let lowest = |v: &Transform| v.translation.z - 0.10;
-        let turned = turned_view(&view, &mark, &lowest).expect("a view");
-        let e = turned.translation.vector;
-        assert!((e.xy() - eye.xy()).norm() < 1e-12);
-        assert!((e.z - 0.32).abs() < 1e-9, "{e:?}");
-        assert!(lowest(&turned) >= UNKNOWN_TOP_M);
-        let axis = turned.rotation * Vector3::z();
-        assert!(axis.dot(&(mark - e).normalize()) > 0.99999);
-        // Its image x axis stays horizontal, as the search views'.
-        assert!((turned.rotation * Vector3::x()).z.abs() < 1e-9);
-        // Already looking at it: nothing to turn.
-        assert!(turned_view(&view, &centre, &lowest).is_none());
-        // The hand cannot get high enough: none.
-        assert!(turned_view(&view, &mark, &|v: &Transform| v.translation.z - 0.3).is_none());
-    }
-
-    #[test]
     fn unread_marks_seen_from_two_views_are_where_their_lines_of_sight_meet() {
         let mark = Vector3::new(0.6, 0.05, 0.10);
         let target = |eye: Vector3<f64>, depth_factor: f64, object: Option<&str>| {
@@ -2638,23 +2526,6 @@ mod tests {
         }
         assert!(felt_point(&hand, 0.09, &at, 99, 0.04).is_none());
         assert!(felt_point(&hand, 0.09, &at, 0, f64::NAN).is_none());
-    }
-
-    #[test]
-    fn views_of_a_place_look_at_it_from_four_sides() {
-        let p = Vector3::new(0.6, 0.1, 0.15);
-        let views = views_of(&p, 35.0);
-        assert_eq!(views.len(), 4);
-        let c = Vector3::new(0.6, 0.1, 0.1);
-        let mut sum = Vector3::zeros();
-        for v in &views {
-            let to = (c - v.translation.vector).normalize();
-            assert!((v.rotation * Vector3::z()).dot(&to) > 0.99999);
-            assert!(((v.translation.vector - c).norm() - 0.42).abs() < 1e-9);
-            sum += v.translation.vector - c;
-        }
-        // Around it: the horizontal offsets cancel.
-        assert!(sum.xy().norm() < 1e-9);
     }
 
     #[test]
@@ -2802,20 +2673,5 @@ mod tests {
             !precise(&cov([5e-5, 5e-5, 5e-5, 0.05 * deg, 0.2 * deg, 0.05 * deg])),
             "0.2° about y"
         );
-    }
-
-    #[test]
-    fn search_views_look_at_the_table() {
-        let table = Table {
-            robot_from_table: Transform::translation(0.3, -0.2, 0.0),
-            size_m: [0.6, 0.4],
-            thickness_m: 0.02,
-            sigma_m: 0.001,
-        };
-        for v in search_views(&table, SEARCH_ELEVATION_DEG) {
-            let axis = v.rotation * Vector3::z();
-            assert!(axis.z < -0.5, "looks down");
-            assert!(v.translation.z > 0.3);
-        }
     }
 }

@@ -519,3 +519,79 @@ fn random_worlds_build_and_are_seen() {
         }
     }
 }
+
+#[test]
+#[ignore]
+fn diag_never_seen() {
+    let seeds: Vec<u64> = std::env::var("DIAG_SEEDS")
+        .unwrap_or("3013".into())
+        .split(',')
+        .map(|s| s.parse().unwrap())
+        .collect();
+    for seed in seeds {
+        let s = SceneSpec::random(seed);
+        let t = &s.table;
+        let c =
+            (t.robot_from_table * Point3::new(t.size_m[0] / 2.0, t.size_m[1] / 2.0, 0.06)).coords;
+        let mut views = vec![];
+        for az in [180.0f64, 135.0, 225.0, 90.0, 270.0, 0.0, 45.0, 315.0] {
+            for el in [35.0f64, 25.0] {
+                let (a, e) = (az.to_radians(), el.to_radians());
+                let dir = Vector3::new(a.cos() * e.cos(), a.sin() * e.cos(), e.sin());
+                views.push((format!("az{az}el{el}"), look_at(&(c + dir * 0.42), &c)));
+            }
+        }
+        views.push((
+            "top".into(),
+            look_at(&(c + Vector3::new(-0.05, 0.0, 0.45)), &c),
+        ));
+        let w = World::new(&s, seed).unwrap();
+        println!("== seed {seed}: {} objects", s.objects.len());
+        for (i, o) in s.objects.iter().enumerate() {
+            let p = o.robot_from_object.translation.vector;
+            println!(
+                "  obj {i} {} at ({:.3},{:.3}) hidden {:?}",
+                o.description.name, p.x, p.y, o.hidden_marks
+            );
+            for (k, m) in o.description.marks.iter().enumerate() {
+                if o.hidden_marks.contains(&k) {
+                    continue;
+                }
+                let rm = o.robot_from_object * m.object_from_mark;
+                let n = rm.rotation * Vector3::z();
+                let az = n.y.atan2(n.x).to_degrees();
+                let mut line = format!(
+                    "    mark {k} normal az {az:.0} el {:.0}:",
+                    n.z.asin().to_degrees()
+                );
+                // alone
+                let mut alone = s.clone();
+                alone.objects = vec![o.clone()];
+                let wa = World::new(&alone, seed).unwrap();
+                for (name, v) in &views {
+                    let centre = rm.translation.vector;
+                    let ang = n
+                        .dot(&(v.translation.vector - centre).normalize())
+                        .acos()
+                        .to_degrees();
+                    let seen = w
+                        .visible_marks(v)
+                        .iter()
+                        .any(|x| x.owner == MarkOwner::Object(i) && x.mark == k);
+                    let seen_alone = wa
+                        .visible_marks(v)
+                        .iter()
+                        .any(|x| x.owner == MarkOwner::Object(0) && x.mark == k);
+                    if ang < 80.0 {
+                        line += &format!(
+                            " {name}:{ang:.0}{}{}",
+                            if seen { "S" } else { "-" },
+                            if seen_alone { "A" } else { "-" }
+                        );
+                    }
+                }
+                println!("{line}");
+            }
+        }
+    }
+}

@@ -1,0 +1,417 @@
+//! Where the camera looks from: the search views around the table, the edge views from
+//! the free space beside it, the views of a place, and the turns of a view that keep the
+//! hand above what may be unseen. Geometry only: which views a search takes, and in what
+//! order, is the task's ([`super::task`]).
+
+use nalgebra::{Point3, UnitQuaternion, Vector3};
+
+use perception::geometry::look_at;
+
+use crate::planning::Table;
+use crate::planning::frames::Transform;
+
+/// Nothing on the table stands higher than this (the tallest object the cell handles, the
+/// 205 mm bottle, and a margin): measuring views keep the whole hand above it where they
+/// can, since what is not yet known may stand under it (m).
+pub(super) const UNKNOWN_TOP_M: f64 = 0.215;
+
+/// Views of a place felt but not known: the camera 420 mm away, `elevation_deg` down, from
+/// four directions (to find a mark of what stands there).
+pub(super) fn views_of(point: &Vector3<f64>, elevation_deg: f64) -> Vec<Transform> {
+    let c = Vector3::new(point.x, point.y, point.z.min(0.1));
+    [45.0f64, 135.0, 225.0, 315.0]
+        .iter()
+        .map(|&az| view_towards(&c, az, elevation_deg))
+        .collect()
+}
+
+/// The camera 420 mm from `centre`, looking at it from azimuth `azimuth_deg`, `elevation_deg`
+/// down.
+pub(super) fn view_towards(
+    centre: &Vector3<f64>,
+    azimuth_deg: f64,
+    elevation_deg: f64,
+) -> Transform {
+    let (s, e) = (azimuth_deg.to_radians(), elevation_deg.to_radians());
+    let dir = Vector3::new(s.cos() * e.cos(), s.sin() * e.cos(), e.sin());
+    look_at(&(centre + dir * 0.42), centre)
+}
+
+/// The point the search views look at: the table's centre, 60 mm up.
+pub(super) fn table_centre(table: &Table) -> Vector3<f64> {
+    (table.robot_from_table * Point3::new(table.size_m[0] / 2.0, table.size_m[1] / 2.0, 0.06))
+        .coords
+}
+
+/// The search viewpoints: the camera 420 mm from the table's centre, `elevation_deg` down,
+/// from six directions around it, and one from above. Not turned [`fingers_up`]: the
+/// image's wide side stays across the table (the hand is over the table's edge there).
+pub fn search_views(table: &Table, elevation_deg: f64) -> Vec<Transform> {
+    let c = table_centre(table);
+    let mut views: Vec<Transform> = [180.0f64, 135.0, 225.0, 90.0, 270.0, 0.0]
+        .iter()
+        .map(|&az| view_towards(&c, az, elevation_deg))
+        .collect();
+    views.push(look_at(&(c + Vector3::new(-0.05, 0.0, 0.45)), &c));
+    views
+}
+
+/// Margin around the table's footprint inside which the hand counts as over it (m).
+const TABLE_MARGIN_M: f64 = 0.03;
+
+/// Are `points` (the hand's corners) in space known free before anything is known: over
+/// the table's top by [`TABLE_MARGIN_M`] at least, and over [`UNKNOWN_TOP_M`] where over
+/// the table's footprint (grown by [`TABLE_MARGIN_M`]; objects stand only on the table)?
+pub fn in_free_space(table: &Table, points: &[Point3<f64>]) -> bool {
+    points.iter().all(|p| {
+        let l = table.robot_from_table.inverse_transform_point(p);
+        let over = l.x > -TABLE_MARGIN_M
+            && l.x < table.size_m[0] + TABLE_MARGIN_M
+            && l.y > -TABLE_MARGIN_M
+            && l.y < table.size_m[1] + TABLE_MARGIN_M;
+        l.z >= TABLE_MARGIN_M && (!over || p.z >= UNKNOWN_TOP_M)
+    })
+}
+
+/// `view` (looking at `centre`) turned up about `centre` in steps of 2° (at most 20°) until
+/// the hand's lowest point (`lowest` of the camera pose) is over [`UNKNOWN_TOP_M`]: the
+/// search views come before anything is known.
+pub(super) fn raise_view(
+    view: &Transform,
+    centre: &Vector3<f64>,
+    lowest: &dyn Fn(&Transform) -> f64,
+) -> Transform {
+    let offset = view.translation.vector - centre;
+    let Some(axis) = offset.cross(&Vector3::z()).try_normalize(1e-9) else {
+        return *view;
+    };
+    for k in 0..=10 {
+        let turn = UnitQuaternion::from_axis_angle(
+            &nalgebra::Unit::new_unchecked(axis),
+            f64::from(k) * 2f64.to_radians(),
+        );
+        let eye = centre + turn * offset;
+        if eye.z > centre.z + offset.norm() * 0.97 {
+            break;
+        }
+        let v = look_at(&eye, centre);
+        if lowest(&v) >= UNKNOWN_TOP_M {
+            return v;
+        }
+    }
+    *view
+}
+
+/// The camera at `seen_from`'s eye (raised by up to 100 mm in 20 mm steps while the hand's
+/// lowest point, `lowest` of the camera pose, is under [`UNKNOWN_TOP_M`]) looking at
+/// `point`, the image's x axis kept as horizontal as [`look_at`] keeps it (as the search
+/// views). `None` when the hand is still too low, or the camera is already looking at it
+/// (within 2°).
+pub(super) fn turned_view(
+    seen_from: &Transform,
+    point: &Vector3<f64>,
+    lowest: &dyn Fn(&Transform) -> f64,
+) -> Option<Transform> {
+    let eye = seen_from.translation.vector;
+    let axis = seen_from.rotation * Vector3::z();
+    let to = (point - eye).try_normalize(1e-9)?;
+    if axis.dot(&to) > 2f64.to_radians().cos() {
+        return None;
+    }
+    (0..=5).find_map(|k| {
+        let e = eye + Vector3::new(0.0, 0.0, 0.02 * f64::from(k));
+        let v = look_at(&e, point);
+        (lowest(&v) >= UNKNOWN_TOP_M).then_some(v)
+    })
+}
+
+/// A camera pose from [`look_at`] (image x horizontal, y down the view) turned a quarter
+/// about the optical axis: image x down the view, so the hand, mounted on the camera's −x
+/// side, is above the line of sight rather than beside it and its lower finger under it (a
+/// finger under the line of sight meets what the camera looks over).
+pub fn fingers_up(robot_from_camera: &Transform) -> Transform {
+    robot_from_camera
+        * UnitQuaternion::from_axis_angle(&Vector3::z_axis(), std::f64::consts::FRAC_PI_2)
+}
+
+/// How far into the table from its edge the edge views look (m): the strip the search
+/// views, raised over the table, see only steeply from above.
+const EDGE_STRIP_M: f64 = 0.09;
+
+/// Camera distance of the edge views from the point looked at (m).
+const EDGE_VIEW_DISTANCE_M: f64 = 0.30;
+
+/// Height over the table's top of the point an edge view looks at (m): mid-height of the
+/// marks on the sides of the objects.
+const EDGE_VIEW_HEIGHT_M: f64 = 0.06;
+
+/// An object picked this close to an edge view's point along its edge, and this far at
+/// most into the table from the edge beyond the strip, may have hidden a mark of the
+/// strip from that view (m).
+const EDGE_REFRESH_ALONG_M: f64 = 0.20;
+const EDGE_REFRESH_BEYOND_M: f64 = 0.10;
+
+/// A side of the table an edge view looks from.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Edge {
+    /// The robot's side (table-local x = 0).
+    Near,
+    /// Table-local y = 0.
+    Right,
+    /// Table-local y = the table's width.
+    Left,
+}
+
+/// One edge view: the camera pose and the point of the table's strip it looks at.
+#[derive(Debug, Clone, Copy)]
+pub struct EdgeView {
+    pub edge: Edge,
+    /// Robot frame (m).
+    pub looks_at: Vector3<f64>,
+    pub robot_from_camera: Transform,
+}
+
+impl EdgeView {
+    /// Could an object that stood at `robot_p` (its origin, robot frame) have hidden a mark
+    /// of this view's strip from it? Only if it stood in the strip or just beyond it, near
+    /// the point along the edge: the view looks in from outside the edge.
+    pub fn may_be_hidden_by(&self, table: &Table, robot_p: &Vector3<f64>) -> bool {
+        let inv = table.robot_from_table.inverse();
+        let (o, c) = (
+            inv * Point3::from(*robot_p),
+            inv * Point3::from(self.looks_at),
+        );
+        let width = table.size_m[1];
+        let (inward, along) = match self.edge {
+            Edge::Near => (o.x, o.y - c.y),
+            Edge::Right => (o.y, o.x - c.x),
+            Edge::Left => (width - o.y, o.x - c.x),
+        };
+        inward < EDGE_STRIP_M + EDGE_REFRESH_BEYOND_M && along.abs() < EDGE_REFRESH_ALONG_M
+    }
+}
+
+/// Views of the strips along the table's near and side edges from outside them: the
+/// camera [`EDGE_VIEW_DISTANCE_M`] from points [`EDGE_STRIP_M`] in from the edge (three
+/// along the near edge, two along each side), at `elevation_deg` down or, where the hand
+/// would not be in known free space (`free` of the camera pose), up to 25° steeper in 5°
+/// steps; a point with no free view is left out. The search views, all aimed at the
+/// table's centre from over it, see those strips nearly from above, and a mark there
+/// facing out of the table too obliquely to read. The far edge is out of the arm's reach.
+pub fn edge_views(
+    table: &Table,
+    elevation_deg: f64,
+    free: &dyn Fn(&Transform) -> bool,
+) -> Vec<EdgeView> {
+    let [depth, width] = table.size_m;
+    let s = EDGE_STRIP_M;
+    let strips: [(Edge, [f64; 2], [f64; 2]); 7] = [
+        (Edge::Near, [s, width / 6.0], [-1.0, 0.0]),
+        (Edge::Near, [s, width / 2.0], [-1.0, 0.0]),
+        (Edge::Near, [s, width * 5.0 / 6.0], [-1.0, 0.0]),
+        (Edge::Right, [depth * 0.25, s], [0.0, -1.0]),
+        (Edge::Right, [depth * 0.6, s], [0.0, -1.0]),
+        (Edge::Left, [depth * 0.25, width - s], [0.0, 1.0]),
+        (Edge::Left, [depth * 0.6, width - s], [0.0, 1.0]),
+    ];
+    strips
+        .iter()
+        .filter_map(|&(edge, [x, y], [ox, oy])| {
+            let c = (table.robot_from_table * Point3::new(x, y, EDGE_VIEW_HEIGHT_M)).coords;
+            let out = (table.robot_from_table.rotation * Vector3::new(ox, oy, 0.0)).normalize();
+            (0..=5).find_map(|k| {
+                let e = (elevation_deg + 5.0 * f64::from(k)).to_radians();
+                let dir = out * e.cos() + Vector3::z() * e.sin();
+                let v = look_at(&(c + dir * EDGE_VIEW_DISTANCE_M), &c);
+                free(&v).then_some(EdgeView {
+                    edge,
+                    looks_at: c,
+                    robot_from_camera: v,
+                })
+            })
+        })
+        .collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_low_search_view_is_turned_up_until_the_hand_is_high_enough() {
+        let centre = Vector3::new(0.6, 0.0, 0.06);
+        let view = look_at(&(centre + Vector3::new(-0.34, 0.0, 0.24)), &centre);
+        // "Lowest point": the camera's own height less 150 mm.
+        let lowest = |v: &Transform| v.translation.z - 0.15;
+        assert!(lowest(&view) < UNKNOWN_TOP_M);
+        let raised = raise_view(&view, &centre, &lowest);
+        assert!(lowest(&raised) >= UNKNOWN_TOP_M, "{raised:?}");
+        // Same distance from the centre, still looking at it.
+        let d0 = (view.translation.vector - centre).norm();
+        let d1 = (raised.translation.vector - centre).norm();
+        assert!((d0 - d1).abs() < 1e-9);
+        let axis = raised.rotation * Vector3::z();
+        let to_centre = (centre - raised.translation.vector).normalize();
+        assert!(axis.dot(&to_centre) > 0.9999);
+        // High enough already: unchanged.
+        let high = |v: &Transform| v.translation.z;
+        assert_eq!(raise_view(&view, &centre, &high), view);
+    }
+
+    #[test]
+    fn a_view_turned_to_a_mark_keeps_its_eye_and_centres_the_mark() {
+        let centre = Vector3::new(0.6, 0.0, 0.06);
+        let eye = Vector3::new(0.3, 0.0, 0.30);
+        let view = look_at(&eye, &centre);
+        // A mark near the image's edge, on its line of sight from `eye`.
+        let mark = Vector3::new(0.55, 0.15, 0.05);
+        // "Lowest point": the camera's own height less 100 mm (the eye must be ≥ 315 mm).
+        let lowest = |v: &Transform| v.translation.z - 0.10;
+        let turned = turned_view(&view, &mark, &lowest).expect("a view");
+        let e = turned.translation.vector;
+        assert!((e.xy() - eye.xy()).norm() < 1e-12);
+        assert!((e.z - 0.32).abs() < 1e-9, "{e:?}");
+        assert!(lowest(&turned) >= UNKNOWN_TOP_M);
+        let axis = turned.rotation * Vector3::z();
+        assert!(axis.dot(&(mark - e).normalize()) > 0.99999);
+        // Its image x axis stays horizontal, as the search views'.
+        assert!((turned.rotation * Vector3::x()).z.abs() < 1e-9);
+        // Already looking at it: nothing to turn.
+        assert!(turned_view(&view, &centre, &lowest).is_none());
+        // The hand cannot get high enough: none.
+        assert!(turned_view(&view, &mark, &|v: &Transform| v.translation.z - 0.3).is_none());
+    }
+
+    #[test]
+    fn views_of_a_place_look_at_it_from_four_sides() {
+        let p = Vector3::new(0.6, 0.1, 0.15);
+        let views = views_of(&p, 35.0);
+        assert_eq!(views.len(), 4);
+        let c = Vector3::new(0.6, 0.1, 0.1);
+        let mut sum = Vector3::zeros();
+        for v in &views {
+            let to = (c - v.translation.vector).normalize();
+            assert!((v.rotation * Vector3::z()).dot(&to) > 0.99999);
+            assert!(((v.translation.vector - c).norm() - 0.42).abs() < 1e-9);
+            sum += v.translation.vector - c;
+        }
+        // Around it: the horizontal offsets cancel.
+        assert!(sum.xy().norm() < 1e-9);
+    }
+
+    #[test]
+    fn edge_views_look_at_the_strips_along_the_near_and_side_edges_from_outside() {
+        let table = Table {
+            robot_from_table: Transform::translation(0.3, -0.2, 0.0),
+            size_m: [0.6, 0.4],
+            thickness_m: 0.02,
+            sigma_m: 0.001,
+        };
+        let views = edge_views(&table, 35.0, &|_| true);
+        let count = |e: Edge| views.iter().filter(|v| v.edge == e).count();
+        assert_eq!(
+            (count(Edge::Near), count(Edge::Right), count(Edge::Left)),
+            (3, 2, 2)
+        );
+        for v in &views {
+            let eye = v.robot_from_camera.translation.vector;
+            let c = v.looks_at;
+            // The point: in the strip along its edge, at the marks' height.
+            let strip = match v.edge {
+                Edge::Near => c.x - 0.3,
+                Edge::Right => c.y + 0.2,
+                Edge::Left => 0.2 - c.y,
+            };
+            assert!((strip - EDGE_STRIP_M).abs() < 1e-9, "{v:?}");
+            assert!((c.z - EDGE_VIEW_HEIGHT_M).abs() < 1e-9);
+            // The eye: outside that edge, looking at the point from the set distance and
+            // elevation.
+            let outside = match v.edge {
+                Edge::Near => eye.x < 0.3,
+                Edge::Right => eye.y < -0.2,
+                Edge::Left => eye.y > 0.2,
+            };
+            assert!(outside, "{v:?}");
+            let axis = v.robot_from_camera.rotation * Vector3::z();
+            assert!(((c - eye).normalize() - axis).norm() < 1e-9);
+            assert!(((c - eye).norm() - EDGE_VIEW_DISTANCE_M).abs() < 1e-9);
+            assert!((axis.z.asin().to_degrees() + 35.0).abs() < 1e-6);
+        }
+        // Steeper where the lower one is not free; left out where none is.
+        let steep = edge_views(&table, 35.0, &|v| v.translation.z > 0.25);
+        assert_eq!(steep.len(), 7);
+        for v in &steep {
+            assert!(v.robot_from_camera.translation.z > 0.25);
+            let axis = v.robot_from_camera.rotation * Vector3::z();
+            let down = -axis.z.asin().to_degrees();
+            assert!(down > 35.0 + 1e-6 && down <= 60.0 + 1e-6, "{down}");
+        }
+        assert!(edge_views(&table, 35.0, &|_| false).is_empty());
+    }
+
+    #[test]
+    fn an_edge_view_looks_again_only_after_a_pick_in_or_just_beyond_its_strip() {
+        let table = Table {
+            robot_from_table: Transform::translation(0.3, -0.2, 0.0),
+            size_m: [0.6, 0.4],
+            thickness_m: 0.02,
+            sigma_m: 0.001,
+        };
+        let views = edge_views(&table, 35.0, &|_| true);
+        let near_middle = views
+            .iter()
+            .find(|v| v.edge == Edge::Near && v.looks_at.y.abs() < 1e-9)
+            .unwrap();
+        let left = views.iter().find(|v| v.edge == Edge::Left).unwrap();
+        // In the near strip, in front of the point: yes; deep in the table: no; far along
+        // the edge: no.
+        assert!(near_middle.may_be_hidden_by(&table, &Vector3::new(0.40, 0.05, 0.0)));
+        assert!(!near_middle.may_be_hidden_by(&table, &Vector3::new(0.60, 0.0, 0.0)));
+        assert!(!near_middle.may_be_hidden_by(&table, &Vector3::new(0.35, 0.25, 0.0)));
+        // The left strip (robot +y): measured in from that edge.
+        let along_left = Vector3::new(left.looks_at.x, 0.15, 0.0);
+        assert!(left.may_be_hidden_by(&table, &along_left));
+        assert!(!left.may_be_hidden_by(&table, &Vector3::new(left.looks_at.x, -0.15, 0.0)));
+    }
+
+    #[test]
+    fn free_space_is_off_the_table_or_over_the_unknown_top() {
+        let table = Table {
+            robot_from_table: Transform::translation(0.3, -0.2, 0.0),
+            size_m: [0.6, 0.4],
+            thickness_m: 0.02,
+            sigma_m: 0.001,
+        };
+        let p = |x, y, z| Point3::new(x, y, z);
+        // In front of the near edge, low: free.
+        assert!(in_free_space(
+            &table,
+            &[p(0.2, 0.0, 0.1), p(0.25, 0.1, 0.05)]
+        ));
+        // Low over the table (or its margin): not free.
+        assert!(!in_free_space(
+            &table,
+            &[p(0.2, 0.0, 0.1), p(0.35, 0.0, 0.1)]
+        ));
+        assert!(!in_free_space(&table, &[p(0.28, 0.0, 0.1)]));
+        // High over the table: free.
+        assert!(in_free_space(&table, &[p(0.5, 0.0, UNKNOWN_TOP_M + 0.01)]));
+        // Under the table's top, even off it: not free.
+        assert!(!in_free_space(&table, &[p(0.1, 0.0, 0.01)]));
+    }
+
+    #[test]
+    fn search_views_look_at_the_table() {
+        let table = Table {
+            robot_from_table: Transform::translation(0.3, -0.2, 0.0),
+            size_m: [0.6, 0.4],
+            thickness_m: 0.02,
+            sigma_m: 0.001,
+        };
+        for v in search_views(&table, 35.0) {
+            let axis = v.rotation * Vector3::z();
+            assert!(axis.z < -0.5, "looks down");
+            assert!(v.translation.z > 0.3);
+        }
+    }
+}
