@@ -124,11 +124,13 @@ fn track(error: Vec3, v: &mut Vec3, v_max: f64, a_max: f64, dt: f64) -> Vec3 {
 }
 
 /// One braking step: reduces the speed of `v` by `decel·dt` (not below zero) and returns the
-/// displacement.
+/// displacement. A step longer than the time to stop moves only the braking distance
+/// `speed²/(2·decel)` (a starved process's long step must not carry the TCP on).
 fn brake(v: &mut Vec3, decel: f64, dt: f64) -> Vec3 {
     let speed = norm(*v);
     if speed <= decel * dt || speed < 1e-12 {
-        let step = scale(*v, dt / 2.0);
+        let to_stop = if decel > 0.0 { speed / decel } else { dt };
+        let step = scale(*v, dt.min(to_stop) / 2.0);
         *v = [0.0; 3];
         return step;
     }
@@ -255,6 +257,23 @@ mod tests {
         }
         assert!((tcp.pose.translation_m[0] - 0.05).abs() < 1e-3);
         assert!((steps as f64 * dt - 0.1).abs() < 2e-3);
+    }
+
+    #[test]
+    fn a_step_longer_than_the_stop_moves_only_the_braking_distance() {
+        // A starved emulator steps a long time at once: at time scale 200, a 0.5 s stall
+        // is 100 s of cell time. The TCP stops where braking stops it, not 50 m on.
+        for dt in [0.25, 1.0, 100.0] {
+            let mut tcp = Tcp::at_rest(pose(0.0, [0.0, 0.0, 0.0, 1.0]));
+            tcp.velocity = [1.0, 0.0, 0.0];
+            tcp.angular_velocity = [0.0, 0.0, 2.0];
+            tcp.brake(10.0, 10.0, dt);
+            assert!(tcp.is_at_standstill());
+            assert!((tcp.pose.translation_m[0] - 0.05).abs() < 1e-12, "{dt}");
+            // 2 rad/s braked at 10 rad/s²: 0.2 rad.
+            let turned = rotvec_between([0.0, 0.0, 0.0, 1.0], tcp.pose.rotation_xyzw);
+            assert!((turned[2] - 0.2).abs() < 1e-12, "{dt}: {turned:?}");
+        }
     }
 
     #[test]
