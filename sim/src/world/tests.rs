@@ -545,6 +545,22 @@ fn diag_never_seen() {
             "top".into(),
             look_at(&(c + Vector3::new(-0.05, 0.0, 0.45)), &c),
         ));
+        // The supervisor's edge views (at 35°, 300 mm from points 90 mm in from the edge).
+        let (d, wd) = (t.size_m[0], t.size_m[1]);
+        for (name, x, y, ox, oy) in [
+            ("nearR", 0.09, wd / 6.0, -1.0, 0.0),
+            ("nearC", 0.09, wd / 2.0, -1.0, 0.0),
+            ("nearL", 0.09, wd * 5.0 / 6.0, -1.0, 0.0),
+            ("right1", d * 0.25, 0.09, 0.0, -1.0),
+            ("right2", d * 0.6, 0.09, 0.0, -1.0),
+            ("left1", d * 0.25, wd - 0.09, 0.0, 1.0),
+            ("left2", d * 0.6, wd - 0.09, 0.0, 1.0),
+        ] {
+            let p = (t.robot_from_table * Point3::new(x, y, 0.06)).coords;
+            let e = 35f64.to_radians();
+            let dir = Vector3::new(ox * e.cos(), oy * e.cos(), e.sin());
+            views.push((name.into(), look_at(&(p + dir * 0.30), &p)));
+        }
         let w = World::new(&s, seed).unwrap();
         println!("== seed {seed}: {} objects", s.objects.len());
         for (i, o) in s.objects.iter().enumerate() {
