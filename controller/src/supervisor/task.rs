@@ -25,7 +25,7 @@ use super::drops::{Bin, container_walls, drop_candidates};
 use super::link::{Outcome, SupervisorLink, WaitError, Watch, request};
 use super::views::{
     EdgeView, UNKNOWN_TOP_M, edge_views, fingers_up, in_free_space, raise_view, search_views,
-    table_centre, turned_view, views_of,
+    table_centre, turned_view, views_around, views_of,
 };
 use crate::planning::frames::{Transform, shm_pose_from_transform, transform_from_shm_pose};
 use crate::planning::{
@@ -592,7 +592,9 @@ impl Task<'_> {
         let link = &mut self.link;
         // Straight there when all that moves stays over what may stand on the table unseen
         // and clear of what is known (no need to go up to the safe height and down again).
-        let route = if how == Way::Down && straight_over_unknown(moving, &now, target, obstacles) {
+        let route = if how == Way::Down
+            && straight_over_unknown(moving, &now, target, obstacles, &self.cfg.table)
+        {
             Some(vec![*target])
         } else {
             clearance::plan_route(moving, &now, target, obstacles, &spec, &mut || {
@@ -635,16 +637,19 @@ impl Task<'_> {
             let last = k + 1 == route.len();
             if let Some((mask, trip)) = watch
                 && last
-                && watched_descent(&from, p)
+                && watched_leg(&from, p)
             {
                 // Down to a standoff below what may stand on the table unseen: the last
                 // part watched by the fingertip sensors, which look down along the way.
-                let mut high = *p;
-                high.translation.z = (UNKNOWN_TOP_M + trip + DESCENT_WATCH_EXTRA_M)
-                    .min(from.translation.z)
-                    .max(p.translation.z);
-                if high.translation.z < from.translation.z - 0.005 {
-                    self.move_to(&high, search, what)?;
+                // A slide in to a side standoff along its approach: watched all the way.
+                if watched_descent(&from, p) {
+                    let mut high = *p;
+                    high.translation.z = (UNKNOWN_TOP_M + trip + DESCENT_WATCH_EXTRA_M)
+                        .min(from.translation.z)
+                        .max(p.translation.z);
+                    if high.translation.z < from.translation.z - 0.005 {
+                        self.move_to(&high, search, what)?;
+                    }
                 }
                 if !self.descend_watched(&from, p, mask, trip, what)? {
                     return Ok(false);
@@ -657,7 +662,8 @@ impl Task<'_> {
         Ok(true)
     }
 
-    /// The hand from where it is straight down to `target` watching the sensors of `mask`
+    /// The hand from where it is straight to `target` along its approach axis (down, or in
+    /// to a side standoff) watching the sensors of `mask`
     /// (trip at `trip_m`). A sensor that sees a known object is left out and the way goes
     /// on; one that sees something no known object explains stops it: that place is
     /// recorded in [`Self::felt`], the hand goes back up to `back` and `Ok(false)`.
@@ -853,6 +859,16 @@ impl Task<'_> {
                     .iter()
                     .any(|(_, c)| spot.passes_near(&(pose * Point3::from(*c)).coords))
             })
+    }
+
+    /// Does the line of sight of the unread spot at `point` meet a known object where its
+    /// mark can be?
+    fn spot_explained(&self, point: &Vector3<f64>) -> bool {
+        let objects = self.object_boxes();
+        self.spots
+            .iter()
+            .filter(|s| (s.point - point).norm() < 1e-9)
+            .any(|s| objects.iter().any(|o| s.explained_by(o)))
     }
 
     /// [`Self::known_boxes`] without the unread spots near `spot` (the object looked at:
@@ -1278,6 +1294,13 @@ impl Task<'_> {
                     outcome = Measured::Unread;
                 }
             }
+            // Still not read: from other sides (a mark on a curved surface is read only
+            // nearly head-on).
+            // Not for a mark whose line of sight meets a known object: a mark of that
+            // object, most likely, that did not read (what is known is opaque).
+            if outcome == Measured::Unread && !self.spot_explained(&point) {
+                outcome = self.look_around(&point, &seen_from)?;
+            }
             if outcome == Measured::Unread {
                 self.unreadable += 1;
                 self.unreadable_at.push(point);
@@ -1326,7 +1349,7 @@ impl Task<'_> {
         // what may be unseen; else back to the search view and in along the line of sight.
         let moving = clearance::Moving::hand(&HandModel::paper_like(), opening);
         if let Some(now) = self.hand_pose()
-            && straight_over_unknown(&moving, &now, &hand_to, &obstacles)
+            && straight_over_unknown(&moving, &now, &hand_to, &obstacles, &self.cfg.table)
         {
             self.move_to(&hand_to, true, "to the centring view")?;
             return Ok(true);
@@ -1407,6 +1430,43 @@ impl Task<'_> {
             },
             |(_, v)| (v, false),
         )
+    }
+
+    /// Looks at an unread mark at `point` (seen from `seen_from`) from up to
+    /// [`AROUND_VIEWS`] other sides ([`views_around`]) where the hand is in space known free
+    /// or over [`UNKNOWN_TOP_M`], and measures there (zoomed when still unread) until a
+    /// mark is read.
+    fn look_around(&mut self, point: &Vector3<f64>, seen_from: &Transform) -> Step<Measured> {
+        let inv = self.cfg.hand_from_camera.inverse();
+        let moving = clearance::Moving::hand(&HandModel::paper_like(), self.opening());
+        let table = &self.cfg.table;
+        let views = views_around(
+            point,
+            &seen_from.translation.vector,
+            self.cfg.centre_distance_m,
+            &|c| {
+                let hand = c * inv;
+                moving.lowest_z(&hand) >= UNKNOWN_TOP_M
+                    || in_free_space(table, &moving.corners_at(&hand))
+            },
+        );
+        let mut outcome = Measured::Unread;
+        for v in views.iter().take(AROUND_VIEWS) {
+            if !self.camera_to_except(v, point, "look around an unread mark")? {
+                continue;
+            }
+            outcome = self.measure_here(1.0)?;
+            if outcome == Measured::Unread {
+                outcome = self.measure_here(ZOOM_ON_UNREAD)?;
+            }
+            if outcome == Measured::Read {
+                return Ok(outcome);
+            }
+        }
+        Ok(match outcome {
+            Measured::Nothing => Measured::Unread,
+            o => o,
+        })
     }
 
     /// The camera straight over `point`, looking down from the centring distance (higher
@@ -2065,6 +2125,9 @@ const CONTROLLER_WORKSPACE_M: ([f64; 3], [f64; 3]) = ([-0.88, -0.88, -0.03], [0.
 /// Lowest fingertip height of a measuring view (m).
 const MIN_VIEW_HAND_Z_M: f64 = 0.10;
 
+/// Views from other sides an unread mark is looked at from, at most.
+const AROUND_VIEWS: usize = 3;
+
 /// Restarts of perception within one trial before it fails.
 const MAX_PERCEPTION_RESTARTS: u32 = 3;
 
@@ -2085,16 +2148,25 @@ const FELT_MERGE_M: f64 = 0.03;
 /// point in its 30° cone, up to d·sin 30° from its axis (20 mm at the 40 mm trip distance).
 const FELT_EXPLAIN_MARGIN_M: f64 = 0.02;
 
-/// Is the straight move `from` → `to` a way down (over 5 cm, straight) of a hand pointing
-/// down (its fingertip sensors look along it)?
-fn watched_descent(from: &Transform, to: &Transform) -> bool {
+/// Is the straight move `from` → `to` (over 5 cm, the hand not turning) along the hand's
+/// approach axis, so that its fingertip sensors, which look along that axis, watch it? A
+/// way down of a hand pointing down, or a slide in along the approach of a side grasp.
+fn watched_leg(from: &Transform, to: &Transform) -> bool {
     let d = to.translation.vector - from.translation.vector;
     let approach = to.rotation * Vector3::z();
-    d.z < -0.05
-        && d.xy().norm() < 0.005
-        && approach.z < -0.9
+    d.norm() > 0.05
+        && d.normalize().dot(&approach) > WATCHED_LEG_COS
         && from.rotation.angle_to(&to.rotation) < 1e-3
 }
+
+/// Is the straight move a way down of a hand pointing down (a [`watched_leg`] that passes
+/// the height under which something unseen may stand)?
+fn watched_descent(from: &Transform, to: &Transform) -> bool {
+    watched_leg(from, to) && (to.rotation * Vector3::z()).z < -0.9
+}
+
+/// A leg within 3° of the approach axis is watched by the sensors looking along it.
+const WATCHED_LEG_COS: f64 = 0.9986;
 
 /// Where sensor `sensor` of `hand` (jaw at `opening_m`, the hand at `robot_from_hand`) sees
 /// something at `distance_m`: on its axis (robot frame).
@@ -2205,26 +2277,30 @@ fn shortest_tour(start: &Transform, poses: &[Transform]) -> Vec<usize> {
     best.1
 }
 
-/// True when the straight move `from` → `to` keeps all that moves over [`UNKNOWN_TOP_M`]
-/// (nothing unseen can stand in its way) and clear of the known boxes by [`CLEARANCE_M`].
+/// True when the straight move `from` → `to` keeps all that moves in space known free —
+/// over [`UNKNOWN_TOP_M`] where over the table (nothing unseen can stand in its way), and
+/// over the table's top beside it ([`in_free_space`]: objects stand only on the table) —
+/// and clear of the known boxes by [`CLEARANCE_M`].
 fn straight_over_unknown(
     moving: &clearance::Moving,
     from: &Transform,
     to: &Transform,
     obstacles: &[clearance::KnownBox],
+    table: &Table,
 ) -> bool {
     let length = (to.translation.vector - from.translation.vector).norm()
         + 0.1 * from.rotation.angle_to(&to.rotation);
     let steps = ((length / ROUTE_STEP_M).ceil() as usize).clamp(1, 2000);
-    (0..=steps)
-        .all(|k| moving.lowest_z(&from.lerp_slerp(to, k as f64 / steps as f64)) >= UNKNOWN_TOP_M)
-        && clearance::path_clear_moving(
-            moving,
-            from,
-            to,
-            obstacles,
-            &clearance::Margins::uniform(CLEARANCE_M, ROUTE_STEP_M),
-        )
+    (0..=steps).all(|k| {
+        let at = from.lerp_slerp(to, k as f64 / steps as f64);
+        moving.lowest_z(&at) >= UNKNOWN_TOP_M || in_free_space(table, &moving.corners_at(&at))
+    }) && clearance::path_clear_moving(
+        moving,
+        from,
+        to,
+        obstacles,
+        &clearance::Margins::uniform(CLEARANCE_M, ROUTE_STEP_M),
+    )
 }
 
 /// A mark seen but not read: somewhere along its line of sight.
@@ -2505,6 +2581,13 @@ mod tests {
         assert!(!watched_descent(&at(0.4, 0.38, down), &at(0.5, 0.13, down)));
         assert!(!watched_descent(&at(0.5, 0.16, down), &at(0.5, 0.13, down)));
         assert!(!watched_descent(&at(0.5, 0.38, side), &at(0.5, 0.13, side)));
+        // A side grasp's slide in along its approach axis (+x here) is watched; across
+        // it, or backwards, not.
+        assert!(watched_leg(&at(0.4, 0.13, side), &at(0.5, 0.13, side)));
+        assert!(!watched_descent(&at(0.4, 0.13, side), &at(0.5, 0.13, side)));
+        assert!(!watched_leg(&at(0.5, 0.13, side), &at(0.4, 0.13, side)));
+        assert!(!watched_leg(&at(0.5, 0.38, side), &at(0.5, 0.13, side)));
+        assert!(watched_leg(&at(0.5, 0.38, down), &at(0.5, 0.13, down)));
     }
 
     #[test]
@@ -2615,9 +2698,32 @@ mod tests {
         // Hand origin heights whose lowest point is 30 mm over, and 30 mm under, the limit.
         let drop = 0.5 - moving.lowest_z(&hand_at(0.0, 0.5));
         let (high, low) = (UNKNOWN_TOP_M + drop + 0.03, UNKNOWN_TOP_M + drop - 0.03);
+        // The table under the whole way, from x = 0.2 to 0.8.
+        let table = Table {
+            robot_from_table: Transform::translation(0.2, -0.3, 0.0),
+            size_m: [0.6, 0.6],
+            thickness_m: 0.02,
+            sigma_m: 0.001,
+        };
         let (a, b) = (hand_at(0.3, high), hand_at(0.7, high));
-        assert!(straight_over_unknown(&moving, &a, &b, &[]));
-        assert!(!straight_over_unknown(&moving, &a, &hand_at(0.7, low), &[]));
+        assert!(straight_over_unknown(&moving, &a, &b, &[], &table));
+        assert!(!straight_over_unknown(
+            &moving,
+            &a,
+            &hand_at(0.7, low),
+            &[],
+            &table
+        ));
+        // Low beside the table (in front of its near edge): free; low into it: not.
+        let (c, d) = (hand_at(-0.05, low), hand_at(0.0, 0.12));
+        assert!(straight_over_unknown(&moving, &c, &d, &[], &table));
+        assert!(!straight_over_unknown(
+            &moving,
+            &c,
+            &hand_at(0.3, low),
+            &[],
+            &table
+        ));
         // A known box that reaches up into the way (over the fingertips, to the palm).
         let top = high + 0.10;
         let tall = clearance::KnownBox {
@@ -2627,7 +2733,7 @@ mod tests {
                 half_extents_m: Vector3::new(0.06, 0.06, top / 2.0),
             },
         };
-        assert!(!straight_over_unknown(&moving, &a, &b, &[tall]));
+        assert!(!straight_over_unknown(&moving, &a, &b, &[tall], &table));
     }
 
     #[test]

@@ -134,6 +134,37 @@ pub fn fingers_up(robot_from_camera: &Transform) -> Transform {
         * UnitQuaternion::from_axis_angle(&Vector3::z_axis(), std::f64::consts::FRAC_PI_2)
 }
 
+/// Views of a mark seen but not read, from other sides than the one it was seen from
+/// (`seen_from_eye`): the camera `distance_m` from `point`, [`AROUND_ELEVATION_DEG`] down,
+/// turned 45°, 90° and 135° either way about it (nearest turns first), each steeper in 5°
+/// steps (at most 25°) until `free` of the camera pose holds, left out when it never does.
+/// A mark on a curved surface, seen obliquely, is read only nearly head-on, and its
+/// facing is not known until it is read.
+pub fn views_around(
+    point: &Vector3<f64>,
+    seen_from_eye: &Vector3<f64>,
+    distance_m: f64,
+    free: &dyn Fn(&Transform) -> bool,
+) -> Vec<Transform> {
+    let back = seen_from_eye - point;
+    let a0 = back.y.atan2(back.x);
+    [45.0f64, -45.0, 90.0, -90.0, 135.0, -135.0]
+        .iter()
+        .filter_map(|turn| {
+            let a = a0 + turn.to_radians();
+            (0..=5).find_map(|k| {
+                let e = (AROUND_ELEVATION_DEG + 5.0 * f64::from(k)).to_radians();
+                let dir = Vector3::new(a.cos() * e.cos(), a.sin() * e.cos(), e.sin());
+                let v = fingers_up(&look_at(&(point + dir * distance_m), point));
+                free(&v).then_some(v)
+            })
+        })
+        .collect()
+}
+
+/// Elevation of the views around an unread mark (degrees down).
+const AROUND_ELEVATION_DEG: f64 = 30.0;
+
 /// How far into the table from its edge the edge views look (m): the strip the search
 /// views, raised over the table, see only steeply from above.
 const EDGE_STRIP_M: f64 = 0.09;
@@ -347,6 +378,35 @@ mod tests {
             assert!(down > 35.0 + 1e-6 && down <= 60.0 + 1e-6, "{down}");
         }
         assert!(edge_views(&table, 35.0, &|_| false).is_empty());
+    }
+
+    #[test]
+    fn views_around_an_unread_mark_look_at_it_from_the_other_sides_nearest_first() {
+        let point = Vector3::new(0.5, 0.0, 0.08);
+        let eye = Vector3::new(0.2, 0.0, 0.3);
+        let views = views_around(&point, &eye, 0.3, &|_| true);
+        assert_eq!(views.len(), 6);
+        let azimuth = |v: &Transform| {
+            let b = v.translation.vector - point;
+            b.y.atan2(b.x).to_degrees()
+        };
+        // Seen from azimuth 180°: first 135° and -135°, then ±90°, then ±45°.
+        let got: Vec<f64> = views.iter().map(azimuth).collect();
+        for (g, want) in got.iter().zip([-135.0, 135.0, -90.0, 90.0, -45.0, 45.0]) {
+            assert!((g - want).abs() < 1e-6, "{got:?}");
+        }
+        for v in &views {
+            let axis = v.rotation * Vector3::z();
+            let to = point - v.translation.vector;
+            assert!((to.norm() - 0.3).abs() < 1e-9);
+            assert!((to.normalize() - axis).norm() < 1e-9);
+            assert!((axis.z.asin().to_degrees() + AROUND_ELEVATION_DEG).abs() < 1e-6);
+        }
+        // Steeper where the hand is not free; left out where it never is.
+        let high = views_around(&point, &eye, 0.3, &|v| v.translation.z > 0.28);
+        assert_eq!(high.len(), 6);
+        assert!(high.iter().all(|v| v.translation.z > 0.28));
+        assert!(views_around(&point, &eye, 0.3, &|_| false).is_empty());
     }
 
     #[test]
