@@ -86,30 +86,25 @@ impl Moving {
     }
 
     /// The corners of every box at `robot_from_hand` (robot frame, m).
+    fn corners_iter(&self, robot_from_hand: &Transform) -> impl Iterator<Item = Point3<f64>> {
+        self.boxes.iter().flat_map(move |(_, p, h)| {
+            let shape = BoxShape {
+                center_m: Vector3::zeros(),
+                half_extents_m: *h,
+            };
+            corners(&shape).map(move |c| robot_from_hand * p * Point3::from(c))
+        })
+    }
+
+    /// The corners of every box at `robot_from_hand` (robot frame, m).
     pub fn corners_at(&self, robot_from_hand: &Transform) -> Vec<Point3<f64>> {
-        self.boxes
-            .iter()
-            .flat_map(|(_, p, h)| {
-                let shape = BoxShape {
-                    center_m: Vector3::zeros(),
-                    half_extents_m: *h,
-                };
-                corners(&shape).map(|c| robot_from_hand * p * Point3::from(c))
-            })
-            .collect()
+        self.corners_iter(robot_from_hand).collect()
     }
 
     /// Lowest point of every box at `robot_from_hand` (robot z, m).
     pub fn lowest_z(&self, robot_from_hand: &Transform) -> f64 {
-        self.boxes
-            .iter()
-            .flat_map(|(_, p, h)| {
-                let shape = BoxShape {
-                    center_m: Vector3::zeros(),
-                    half_extents_m: *h,
-                };
-                corners(&shape).map(|c| (robot_from_hand * p * Point3::from(c)).z)
-            })
+        self.corners_iter(robot_from_hand)
+            .map(|c| c.z)
             .fold(f64::INFINITY, f64::min)
     }
 }

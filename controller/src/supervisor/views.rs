@@ -268,6 +268,16 @@ pub fn edge_views(
 mod tests {
     use super::*;
 
+    /// A 600 x 400 mm table, its near edge 300 mm in front of the robot, centred on y = 0.
+    fn test_table() -> Table {
+        Table {
+            robot_from_table: Transform::translation(0.3, -0.2, 0.0),
+            size_m: [0.6, 0.4],
+            thickness_m: 0.02,
+            sigma_m: 0.001,
+        }
+    }
+
     #[test]
     fn a_low_search_view_is_turned_up_until_the_hand_is_high_enough() {
         let centre = Vector3::new(0.6, 0.0, 0.06);
@@ -332,12 +342,7 @@ mod tests {
 
     #[test]
     fn edge_views_look_at_the_strips_along_the_near_and_side_edges_from_outside() {
-        let table = Table {
-            robot_from_table: Transform::translation(0.3, -0.2, 0.0),
-            size_m: [0.6, 0.4],
-            thickness_m: 0.02,
-            sigma_m: 0.001,
-        };
+        let table = test_table();
         let views = edge_views(&table, 35.0, &|_| true);
         let count = |e: Edge| views.iter().filter(|v| v.edge == e).count();
         assert_eq!(
@@ -411,12 +416,7 @@ mod tests {
 
     #[test]
     fn an_edge_view_looks_again_only_after_a_pick_in_or_just_beyond_its_strip() {
-        let table = Table {
-            robot_from_table: Transform::translation(0.3, -0.2, 0.0),
-            size_m: [0.6, 0.4],
-            thickness_m: 0.02,
-            sigma_m: 0.001,
-        };
+        let table = test_table();
         let views = edge_views(&table, 35.0, &|_| true);
         let near_middle = views
             .iter()
@@ -436,12 +436,7 @@ mod tests {
 
     #[test]
     fn free_space_is_off_the_table_or_over_the_unknown_top() {
-        let table = Table {
-            robot_from_table: Transform::translation(0.3, -0.2, 0.0),
-            size_m: [0.6, 0.4],
-            thickness_m: 0.02,
-            sigma_m: 0.001,
-        };
+        let table = test_table();
         let p = |x, y, z| Point3::new(x, y, z);
         // In front of the near edge, low: free.
         assert!(in_free_space(
@@ -462,12 +457,7 @@ mod tests {
 
     #[test]
     fn search_views_look_at_the_table() {
-        let table = Table {
-            robot_from_table: Transform::translation(0.3, -0.2, 0.0),
-            size_m: [0.6, 0.4],
-            thickness_m: 0.02,
-            sigma_m: 0.001,
-        };
+        let table = test_table();
         for v in search_views(&table, 35.0) {
             let axis = v.rotation * Vector3::z();
             assert!(axis.z < -0.5, "looks down");
