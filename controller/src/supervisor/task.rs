@@ -589,12 +589,11 @@ impl Task<'_> {
             );
             return Ok(false);
         }
-        let cfg = self.cfg;
         let link = &mut self.link;
         // Straight there when all that moves stays over what may stand on the table unseen
         // and clear of what is known (no need to go up to the safe height and down again).
         let route = if how == Way::Down
-            && straight_over_unknown(moving, &now, target, obstacles, &|c| known_free(cfg, c))
+            && straight_over_unknown(moving, &now, target, obstacles, &self.cfg.table)
         {
             Some(vec![*target])
         } else {
@@ -1115,9 +1114,8 @@ impl Task<'_> {
             let table = &self.cfg.table;
             let inv = self.cfg.hand_from_camera.inverse();
             let moving = clearance::Moving::hand(&HandModel::paper_like(), self.opening());
-            let cfg = self.cfg;
             for e in edge_views(table, elevation_deg, &|c| {
-                known_free(cfg, &moving.corners_at(&(c * inv)))
+                in_free_space(table, &moving.corners_at(&(c * inv)))
             }) {
                 if !self
                     .edges_seen
@@ -1350,9 +1348,8 @@ impl Task<'_> {
         // From where the hand is straight to the centring view when the whole way is over
         // what may be unseen; else back to the search view and in along the line of sight.
         let moving = clearance::Moving::hand(&HandModel::paper_like(), opening);
-        let cfg = self.cfg;
         if let Some(now) = self.hand_pose()
-            && straight_over_unknown(&moving, &now, &hand_to, &obstacles, &|c| known_free(cfg, c))
+            && straight_over_unknown(&moving, &now, &hand_to, &obstacles, &self.cfg.table)
         {
             self.move_to(&hand_to, true, "to the centring view")?;
             return Ok(true);
@@ -1442,7 +1439,7 @@ impl Task<'_> {
     fn look_around(&mut self, point: &Vector3<f64>, seen_from: &Transform) -> Step<Measured> {
         let inv = self.cfg.hand_from_camera.inverse();
         let moving = clearance::Moving::hand(&HandModel::paper_like(), self.opening());
-        let cfg = self.cfg;
+        let table = &self.cfg.table;
         let views = views_around(
             point,
             &seen_from.translation.vector,
@@ -1450,7 +1447,7 @@ impl Task<'_> {
             &|c| {
                 let hand = c * inv;
                 moving.lowest_z(&hand) >= UNKNOWN_TOP_M
-                    || known_free(cfg, &moving.corners_at(&hand))
+                    || in_free_space(table, &moving.corners_at(&hand))
             },
         );
         let mut outcome = Measured::Unread;
@@ -1523,7 +1520,13 @@ impl Task<'_> {
     /// Is `p` in the space over one of the containers (with a margin), up to where what
     /// stands in it could reach?
     fn in_container(&self, p: &Vector3<f64>) -> bool {
-        over_container(self.cfg, p)
+        let half = self.cfg.container_half_m + 0.03;
+        self.cfg.containers.values().any(|c| {
+            (p.x - c.x).abs() < half
+                && (p.y - c.y).abs() < half
+                && p.z > c.z - self.cfg.container_depth_m - 0.02
+                && p.z < c.z + 0.25
+        })
     }
 
     fn absorb_perception(&mut self) {
@@ -2274,58 +2277,23 @@ fn shortest_tour(start: &Transform, poses: &[Transform]) -> Vec<usize> {
     best.1
 }
 
-/// Is `p` in the space over one of the containers (with a margin), up to where what stands
-/// in it could reach?
-fn over_container(cfg: &TaskConfig, p: &Vector3<f64>) -> bool {
-    over_any_rim(
-        &cfg.containers,
-        cfg.container_half_m,
-        cfg.container_depth_m,
-        p,
-    )
-}
-
-/// [`over_container`] for containers with rim centres `rims`, of inner half width
-/// `half_m` and depth `depth_m`: within 30 mm of the walls, from 20 mm under the floor to
-/// 250 mm over the rim.
-fn over_any_rim(
-    rims: &BTreeMap<String, Vector3<f64>>,
-    half_m: f64,
-    depth_m: f64,
-    p: &Vector3<f64>,
-) -> bool {
-    let half = half_m + 0.03;
-    rims.values().any(|c| {
-        (p.x - c.x).abs() < half
-            && (p.y - c.y).abs() < half
-            && p.z > c.z - depth_m - 0.02
-            && p.z < c.z + 0.25
-    })
-}
-
-/// Are `points` (the hand's corners) in space known free of anything unseen: beside the
-/// table over its top ([`in_free_space`]), and not over a container (what was dropped
-/// there may lie otherwise than where it was put: a bottle rolls)?
-fn known_free(cfg: &TaskConfig, points: &[Point3<f64>]) -> bool {
-    in_free_space(&cfg.table, points) && !points.iter().any(|p| over_container(cfg, &p.coords))
-}
-
-/// True when the straight move `from` → `to` keeps all that moves over [`UNKNOWN_TOP_M`]
-/// (nothing unseen can stand in its way) or else in space `free` of its corners (beside
-/// the table: [`known_free`]), and clear of the known boxes by [`CLEARANCE_M`].
+/// True when the straight move `from` → `to` keeps all that moves in space known free —
+/// over [`UNKNOWN_TOP_M`] where over the table (nothing unseen can stand in its way), and
+/// over the table's top beside it ([`in_free_space`]: objects stand only on the table) —
+/// and clear of the known boxes by [`CLEARANCE_M`].
 fn straight_over_unknown(
     moving: &clearance::Moving,
     from: &Transform,
     to: &Transform,
     obstacles: &[clearance::KnownBox],
-    free: &dyn Fn(&[Point3<f64>]) -> bool,
+    table: &Table,
 ) -> bool {
     let length = (to.translation.vector - from.translation.vector).norm()
         + 0.1 * from.rotation.angle_to(&to.rotation);
     let steps = ((length / ROUTE_STEP_M).ceil() as usize).clamp(1, 2000);
     (0..=steps).all(|k| {
         let at = from.lerp_slerp(to, k as f64 / steps as f64);
-        moving.lowest_z(&at) >= UNKNOWN_TOP_M || free(&moving.corners_at(&at))
+        moving.lowest_z(&at) >= UNKNOWN_TOP_M || in_free_space(table, &moving.corners_at(&at))
     }) && clearance::path_clear_moving(
         moving,
         from,
@@ -2738,24 +2706,23 @@ mod tests {
             sigma_m: 0.001,
         };
         let (a, b) = (hand_at(0.3, high), hand_at(0.7, high));
-        let free = |c: &[Point3<f64>]| in_free_space(&table, c);
-        assert!(straight_over_unknown(&moving, &a, &b, &[], &free));
+        assert!(straight_over_unknown(&moving, &a, &b, &[], &table));
         assert!(!straight_over_unknown(
             &moving,
             &a,
             &hand_at(0.7, low),
             &[],
-            &free
+            &table
         ));
         // Low beside the table (in front of its near edge): free; low into it: not.
         let (c, d) = (hand_at(-0.05, low), hand_at(0.0, 0.12));
-        assert!(straight_over_unknown(&moving, &c, &d, &[], &free));
+        assert!(straight_over_unknown(&moving, &c, &d, &[], &table));
         assert!(!straight_over_unknown(
             &moving,
             &c,
             &hand_at(0.3, low),
             &[],
-            &free
+            &table
         ));
         // A known box that reaches up into the way (over the fingertips, to the palm).
         let top = high + 0.10;
@@ -2766,21 +2733,7 @@ mod tests {
                 half_extents_m: Vector3::new(0.06, 0.06, top / 2.0),
             },
         };
-        assert!(!straight_over_unknown(&moving, &a, &b, &[tall], &free));
-    }
-
-    #[test]
-    fn the_space_over_a_container_is_not_known_free() {
-        let rims = BTreeMap::from([("bin".to_string(), Vector3::new(0.0, 0.5, 0.1))]);
-        let over = |x: f64, y: f64, z: f64| over_any_rim(&rims, 0.1, 0.08, &Vector3::new(x, y, z));
-        // Inside, over the rim, and within 30 mm of the walls: yes.
-        assert!(over(0.0, 0.5, 0.05));
-        assert!(over(0.05, 0.55, 0.3));
-        assert!(over(0.12, 0.5, 0.2));
-        // Beside it, under its floor, or high over it: no.
-        assert!(!over(0.14, 0.5, 0.2));
-        assert!(!over(0.0, 0.5, 0.0));
-        assert!(!over(0.0, 0.5, 0.36));
+        assert!(!straight_over_unknown(&moving, &a, &b, &[tall], &table));
     }
 
     #[test]
