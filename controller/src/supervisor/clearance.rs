@@ -86,7 +86,7 @@ impl Moving {
     }
 
     /// The corners of every box at `robot_from_hand` (robot frame, m).
-    fn corners_iter(&self, robot_from_hand: &Transform) -> impl Iterator<Item = Point3<f64>> {
+    pub fn corners_at(&self, robot_from_hand: &Transform) -> impl Iterator<Item = Point3<f64>> {
         self.boxes.iter().flat_map(move |(_, p, h)| {
             let shape = BoxShape {
                 center_m: Vector3::zeros(),
@@ -96,14 +96,9 @@ impl Moving {
         })
     }
 
-    /// The corners of every box at `robot_from_hand` (robot frame, m).
-    pub fn corners_at(&self, robot_from_hand: &Transform) -> Vec<Point3<f64>> {
-        self.corners_iter(robot_from_hand).collect()
-    }
-
     /// Lowest point of every box at `robot_from_hand` (robot z, m).
     pub fn lowest_z(&self, robot_from_hand: &Transform) -> f64 {
-        self.corners_iter(robot_from_hand)
+        self.corners_at(robot_from_hand)
             .map(|c| c.z)
             .fold(f64::INFINITY, f64::min)
     }

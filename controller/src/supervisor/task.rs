@@ -1115,7 +1115,7 @@ impl Task<'_> {
             let inv = self.cfg.hand_from_camera.inverse();
             let moving = clearance::Moving::hand(&HandModel::paper_like(), self.opening());
             for e in edge_views(table, elevation_deg, &|c| {
-                in_free_space(table, &moving.corners_at(&(c * inv)))
+                in_free_space(table, moving.corners_at(&(c * inv)))
             }) {
                 if !self
                     .edges_seen
@@ -1447,7 +1447,7 @@ impl Task<'_> {
             &|c| {
                 let hand = c * inv;
                 moving.lowest_z(&hand) >= UNKNOWN_TOP_M
-                    || in_free_space(table, &moving.corners_at(&hand))
+                    || in_free_space(table, moving.corners_at(&hand))
             },
         );
         let mut outcome = Measured::Unread;
@@ -2293,7 +2293,7 @@ fn straight_over_unknown(
     let steps = ((length / ROUTE_STEP_M).ceil() as usize).clamp(1, 2000);
     (0..=steps).all(|k| {
         let at = from.lerp_slerp(to, k as f64 / steps as f64);
-        moving.lowest_z(&at) >= UNKNOWN_TOP_M || in_free_space(table, &moving.corners_at(&at))
+        moving.lowest_z(&at) >= UNKNOWN_TOP_M || in_free_space(table, moving.corners_at(&at))
     }) && clearance::path_clear_moving(
         moving,
         from,

@@ -62,9 +62,9 @@ const TABLE_MARGIN_M: f64 = 0.03;
 /// Are `points` (the hand's corners) in space known free before anything is known: over
 /// the table's top by [`TABLE_MARGIN_M`] at least, and over [`UNKNOWN_TOP_M`] where over
 /// the table's footprint (grown by [`TABLE_MARGIN_M`]; objects stand only on the table)?
-pub fn in_free_space(table: &Table, points: &[Point3<f64>]) -> bool {
-    points.iter().all(|p| {
-        let l = table.robot_from_table.inverse_transform_point(p);
+pub fn in_free_space(table: &Table, points: impl IntoIterator<Item = Point3<f64>>) -> bool {
+    points.into_iter().all(|p| {
+        let l = table.robot_from_table.inverse_transform_point(&p);
         let over = l.x > -TABLE_MARGIN_M
             && l.x < table.size_m[0] + TABLE_MARGIN_M
             && l.y > -TABLE_MARGIN_M
@@ -152,14 +152,36 @@ pub fn views_around(
         .iter()
         .filter_map(|turn| {
             let a = a0 + turn.to_radians();
-            (0..=5).find_map(|k| {
-                let e = (AROUND_ELEVATION_DEG + 5.0 * f64::from(k)).to_radians();
-                let dir = Vector3::new(a.cos() * e.cos(), a.sin() * e.cos(), e.sin());
-                let v = fingers_up(&look_at(&(point + dir * distance_m), point));
-                free(&v).then_some(v)
-            })
+            let out = Vector3::new(a.cos(), a.sin(), 0.0);
+            first_free_view(
+                point,
+                &out,
+                AROUND_ELEVATION_DEG,
+                distance_m,
+                fingers_up,
+                free,
+            )
         })
         .collect()
+}
+
+/// The camera `distance_m` from `point` looking at it from the horizontal unit direction
+/// `out`, `elevation_deg` down or up to 25° steeper in 5° steps: the first of those poses
+/// (turned by `orient`) that `free` accepts.
+fn first_free_view(
+    point: &Vector3<f64>,
+    out: &Vector3<f64>,
+    elevation_deg: f64,
+    distance_m: f64,
+    orient: fn(&Transform) -> Transform,
+    free: &dyn Fn(&Transform) -> bool,
+) -> Option<Transform> {
+    (0..=5).find_map(|k| {
+        let e = (elevation_deg + 5.0 * f64::from(k)).to_radians();
+        let dir = out * e.cos() + Vector3::z() * e.sin();
+        let v = orient(&look_at(&(point + dir * distance_m), point));
+        free(&v).then_some(v)
+    })
 }
 
 /// Elevation of the views around an unread mark (degrees down).
@@ -250,15 +272,12 @@ pub fn edge_views(
         .filter_map(|&(edge, [x, y], [ox, oy])| {
             let c = (table.robot_from_table * Point3::new(x, y, EDGE_VIEW_HEIGHT_M)).coords;
             let out = (table.robot_from_table.rotation * Vector3::new(ox, oy, 0.0)).normalize();
-            (0..=5).find_map(|k| {
-                let e = (elevation_deg + 5.0 * f64::from(k)).to_radians();
-                let dir = out * e.cos() + Vector3::z() * e.sin();
-                let v = look_at(&(c + dir * EDGE_VIEW_DISTANCE_M), &c);
-                free(&v).then_some(EdgeView {
+            first_free_view(&c, &out, elevation_deg, EDGE_VIEW_DISTANCE_M, |v| *v, free).map(|v| {
+                EdgeView {
                     edge,
                     looks_at: c,
                     robot_from_camera: v,
-                })
+                }
             })
         })
         .collect()
@@ -441,18 +460,18 @@ mod tests {
         // In front of the near edge, low: free.
         assert!(in_free_space(
             &table,
-            &[p(0.2, 0.0, 0.1), p(0.25, 0.1, 0.05)]
+            [p(0.2, 0.0, 0.1), p(0.25, 0.1, 0.05)]
         ));
         // Low over the table (or its margin): not free.
         assert!(!in_free_space(
             &table,
-            &[p(0.2, 0.0, 0.1), p(0.35, 0.0, 0.1)]
+            [p(0.2, 0.0, 0.1), p(0.35, 0.0, 0.1)]
         ));
-        assert!(!in_free_space(&table, &[p(0.28, 0.0, 0.1)]));
+        assert!(!in_free_space(&table, [p(0.28, 0.0, 0.1)]));
         // High over the table: free.
-        assert!(in_free_space(&table, &[p(0.5, 0.0, UNKNOWN_TOP_M + 0.01)]));
+        assert!(in_free_space(&table, [p(0.5, 0.0, UNKNOWN_TOP_M + 0.01)]));
         // Under the table's top, even off it: not free.
-        assert!(!in_free_space(&table, &[p(0.1, 0.0, 0.01)]));
+        assert!(!in_free_space(&table, [p(0.1, 0.0, 0.01)]));
     }
 
     #[test]
