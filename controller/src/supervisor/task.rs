@@ -203,6 +203,7 @@ pub fn run_trial(
         standoff_watch: None,
         looked: Vec::new(),
         edges_seen: Vec::new(),
+        edges_in_last_search: 0,
         replan: false,
     };
     let result = task.run();
@@ -279,6 +280,8 @@ struct Task<'a> {
     looked: Vec<Vector3<f64>>,
     /// The edge views taken that nothing picked since could have hidden a mark from.
     edges_seen: Vec<EdgeView>,
+    /// How many edge views the last search looked from.
+    edges_in_last_search: usize,
     /// A look found an object not known: the plan is to be made again.
     replan: bool,
 }
@@ -317,9 +320,10 @@ impl Task<'_> {
             // standoff is not watched by the sensors: what stands there must be known.
             self.search(SEARCH_ELEVATION_DEG)?;
             self.absorb_perception();
-            if self.estimates.is_empty() {
+            if self.estimates.is_empty() && self.edges_in_last_search == 0 {
                 // Nothing found: look once more, lower (an object may lie flat and low, or
-                // its mark face sideways), before calling the table empty.
+                // its mark face sideways), before calling the table empty — unless the search
+                // just looked from the low views beside the table, which see those better.
                 self.search(LOW_SEARCH_ELEVATION_DEG)?;
                 self.absorb_perception();
             }
@@ -343,9 +347,25 @@ impl Task<'_> {
                 crate::planning::plan(&scene).map_err(|e| Failure(format!("planning: {e}")))?;
             self.rec.time.planning_s += t.elapsed().as_secs_f64();
             if plan.pick_sequence.is_empty() {
-                let names: Vec<_> = plan.objects.iter().map(|o| o.name.clone()).collect();
+                // Why, per object: the refusal of its first candidate (the others are in the
+                // plan's explanation; one line each keeps the trial table readable).
+                let why: Vec<String> = plan
+                    .objects
+                    .iter()
+                    .map(|o| match o.refused.first() {
+                        Some(r) => format!(
+                            "{} ({}: {})",
+                            o.name,
+                            r.candidate_name,
+                            crate::planning::explain::describe_refusal(&r.reason)
+                        ),
+                        None => o.name.clone(),
+                    })
+                    .collect();
+                tracing::debug!("{}", crate::planning::explain::explain(&plan));
                 return Err(Failure(format!(
-                    "no collision-free grasp candidate for any of {names:?}"
+                    "no collision-free grasp candidate for any of: {}",
+                    why.join("; ")
                 )));
             }
             // The planner's order first; an object none of whose candidates can be completed
@@ -1109,19 +1129,23 @@ impl Task<'_> {
             // The views from the table's centre look steeply down at the strips along its
             // edges (raised over the unknown top there): a mark there facing out of the
             // table is too oblique. Low views from the free space beside the edges look at
-            // them, once, and again where something was picked since (it may have hidden a
-            // mark there).
+            // them: all of them at the first search, and again, where something was picked
+            // since (it may have hidden a mark there), once nothing known is left to pick —
+            // looking again after every pick would double the views of a round for marks
+            // that can as well be found last.
+            let edges_due = self.edges_seen.is_empty() || self.estimates.is_empty();
             let table = &self.cfg.table;
             let inv = self.cfg.hand_from_camera.inverse();
             let moving = clearance::Moving::hand(&HandModel::paper_like(), self.opening());
-            for e in edge_views(table, elevation_deg, &|c| {
-                in_free_space(table, moving.corners_at(&(c * inv)))
+            // Beside the table stand the containers: a low view there must keep the hand off
+            // them too, or its move is refused and the view lost.
+            let containers = self.container_boxes();
+            for e in edge_views(table, &|c| {
+                let hand = c * inv;
+                in_free_space(table, moving.corners_at(&hand))
+                    && clearance::pose_clear(&moving, &hand, &containers, CLEARANCE_M)
             }) {
-                if !self
-                    .edges_seen
-                    .iter()
-                    .any(|p| (p.looks_at - e.looks_at).norm() < 1e-6)
-                {
+                if edges_due && !self.edges_seen.iter().any(|p| p.same_as(&e)) {
                     views.push(e.robot_from_camera);
                     edges_looked.push(e);
                 }
@@ -1310,6 +1334,7 @@ impl Task<'_> {
             // Perception restarted mid-search: search again with a fresh fusion.
             return self.search(elevation_deg);
         }
+        self.edges_in_last_search = edges_looked.len();
         self.edges_seen.extend(edges_looked);
         Ok(())
     }
@@ -1576,14 +1601,21 @@ impl Task<'_> {
                 center_m: (min + max) / 2.0,
                 half_extents_m: (max - min) / 2.0,
             };
-            let candidates = d
-                .grasps
+            // Every candidate at the roomy opening first; then, for the tight spots where a
+            // finger would meet a neighbour, each again at the narrow one (the planner keeps
+            // the user's order within a coverage class, so a narrow one is taken only where
+            // it is better covered or the roomy ones are refused).
+            let candidates = [(JAW_ROOM_M, ""), (JAW_ROOM_NARROW_M, " narrow")]
                 .iter()
-                .enumerate()
-                .map(|(k, g)| GraspCandidate {
-                    name: format!("grasp {k}"),
-                    object_from_hand: *g,
-                    jaw_opening_m: jaw_opening(&shape, g, hand.max_opening_m),
+                .flat_map(|&(room, tag)| {
+                    d.grasps
+                        .iter()
+                        .enumerate()
+                        .map(move |(k, g)| GraspCandidate {
+                            name: format!("grasp {k}{tag}"),
+                            object_from_hand: *g,
+                            jaw_opening_m: jaw_opening(&shape, g, room, hand.max_opening_m),
+                        })
                 })
                 .collect();
             objects.push(KnownObject {
@@ -1991,10 +2023,10 @@ impl Task<'_> {
             // Held: no longer an obstacle, but part of what moves.
             let estimate = self.estimates.remove(name);
             if let Some(e) = &estimate {
-                // What stood here may have hidden a mark from the edge views near it.
+                // What stood here may have hidden a mark from the edge views whose field it
+                // was in.
                 let at = vec3(&e.robot_from_object);
-                let table = &self.cfg.table;
-                self.edges_seen.retain(|v| !v.may_be_hidden_by(table, &at));
+                self.edges_seen.retain(|v| !v.may_be_hidden_by(&at));
             }
             let held =
                 clearance::Moving::hand(&hand, self.opening()).carrying(&hand_from_object, &shape);
@@ -2499,13 +2531,22 @@ fn collect_targets(
 
 /// The jaw opening for a candidate: the box's width across the jaw plus 30 mm, at most the
 /// hand's.
-fn jaw_opening(shape: &BoxShape, object_from_hand: &Transform, max_m: f64) -> f64 {
+/// Jaw opening beyond the object's width for a grasp (m): 15 mm each side, room for the
+/// fingers to pass the object's edges however it was estimated.
+const JAW_ROOM_M: f64 = 0.030;
+/// The narrow opening beyond the object's width (m), for a grasp between close neighbours:
+/// 10 mm each side, still many times the worst position error of the demo runs (≈ 1 mm).
+const JAW_ROOM_NARROW_M: f64 = 0.020;
+
+/// The jaw opening for grasping `shape` at `object_from_hand`: its width across the jaw and
+/// `room_m`, at most `max_m`.
+fn jaw_opening(shape: &BoxShape, object_from_hand: &Transform, room_m: f64, max_m: f64) -> f64 {
     let jaw = object_from_hand.rotation * Vector3::y();
     let width = 2.0
         * (0..3)
             .map(|k| jaw[k].abs() * shape.half_extents_m[k])
             .sum::<f64>();
-    (width + 0.030).min(max_m)
+    (width + room_m).min(max_m)
 }
 
 fn symmetric(c: &Matrix6<f64>) -> Matrix6<f64> {
@@ -2524,13 +2565,13 @@ mod tests {
             half_extents_m: Vector3::new(0.03, 0.02, 0.1),
         };
         let straight = Transform::identity();
-        assert!((jaw_opening(&shape, &straight, 0.1) - 0.07).abs() < 1e-9);
+        assert!((jaw_opening(&shape, &straight, JAW_ROOM_M, 0.1) - 0.07).abs() < 1e-9);
         let turned = Transform::from_parts(
             Translation3::identity(),
             UnitQuaternion::from_euler_angles(0.0, 0.0, std::f64::consts::FRAC_PI_2),
         );
-        assert!((jaw_opening(&shape, &turned, 0.1) - 0.09).abs() < 1e-9);
-        assert!((jaw_opening(&shape, &turned, 0.08) - 0.08).abs() < 1e-9);
+        assert!((jaw_opening(&shape, &turned, JAW_ROOM_M, 0.1) - 0.09).abs() < 1e-9);
+        assert!((jaw_opening(&shape, &turned, JAW_ROOM_M, 0.08) - 0.08).abs() < 1e-9);
     }
 
     #[test]

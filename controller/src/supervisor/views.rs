@@ -158,7 +158,7 @@ pub fn views_around(
                 &out,
                 AROUND_ELEVATION_DEG,
                 distance_m,
-                fingers_up,
+                &[fingers_up],
                 free,
             )
         })
@@ -167,21 +167,28 @@ pub fn views_around(
 
 /// The camera `distance_m` from `point` looking at it from the horizontal unit direction
 /// `out`, `elevation_deg` down or up to 25° steeper in 5° steps: the first of those poses
-/// (turned by `orient`) that `free` accepts.
+/// (turned by one of `orients`, in their order, at each elevation) that `free` accepts.
 fn first_free_view(
     point: &Vector3<f64>,
     out: &Vector3<f64>,
     elevation_deg: f64,
     distance_m: f64,
-    orient: fn(&Transform) -> Transform,
+    orients: &[fn(&Transform) -> Transform],
     free: &dyn Fn(&Transform) -> bool,
 ) -> Option<Transform> {
     (0..=5).find_map(|k| {
         let e = (elevation_deg + 5.0 * f64::from(k)).to_radians();
         let dir = out * e.cos() + Vector3::z() * e.sin();
-        let v = orient(&look_at(&(point + dir * distance_m), point));
-        free(&v).then_some(v)
+        let v = look_at(&(point + dir * distance_m), point);
+        orients.iter().map(|o| o(&v)).find(|v| free(v))
     })
+}
+
+/// A camera pose turned half round its optical axis: the hand, beside the camera, on its
+/// other side (where a container stands beside the table on one side of the camera, the
+/// view rolled over keeps the hand off it; the image upside down reads the same).
+pub fn rolled_over(robot_from_camera: &Transform) -> Transform {
+    robot_from_camera * UnitQuaternion::from_axis_angle(&Vector3::z_axis(), std::f64::consts::PI)
 }
 
 /// Elevation of the views around an unread mark (degrees down).
@@ -189,20 +196,25 @@ const AROUND_ELEVATION_DEG: f64 = 30.0;
 
 /// How far into the table from its edge the edge views look (m): the strip the search
 /// views, raised over the table, see only steeply from above.
-const EDGE_STRIP_M: f64 = 0.09;
+const EDGE_STRIP_M: f64 = 0.12;
 
-/// Camera distance of the edge views from the point looked at (m).
-const EDGE_VIEW_DISTANCE_M: f64 = 0.30;
+/// Camera distance of the edge views from the point looked at (m): far enough out that the
+/// whole hand stays beside the table at [`EDGE_VIEW_ELEVATION_DEG`].
+const EDGE_VIEW_DISTANCE_M: f64 = 0.35;
+
+/// How steeply the edge views look down (degrees), or up to 25° steeper where the hand
+/// would not be in known free space: a mark on a bottle's side (a curved surface) reads
+/// within about 40° of head-on, elevation and azimuth together.
+const EDGE_VIEW_ELEVATION_DEG: f64 = 15.0;
 
 /// Height over the table's top of the point an edge view looks at (m): mid-height of the
 /// marks on the sides of the objects.
 const EDGE_VIEW_HEIGHT_M: f64 = 0.06;
 
-/// An object picked this close to an edge view's point along its edge, and this far at
-/// most into the table from the edge beyond the strip, may have hidden a mark of the
-/// strip from that view (m).
-const EDGE_REFRESH_ALONG_M: f64 = 0.20;
-const EDGE_REFRESH_BEYOND_M: f64 = 0.10;
+/// An object picked within this angle of an edge view's optical axis (degrees: the
+/// camera's half field of view across the image, 20°, and the object's own width) may have
+/// hidden a mark from it.
+const EDGE_REFRESH_CONE_DEG: f64 = 28.0;
 
 /// A side of the table an edge view looks from.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -225,59 +237,78 @@ pub struct EdgeView {
 }
 
 impl EdgeView {
-    /// Could an object that stood at `robot_p` (its origin, robot frame) have hidden a mark
-    /// of this view's strip from it? Only if it stood in the strip or just beyond it, near
-    /// the point along the edge: the view looks in from outside the edge.
-    pub fn may_be_hidden_by(&self, table: &Table, robot_p: &Vector3<f64>) -> bool {
-        let inv = table.robot_from_table.inverse();
-        let (o, c) = (
-            inv * Point3::from(*robot_p),
-            inv * Point3::from(self.looks_at),
-        );
-        let width = table.size_m[1];
-        let (inward, along) = match self.edge {
-            Edge::Near => (o.x, o.y - c.y),
-            Edge::Right => (o.y, o.x - c.x),
-            Edge::Left => (width - o.y, o.x - c.x),
+    /// The same point looked at from the same side (however steeply).
+    pub fn same_as(&self, other: &EdgeView) -> bool {
+        let side = |v: &EdgeView| {
+            (v.robot_from_camera.translation.vector - v.looks_at)
+                .xy()
+                .try_normalize(1e-9)
         };
-        inward < EDGE_STRIP_M + EDGE_REFRESH_BEYOND_M && along.abs() < EDGE_REFRESH_ALONG_M
+        (self.looks_at - other.looks_at).norm() < 1e-6
+            && matches!((side(self), side(other)), (Some(a), Some(b)) if a.dot(&b) > 0.99)
+    }
+
+    /// Could an object that stood at `robot_p` (its origin on the table, robot frame) have
+    /// hidden a mark from this view? If it stood in the view's field, in front of the
+    /// camera: a low view looks across the table, so anything in its field may stand in
+    /// front of a mark farther on.
+    pub fn may_be_hidden_by(&self, robot_p: &Vector3<f64>) -> bool {
+        let eye = self.robot_from_camera.translation.vector;
+        let axis = self.robot_from_camera.rotation * Vector3::z();
+        let to = robot_p + Vector3::new(0.0, 0.0, EDGE_VIEW_HEIGHT_M) - eye;
+        to.try_normalize(1e-9)
+            .is_some_and(|d| d.dot(&axis) > EDGE_REFRESH_CONE_DEG.to_radians().cos())
     }
 }
 
 /// Views of the strips along the table's near and side edges from outside them: the
 /// camera [`EDGE_VIEW_DISTANCE_M`] from points [`EDGE_STRIP_M`] in from the edge (three
-/// along the near edge, two along each side), at `elevation_deg` down or, where the hand
-/// would not be in known free space (`free` of the camera pose), up to 25° steeper in 5°
-/// steps; a point with no free view is left out. The search views, all aimed at the
-/// table's centre from over it, see those strips nearly from above, and a mark there
-/// facing out of the table too obliquely to read. The far edge is out of the arm's reach.
-pub fn edge_views(
-    table: &Table,
-    elevation_deg: f64,
-    free: &dyn Fn(&Transform) -> bool,
-) -> Vec<EdgeView> {
+/// along the near edge, two along each side), at [`EDGE_VIEW_ELEVATION_DEG`] down or, where
+/// the hand would not be in known free space (`free` of the camera pose), up to 25° steeper
+/// in 5° steps, rolled over where the hand is free only so; a point with no free view is
+/// left out. Each point is looked at square to
+/// its edge, and the near edge's outer points and the sides' middle ones also at 45° (from
+/// the near corners, and from towards the far corners): a mark on a curved surface facing
+/// a corner reads from neither edge. The search views, all aimed at the table's centre
+/// from over it, see those strips nearly from above, and a mark there facing out of the
+/// table too obliquely to read. The far edge is out of the arm's reach.
+pub fn edge_views(table: &Table, free: &dyn Fn(&Transform) -> bool) -> Vec<EdgeView> {
     let [depth, width] = table.size_m;
     let s = EDGE_STRIP_M;
-    let strips: [(Edge, [f64; 2], [f64; 2]); 7] = [
-        (Edge::Near, [s, width / 6.0], [-1.0, 0.0]),
-        (Edge::Near, [s, width / 2.0], [-1.0, 0.0]),
-        (Edge::Near, [s, width * 5.0 / 6.0], [-1.0, 0.0]),
-        (Edge::Right, [depth * 0.25, s], [0.0, -1.0]),
-        (Edge::Right, [depth * 0.6, s], [0.0, -1.0]),
-        (Edge::Left, [depth * 0.25, width - s], [0.0, 1.0]),
-        (Edge::Left, [depth * 0.6, width - s], [0.0, 1.0]),
+    // Edge, table-local point, outward direction, and the turn (degrees, anticlockwise
+    // about z) of the direction looked from.
+    let strips: [(Edge, [f64; 2], [f64; 2], f64); 11] = [
+        (Edge::Near, [s, width / 6.0], [-1.0, 0.0], 0.0),
+        (Edge::Near, [s, width / 6.0], [-1.0, 0.0], 45.0),
+        (Edge::Near, [s, width / 2.0], [-1.0, 0.0], 0.0),
+        (Edge::Near, [s, width * 5.0 / 6.0], [-1.0, 0.0], 0.0),
+        (Edge::Near, [s, width * 5.0 / 6.0], [-1.0, 0.0], -45.0),
+        (Edge::Right, [depth * 0.5, s], [0.0, -1.0], 0.0),
+        (Edge::Right, [depth * 0.5, s], [0.0, -1.0], 45.0),
+        (Edge::Right, [depth * 0.8, s], [0.0, -1.0], 0.0),
+        (Edge::Left, [depth * 0.5, width - s], [0.0, 1.0], 0.0),
+        (Edge::Left, [depth * 0.5, width - s], [0.0, 1.0], -45.0),
+        (Edge::Left, [depth * 0.8, width - s], [0.0, 1.0], 0.0),
     ];
     strips
         .iter()
-        .filter_map(|&(edge, [x, y], [ox, oy])| {
+        .filter_map(|&(edge, [x, y], [ox, oy], turn_deg)| {
             let c = (table.robot_from_table * Point3::new(x, y, EDGE_VIEW_HEIGHT_M)).coords;
-            let out = (table.robot_from_table.rotation * Vector3::new(ox, oy, 0.0)).normalize();
-            first_free_view(&c, &out, elevation_deg, EDGE_VIEW_DISTANCE_M, |v| *v, free).map(|v| {
-                EdgeView {
-                    edge,
-                    looks_at: c,
-                    robot_from_camera: v,
-                }
+            let turn = UnitQuaternion::from_axis_angle(&Vector3::z_axis(), turn_deg.to_radians());
+            let out =
+                (table.robot_from_table.rotation * (turn * Vector3::new(ox, oy, 0.0))).normalize();
+            first_free_view(
+                &c,
+                &out,
+                EDGE_VIEW_ELEVATION_DEG,
+                EDGE_VIEW_DISTANCE_M,
+                &[|v| *v, rolled_over],
+                free,
+            )
+            .map(|v| EdgeView {
+                edge,
+                looks_at: c,
+                robot_from_camera: v,
             })
         })
         .collect()
@@ -362,46 +393,54 @@ mod tests {
     #[test]
     fn edge_views_look_at_the_strips_along_the_near_and_side_edges_from_outside() {
         let table = test_table();
-        let views = edge_views(&table, 35.0, &|_| true);
+        let views = edge_views(&table, &|_| true);
         let count = |e: Edge| views.iter().filter(|v| v.edge == e).count();
         assert_eq!(
             (count(Edge::Near), count(Edge::Right), count(Edge::Left)),
-            (3, 2, 2)
+            (5, 3, 3)
         );
+        let mut diagonal = 0;
         for v in &views {
             let eye = v.robot_from_camera.translation.vector;
             let c = v.looks_at;
             // The point: in the strip along its edge, at the marks' height.
-            let strip = match v.edge {
-                Edge::Near => c.x - 0.3,
-                Edge::Right => c.y + 0.2,
-                Edge::Left => 0.2 - c.y,
+            let (strip, out) = match v.edge {
+                Edge::Near => (c.x - 0.3, -Vector3::x()),
+                Edge::Right => (c.y + 0.2, -Vector3::y()),
+                Edge::Left => (0.2 - c.y, Vector3::y()),
             };
             assert!((strip - EDGE_STRIP_M).abs() < 1e-9, "{v:?}");
             assert!((c.z - EDGE_VIEW_HEIGHT_M).abs() < 1e-9);
             // The eye: outside that edge, looking at the point from the set distance and
-            // elevation.
-            let outside = match v.edge {
-                Edge::Near => eye.x < 0.3,
-                Edge::Right => eye.y < -0.2,
-                Edge::Left => eye.y > 0.2,
-            };
-            assert!(outside, "{v:?}");
+            // elevation, square to the edge or 45° off it.
+            let side = (eye - c).xy().normalize();
+            let off = side.dot(&out.xy()).clamp(-1.0, 1.0).acos().to_degrees();
+            assert!(off < 1e-6 || (off - 45.0).abs() < 1e-6, "{off}");
+            if off > 1.0 {
+                diagonal += 1;
+            }
             let axis = v.robot_from_camera.rotation * Vector3::z();
             assert!(((c - eye).normalize() - axis).norm() < 1e-9);
             assert!(((c - eye).norm() - EDGE_VIEW_DISTANCE_M).abs() < 1e-9);
-            assert!((axis.z.asin().to_degrees() + 35.0).abs() < 1e-6);
+            assert!((axis.z.asin().to_degrees() + EDGE_VIEW_ELEVATION_DEG).abs() < 1e-6);
+            // The far side (+x) is never looked from.
+            assert!(side.x < 0.72, "{side:?}");
         }
+        assert_eq!(diagonal, 4);
         // Steeper where the lower one is not free; left out where none is.
-        let steep = edge_views(&table, 35.0, &|v| v.translation.z > 0.25);
-        assert_eq!(steep.len(), 7);
+        let steep = edge_views(&table, &|v| v.translation.z > 0.20);
+        assert_eq!(steep.len(), 11);
         for v in &steep {
-            assert!(v.robot_from_camera.translation.z > 0.25);
+            assert!(v.robot_from_camera.translation.z > 0.20);
             let axis = v.robot_from_camera.rotation * Vector3::z();
             let down = -axis.z.asin().to_degrees();
-            assert!(down > 35.0 + 1e-6 && down <= 60.0 + 1e-6, "{down}");
+            assert!(
+                down > EDGE_VIEW_ELEVATION_DEG + 1e-6
+                    && down <= EDGE_VIEW_ELEVATION_DEG + 25.0 + 1e-6,
+                "{down}"
+            );
         }
-        assert!(edge_views(&table, 35.0, &|_| false).is_empty());
+        assert!(edge_views(&table, &|_| false).is_empty());
     }
 
     #[test]
@@ -434,23 +473,30 @@ mod tests {
     }
 
     #[test]
-    fn an_edge_view_looks_again_only_after_a_pick_in_or_just_beyond_its_strip() {
+    fn an_edge_view_looks_again_only_after_a_pick_in_its_field() {
         let table = test_table();
-        let views = edge_views(&table, 35.0, &|_| true);
+        let views = edge_views(&table, &|_| true);
         let near_middle = views
             .iter()
             .find(|v| v.edge == Edge::Near && v.looks_at.y.abs() < 1e-9)
             .unwrap();
-        let left = views.iter().find(|v| v.edge == Edge::Left).unwrap();
-        // In the near strip, in front of the point: yes; deep in the table: no; far along
-        // the edge: no.
-        assert!(near_middle.may_be_hidden_by(&table, &Vector3::new(0.40, 0.05, 0.0)));
-        assert!(!near_middle.may_be_hidden_by(&table, &Vector3::new(0.60, 0.0, 0.0)));
-        assert!(!near_middle.may_be_hidden_by(&table, &Vector3::new(0.35, 0.25, 0.0)));
-        // The left strip (robot +y): measured in from that edge.
-        let along_left = Vector3::new(left.looks_at.x, 0.15, 0.0);
-        assert!(left.may_be_hidden_by(&table, &along_left));
-        assert!(!left.may_be_hidden_by(&table, &Vector3::new(left.looks_at.x, -0.15, 0.0)));
+        // On its axis, before the point or far beyond it: yes; off to the side: no; behind
+        // the camera: no.
+        assert!(near_middle.may_be_hidden_by(&Vector3::new(0.40, 0.02, 0.0)));
+        assert!(near_middle.may_be_hidden_by(&Vector3::new(0.85, -0.05, 0.0)));
+        assert!(!near_middle.may_be_hidden_by(&Vector3::new(0.42, 0.19, 0.0)));
+        assert!(!near_middle.may_be_hidden_by(&Vector3::new(-0.2, 0.0, 0.0)));
+        // A view from the left edge: objects across the table along its axis, not beside.
+        let left = views
+            .iter()
+            .find(|v| {
+                v.edge == Edge::Left
+                    && (v.robot_from_camera.translation.x - v.looks_at.x).abs() < 1e-6
+            })
+            .unwrap();
+        let c = left.looks_at;
+        assert!(left.may_be_hidden_by(&Vector3::new(c.x, -0.15, 0.0)));
+        assert!(!left.may_be_hidden_by(&Vector3::new(c.x + 0.25, c.y, 0.0)));
     }
 
     #[test]

@@ -231,11 +231,13 @@ impl SceneSpec {
     /// `<name>_2`, `<name>_3`, …), standing on the table at random positions and yaws,
     /// 10–25 mm apart (one gap per scene) and never overlapping, their origins within
     /// [`RANDOM_REACH_M`] of the base, each with at least one grasp candidate whose hand
-    /// (at an opening 20 mm wider than the object) is free of the table and the other
-    /// objects at the grasp and along a 100 mm approach. About one object in seven has all
+    /// (at an opening 20 mm wider than the object) is free of the table and 5 mm clear of
+    /// the other objects at the grasp and along a 100 mm approach. About one object in seven has all
     /// its marks but one hidden, the others each mark with probability 0.2; every object
-    /// keeps one mark at least (without one it cannot be known, so never conveyed).
-    /// Deterministic in `seed`.
+    /// keeps one mark at least (without one it cannot be known, so never conveyed). No
+    /// container is sent more than it holds: the objects bound for it cover at most
+    /// [`CONTAINER_FILL`] of its floor (a drawn kind that would overfill its container gives
+    /// way to the next kind). Deterministic in `seed`.
     pub fn random(seed: u64) -> SceneSpec {
         let mut rng = StdRng::seed_from_u64(seed ^ 0x5EED_0FCE_1100);
         let mut s = SceneSpec::empty(&format!("random-{seed}"));
@@ -289,8 +291,24 @@ fn try_random_layout(
     let mut counts = vec![0usize; kinds.len()];
     let t = &s.table;
     let margin = 0.015;
+    // Floor area taken so far in each container by the objects bound for it.
+    let mut load = vec![0.0f64; s.containers.len()];
     for _ in 0..wanted {
-        let k = rng.random_range(0..kinds.len());
+        // A kind whose container still has room for it: the drawn one, else the next.
+        let drawn = rng.random_range(0..kinds.len());
+        let fits = |k: usize, load: &[f64]| match container_index(s, &kinds[k]) {
+            Some(c) => load[c] + footprint_m2(&kinds[k]) <= container_room_m2(&s.containers[c]),
+            None => true,
+        };
+        let Some(k) = (0..kinds.len())
+            .map(|j| (drawn + j) % kinds.len())
+            .find(|&k| fits(k, &load))
+        else {
+            break;
+        };
+        if let Some(c) = container_index(s, &kinds[k]) {
+            load[c] += footprint_m2(&kinds[k]);
+        }
         let mut placed = None;
         for _ in 0..200 {
             let x = rng.random_range(0.0..t.size_m[0]);
@@ -352,9 +370,38 @@ fn try_random_layout(
     Some(objects)
 }
 
-/// Does object `i` have a grasp candidate whose hand is free of the table and the other
-/// bodies at the grasp and along a 100 mm approach, at an opening 20 mm wider than the
-/// object across the jaw?
+/// Gap the cell keeps between objects it drops into a container (m), counted in their
+/// footprints when filling a random scene's containers.
+const DROP_GAP_M: f64 = 0.010;
+
+/// Share of a container's floor that the footprints (with [`DROP_GAP_M`]) of the objects a
+/// random scene sends to it may cover. Beyond about this, objects dropped one by one cannot
+/// all be put in (measured: a 240 mm bin took four bottles and two flashlights, 86 %, and
+/// had no room for a fifth bottle), and a scene that overfills a bin tests the bin, not the
+/// cell.
+pub const CONTAINER_FILL: f64 = 2.0 / 3.0;
+
+fn container_index(s: &SceneSpec, d: &ObjectDescription) -> Option<usize> {
+    s.containers.iter().position(|c| c.name == d.container)
+}
+
+fn footprint_m2(d: &ObjectDescription) -> f64 {
+    let b = &d.shape;
+    (b.max[0] - b.min[0] + DROP_GAP_M) * (b.max[1] - b.min[1] + DROP_GAP_M)
+}
+
+fn container_room_m2(c: &ContainerSpec) -> f64 {
+    CONTAINER_FILL * c.inner_size_m[0] * c.inner_size_m[1]
+}
+
+/// Clearance between the hand and the other objects that a random scene's free grasp keeps
+/// (m): the planner's (the paper-like hand's `clearance_m`). A grasp whose finger passes a
+/// neighbour closer than that is one no cautious planner takes.
+const GRASP_CLEARANCE_M: f64 = 0.005;
+
+/// Does object `i` have a grasp candidate whose hand is free of the table and clear of the
+/// other bodies by [`GRASP_CLEARANCE_M`] at the grasp and along a 100 mm approach, at an
+/// opening 20 mm wider than the object across the jaw?
 pub(crate) fn has_free_grasp(
     hand: &HandGeometry,
     objects: &[ObjectSpec],
@@ -389,7 +436,7 @@ pub(crate) fn has_free_grasp(
                     && bodies
                         .iter()
                         .enumerate()
-                        .all(|(k, ob)| k == i || b.penetration(ob, 0.0).is_none())
+                        .all(|(k, ob)| k == i || b.distance(ob) >= GRASP_CLEARANCE_M)
             })
         })
     })
@@ -720,6 +767,20 @@ mod tests {
                     );
                     min_gap = min_gap.min(d);
                 }
+            }
+            // No container is sent more than it holds.
+            for c in &s.containers {
+                let sent: f64 = s
+                    .objects
+                    .iter()
+                    .filter(|o| o.description.container == c.name)
+                    .map(|o| footprint_m2(&o.description))
+                    .sum();
+                assert!(
+                    sent <= container_room_m2(c),
+                    "seed {seed}: {} overfilled",
+                    c.name
+                );
             }
             // Names unique and derived from the description's.
             for o in &s.objects {

@@ -611,3 +611,243 @@ fn diag_never_seen() {
         }
     }
 }
+
+/// Diagnosis (not a test): for every object of the scenes `DIAG_SEEDS` names, the smallest
+/// angle off a visible unhidden mark's normal at which a camera whose TCP stays in the
+/// controller's workspace box (x, y within ±0.9 m) sees the mark's centre unoccluded.
+#[test]
+#[ignore]
+fn diag_knowable() {
+    use perception::description::Surface;
+    let seeds: Vec<u64> = std::env::var("DIAG_SEEDS")
+        .unwrap_or("10001".into())
+        .split(',')
+        .map(|s| s.parse().unwrap())
+        .collect();
+    for seed in seeds {
+        let s = SceneSpec::random(seed);
+        let mut w = World::new(&s, seed).unwrap();
+        // Park the hand out of every line of sight.
+        w.hand_pose = pose_m_deg([-0.5, 0.0, 0.9], [180.0, 0.0, 0.0]);
+        println!("== seed {seed}: {} objects", s.objects.len());
+        for (i, o) in s.objects.iter().enumerate() {
+            let p = o.robot_from_object.translation.vector;
+            let mut best_all = 180.0f64;
+            let mut line = String::new();
+            for (k, m) in o.description.marks.iter().enumerate() {
+                if o.hidden_marks.contains(&k) {
+                    continue;
+                }
+                let rm = o.robot_from_object * m.object_from_mark;
+                let n = rm.rotation * Vector3::z();
+                let c = rm.translation.vector;
+                let limit = match m.surface {
+                    Surface::Plane => 60.0,
+                    _ => 45.0,
+                };
+                let (u, v) = {
+                    let a = if n.z.abs() < 0.9 {
+                        Vector3::z()
+                    } else {
+                        Vector3::x()
+                    };
+                    let u = n.cross(&a).normalize();
+                    (u, n.cross(&u))
+                };
+                let mut best = 180.0f64;
+                for off in (0..=(limit as i32)).step_by(5) {
+                    for az in (0..360).step_by(15) {
+                        let (o_r, a_r) = ((off as f64).to_radians(), (az as f64).to_radians());
+                        let dir = n * o_r.cos() + (u * a_r.cos() + v * a_r.sin()) * o_r.sin();
+                        for dist in [0.2, 0.3, 0.4] {
+                            let eye = c + dir * dist;
+                            let tcp = eye - dir * 0.12;
+                            if tcp.x.abs() > 0.9
+                                || tcp.y.abs() > 0.9
+                                || eye.z < 0.02
+                                || tcp.z < 0.005
+                            {
+                                continue;
+                            }
+                            let cam = look_at(&eye, &c);
+                            let probe = |q: &Vector3<f64>| {
+                                Body::new(
+                                    Pose::from_parts(
+                                        nalgebra::Translation3::from(*q),
+                                        nalgebra::UnitQuaternion::identity(),
+                                    ),
+                                    Vector3::repeat(0.02),
+                                )
+                            };
+                            let (pe, pt) = (probe(&eye), probe(&tcp));
+                            let inside = w
+                                .object_bodies
+                                .iter()
+                                .chain(w.statics.iter().map(|(_, b)| b))
+                                .any(|b| b.distance(&pe) <= 0.0 || b.distance(&pt) <= 0.0);
+                            if inside {
+                                continue;
+                            }
+                            let seen = w
+                                .visible_marks(&cam)
+                                .iter()
+                                .any(|x| x.owner == MarkOwner::Object(i) && x.mark == k);
+                            if seen {
+                                best = best.min(off as f64);
+                            }
+                        }
+                    }
+                }
+                best_all = best_all.min(best);
+                line += &format!(
+                    " m{k}(az {:.0} el {:.0}):{}",
+                    n.y.atan2(n.x).to_degrees(),
+                    n.z.asin().to_degrees(),
+                    if best < 180.0 {
+                        format!("{best:.0}")
+                    } else {
+                        "NO".into()
+                    }
+                );
+            }
+            println!(
+                "  obj {i} {} at ({:.3},{:.3}) {}{line}",
+                o.description.name,
+                p.x,
+                p.y,
+                if best_all < 180.0 { "ok" } else { "UNKNOWABLE" }
+            );
+        }
+    }
+}
+
+/// Diagnosis (not a test): which objects of `DIAG_SEEDS` scenes (each alone on the table) a
+/// ring of low views from beside the table would see a mark of, head-on enough to read.
+#[test]
+#[ignore]
+fn diag_sweep() {
+    use perception::description::Surface;
+    let seeds: Vec<u64> = std::env::var("DIAG_SEEDS")
+        .unwrap_or("10001".into())
+        .split(',')
+        .map(|s| s.parse().unwrap())
+        .collect();
+    let only: Vec<String> = std::env::var("DIAG_ONLY")
+        .map(|s| s.split(',').map(String::from).collect())
+        .unwrap_or_default();
+    let dist: f64 = std::env::var("DIAG_DIST")
+        .map(|s| s.parse().unwrap())
+        .unwrap_or(0.35);
+    let (mut total, mut covered) = (0, 0);
+    let mut sets: Vec<Vec<String>> = vec![];
+    for seed in seeds {
+        let s = SceneSpec::random(seed);
+        let t = &s.table;
+        let (d, wd) = (t.size_m[0], t.size_m[1]);
+        // Points looked at (table-local x, y, height), and azimuths (robot frame) looked from.
+        let mut views = vec![];
+        let pts: [(f64, f64); 9] = [
+            (0.12, wd / 6.0),
+            (0.12, wd / 2.0),
+            (0.12, wd * 5.0 / 6.0),
+            (0.3, wd / 6.0),
+            (0.3, wd / 2.0),
+            (0.3, wd * 5.0 / 6.0),
+            (0.48, wd / 6.0),
+            (0.48, wd / 2.0),
+            (0.48, wd * 5.0 / 6.0),
+        ];
+        for &(x, y) in &pts {
+            for az in [180.0f64, 135.0, 225.0, 90.0, 270.0, 45.0, 315.0] {
+                let c = (t.robot_from_table * Point3::new(x.min(d), y, 0.08)).coords;
+                for el in [15.0f64, 20.0, 25.0, 30.0, 35.0, 40.0, 45.0, 50.0, 55.0] {
+                    let (a, e) = (az.to_radians(), el.to_radians());
+                    let dir = Vector3::new(a.cos() * e.cos(), a.sin() * e.cos(), e.sin());
+                    let cam = look_at(&(c + dir * dist), &c);
+                    // Hand corners (camera frame), roughly.
+                    let free = [-0.14, 0.02].iter().all(|&hx| {
+                        [-0.04, 0.04].iter().all(|&hy| {
+                            [0.0, 0.14].iter().all(|&hz| {
+                                let p = cam * Point3::new(hx, hy, hz);
+                                let l = t.robot_from_table.inverse_transform_point(&p);
+                                let over =
+                                    l.x > -0.03 && l.x < d + 0.03 && l.y > -0.03 && l.y < wd + 0.03;
+                                l.z >= 0.03 && (!over || p.z >= 0.215) && p.x <= 0.9
+                            })
+                        })
+                    });
+                    if free {
+                        views.push((format!("({x:.2},{y:.2})az{az}el{el}"), cam));
+                        break;
+                    }
+                }
+            }
+        }
+        for (i, o) in s.objects.iter().enumerate() {
+            if !only.is_empty() && !only.contains(&format!("{seed}:{}", o.description.name)) {
+                continue;
+            }
+            let mut alone = s.clone();
+            alone.objects = vec![o.clone()];
+            let mut w = World::new(&alone, seed).unwrap();
+            w.hand_pose = pose_m_deg([-0.5, 0.0, 0.9], [180.0, 0.0, 0.0]);
+            let mut hits = vec![];
+            for (name, v) in &views {
+                for vm in w.visible_marks(v) {
+                    if vm.owner != MarkOwner::Object(0) {
+                        continue;
+                    }
+                    let m = &o.description.marks[vm.mark];
+                    let limit = if matches!(m.surface, Surface::Plane) {
+                        60.0f64
+                    } else {
+                        40.0
+                    };
+                    let c = vm.camera_from_mark.translation.vector;
+                    let n = vm.camera_from_mark.rotation * Vector3::z();
+                    let ang = n.dot(&(-c.normalize())).acos().to_degrees();
+                    let (u, vv) = (900.0 * c.x / c.z, 900.0 * c.y / c.z);
+                    if ang <= limit && u.abs() < 290.0 && vv.abs() < 210.0 && c.z < 0.5 {
+                        hits.push(format!("{name}:m{}@{ang:.0}", vm.mark));
+                    }
+                }
+            }
+            total += 1;
+            {
+                let mut names: Vec<String> = hits
+                    .iter()
+                    .map(|h| h.split(':').next().unwrap().to_string())
+                    .collect();
+                names.dedup();
+                sets.push(names);
+            }
+            if !hits.is_empty() {
+                covered += 1;
+            }
+            if !only.is_empty() || hits.is_empty() {
+                println!(
+                    "seed {seed} obj {i} {}: {} views, {:?}",
+                    o.description.name,
+                    views.len(),
+                    &hits[..hits.len().min(4)]
+                );
+            }
+        }
+    }
+    println!("covered {covered}/{total}");
+    // Greedy cover.
+    let mut left: Vec<Vec<String>> = sets.into_iter().filter(|s| !s.is_empty()).collect();
+    while !left.is_empty() {
+        let mut count: std::collections::BTreeMap<String, usize> = Default::default();
+        for s in &left {
+            for n in s {
+                *count.entry(n.clone()).or_default() += 1;
+            }
+        }
+        let Some((best, c)) = count.into_iter().max_by_key(|(_, c)| *c) else {
+            break;
+        };
+        println!("pick {best}: {c} (left {})", left.len());
+        left.retain(|s| !s.contains(&best));
+    }
+}
