@@ -444,6 +444,40 @@ mod tests {
     }
 
     #[test]
+    fn an_edge_view_whose_hand_side_is_blocked_is_rolled_over_not_raised() {
+        let table = test_table();
+        let square = edge_views(&table, &|_| true);
+        // Free only with the camera's x axis (horizontal in these views; the hand is on its
+        // −x side) pointing one way of each pair of opposite directions.
+        let one_way = |x: Vector3<f64>| x.x + 0.5 * x.y < -1e-6;
+        let rolled = edge_views(&table, &|v| one_way(v.rotation * Vector3::x()));
+        assert_eq!(rolled.len(), square.len());
+        for (r, s) in rolled.iter().zip(&square) {
+            let (ax, bx) = (
+                r.robot_from_camera.rotation * Vector3::x(),
+                s.robot_from_camera.rotation * Vector3::x(),
+            );
+            // Same eye and line of sight, and the same elevation: only the roll differs.
+            let eyes =
+                r.robot_from_camera.translation.vector - s.robot_from_camera.translation.vector;
+            assert!(eyes.norm() < 1e-9);
+            let (az, bz) = (
+                r.robot_from_camera.rotation * Vector3::z(),
+                s.robot_from_camera.rotation * Vector3::z(),
+            );
+            assert!((az - bz).norm() < 1e-9);
+            assert!(one_way(ax));
+            assert!((ax + bx).norm() < 1e-9 || (ax - bx).norm() < 1e-9);
+        }
+        // Some views are rolled (those whose hand side pointed the other way).
+        assert!(rolled.iter().zip(&square).any(|(r, s)| {
+            let d = (r.robot_from_camera.rotation * Vector3::x())
+                .dot(&(s.robot_from_camera.rotation * Vector3::x()));
+            d < -0.99
+        }));
+    }
+
+    #[test]
     fn views_around_an_unread_mark_look_at_it_from_the_other_sides_nearest_first() {
         let point = Vector3::new(0.5, 0.0, 0.08);
         let eye = Vector3::new(0.2, 0.0, 0.3);

@@ -520,14 +520,19 @@ fn random_worlds_build_and_are_seen() {
     }
 }
 
+/// The scenes a diagnosis looks at: `DIAG_SEEDS` (comma-separated), else `default`.
+fn diag_seeds(default: &str) -> Vec<u64> {
+    std::env::var("DIAG_SEEDS")
+        .unwrap_or(default.into())
+        .split(',')
+        .filter_map(|s| s.trim().parse().ok())
+        .collect()
+}
+
 #[test]
 #[ignore]
 fn diag_never_seen() {
-    let seeds: Vec<u64> = std::env::var("DIAG_SEEDS")
-        .unwrap_or("3013".into())
-        .split(',')
-        .map(|s| s.parse().unwrap())
-        .collect();
+    let seeds = diag_seeds("3013");
     for seed in seeds {
         let s = SceneSpec::random(seed);
         let t = &s.table;
@@ -619,11 +624,7 @@ fn diag_never_seen() {
 #[ignore]
 fn diag_knowable() {
     use perception::description::Surface;
-    let seeds: Vec<u64> = std::env::var("DIAG_SEEDS")
-        .unwrap_or("10001".into())
-        .split(',')
-        .map(|s| s.parse().unwrap())
-        .collect();
+    let seeds = diag_seeds("10001");
     for seed in seeds {
         let s = SceneSpec::random(seed);
         let mut w = World::new(&s, seed).unwrap();
@@ -727,11 +728,7 @@ fn diag_knowable() {
 #[ignore]
 fn diag_sweep() {
     use perception::description::Surface;
-    let seeds: Vec<u64> = std::env::var("DIAG_SEEDS")
-        .unwrap_or("10001".into())
-        .split(',')
-        .map(|s| s.parse().unwrap())
-        .collect();
+    let seeds = diag_seeds("10001");
     let only: Vec<String> = std::env::var("DIAG_ONLY")
         .map(|s| s.split(',').map(String::from).collect())
         .unwrap_or_default();
