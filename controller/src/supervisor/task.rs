@@ -1134,20 +1134,22 @@ impl Task<'_> {
             // looking again after every pick would double the views of a round for marks
             // that can as well be found last.
             let edges_due = self.edges_seen.is_empty() || self.estimates.is_empty();
-            let table = &self.cfg.table;
-            let inv = self.cfg.hand_from_camera.inverse();
-            let moving = clearance::Moving::hand(&HandModel::paper_like(), self.opening());
-            // Beside the table stand the containers: a low view there must keep the hand off
-            // them too, or its move is refused and the view lost.
-            let containers = self.container_boxes();
-            for e in edge_views(table, &|c| {
-                let hand = c * inv;
-                in_free_space(table, moving.corners_at(&hand))
-                    && clearance::pose_clear(&moving, &hand, &containers, CLEARANCE_M)
-            }) {
-                if edges_due && !self.edges_seen.iter().any(|p| p.same_as(&e)) {
-                    views.push(e.robot_from_camera);
-                    edges_looked.push(e);
+            if edges_due {
+                let table = &self.cfg.table;
+                let inv = self.cfg.hand_from_camera.inverse();
+                let moving = clearance::Moving::hand(&HandModel::paper_like(), self.opening());
+                // Beside the table stand the containers: a low view there must keep the hand
+                // off them too, or its move is refused and the view lost.
+                let containers = self.container_boxes();
+                for e in edge_views(table, &|c| {
+                    let hand = c * inv;
+                    in_free_space(table, moving.corners_at(&hand))
+                        && clearance::pose_clear(&moving, &hand, &containers, CLEARANCE_M)
+                }) {
+                    if !self.edges_seen.iter().any(|p| p.same_as(&e)) {
+                        views.push(e.robot_from_camera);
+                        edges_looked.push(e);
+                    }
                 }
             }
         }
