@@ -4,6 +4,7 @@
 //! returns the exact ground truth. Seeded: the same scene renders the same image.
 
 pub mod cli;
+mod noise;
 mod reference;
 
 use image::RgbImage;
@@ -13,7 +14,6 @@ use perception::geometry::Pose;
 use perception::mark::{self, MarkDesign};
 use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
-use rand_distr::{Distribution, Normal};
 use std::sync::Arc;
 
 /// A printed mark as the camera sees it: the generator's PNG raster and its physical size.
@@ -355,8 +355,8 @@ impl VirtualCamera {
     /// bit (the same arithmetic on every value), faster: each mark is tested only by rays
     /// that can reach it, rows are interleaved over the render threads with occluders, light
     /// and the horizontal blur done per row, the vertical blur and the quantisation per row
-    /// after them, the noise drawn (in the reference's order) on a thread of its own, and
-    /// the large buffers reused from frame to frame.
+    /// after them with the noise of the row ([`noise::row_noise`]), and the large buffers
+    /// reused from frame to frame.
     pub fn render(&self, scene: &Scene) -> Frame {
         let (w, h) = (
             self.camera.width_px as usize,
@@ -376,31 +376,13 @@ impl VirtualCamera {
             .collect();
         let light = Light::new(&e, w, h);
         let kernel = (e.blur_sigma_px > 0.05).then(|| blur_kernel(e.blur_sigma_px));
-        let noise = Normal::new(0.0f32, e.noise_sigma.max(0.0) as f32)
-            .ok()
-            .filter(|_| e.noise_sigma > 0.0);
-        let Scratch {
-            mut img,
-            mut tmp,
-            noise: mut noise_buf,
-        } = scratch;
+        let Scratch { mut img, mut tmp } = scratch;
         if kernel.is_some() {
             tmp.resize(3 * w * h, 0.0);
         }
         let mut out = vec![0u8; 3 * w * h];
         let threads = RENDER_THREADS.clamp(1, h.div_ceil(ROWS_PER_CHUNK).max(1));
-        let noise_buf = std::thread::scope(|outer| {
-            // The noise does not depend on the image: draw it meanwhile, in the same order.
-            let noise_job = noise.map(|d| {
-                let mut buf = std::mem::take(&mut noise_buf);
-                outer.spawn(move || {
-                    buf.resize(3 * w * h, 0.0);
-                    for v in buf.iter_mut() {
-                        *v = d.sample(&mut rng);
-                    }
-                    buf
-                })
-            });
+        {
             // Marks, occluders, light and the horizontal blur: row by row.
             let row_work =
                 |y: usize, row: &mut [f32], tmp_row: Option<&mut [f32]>, pad: &mut Vec<f32>| {
@@ -450,10 +432,9 @@ impl VirtualCamera {
                 }
                 run(mine);
             });
-            let noise_buf = noise_job.map(|j| j.join().expect("noise thread"));
             // Vertical blur, noise and quantisation: row by row.
             let (img, tmp) = (&img, &tmp);
-            let noise_ref = noise_buf.as_deref();
+            let sigma = e.noise_sigma as f32;
             std::thread::scope(|scope| {
                 let mut work: Vec<Vec<(usize, &mut [u8])>> =
                     (0..threads).map(|_| Vec::new()).collect();
@@ -462,6 +443,7 @@ impl VirtualCamera {
                 }
                 let run = |jobs: Vec<(usize, &mut [u8])>| {
                     let mut acc = vec![0f32; 3 * w];
+                    let mut nrow = vec![0f32; 3 * w];
                     for (y0, chunk) in jobs {
                         for (dy, orow) in chunk.chunks_mut(3 * w).enumerate() {
                             let y = y0 + dy;
@@ -472,18 +454,9 @@ impl VirtualCamera {
                                 }
                                 None => &img[3 * w * y..3 * w * (y + 1)],
                             };
-                            match noise_ref {
-                                Some(n) => {
-                                    let nrow = &n[3 * w * y..3 * w * (y + 1)];
-                                    for ((o, v), n) in orow.iter_mut().zip(src).zip(nrow) {
-                                        *o = quantise(v + n);
-                                    }
-                                }
-                                None => {
-                                    for (o, v) in orow.iter_mut().zip(src) {
-                                        *o = quantise(v + 0.0);
-                                    }
-                                }
+                            noise::row_noise(scene.seed, y, sigma, &mut nrow);
+                            for ((o, v), n) in orow.iter_mut().zip(src).zip(&nrow) {
+                                *o = quantise(v + n);
                             }
                         }
                     }
@@ -495,15 +468,8 @@ impl VirtualCamera {
                 }
                 run(mine);
             });
-            noise_buf
-        });
-        SCRATCH.with(|s| {
-            s.replace(Scratch {
-                img,
-                tmp,
-                noise: noise_buf.unwrap_or_default(),
-            })
-        });
+        }
+        SCRATCH.with(|s| s.replace(Scratch { img, tmp }));
         let image = RgbImage::from_raw(w as u32, h as u32, out).expect("image size");
         let truth = scene
             .marks
@@ -628,7 +594,6 @@ const ROWS_PER_CHUNK: usize = 8;
 struct Scratch {
     img: Vec<f32>,
     tmp: Vec<f32>,
-    noise: Vec<f32>,
 }
 
 thread_local! {

@@ -12,7 +12,6 @@ use nalgebra::Vector3;
 use perception::geometry::Pose;
 use rand::SeedableRng;
 use rand::rngs::StdRng;
-use rand_distr::{Distribution, Normal};
 
 impl MarkTexture {
     #[inline]
@@ -153,18 +152,20 @@ impl VirtualCamera {
         if e.blur_sigma_px > 0.05 {
             gaussian_blur(&mut img, w, h, e.blur_sigma_px);
         }
-        let noise = Normal::new(0.0f32, e.noise_sigma.max(0.0) as f32).ok();
         let mut out = RgbImage::new(w as u32, h as u32);
-        for (i, px) in out.pixels_mut().enumerate() {
-            let mut c = [0u8; 3];
-            for k in 0..3 {
-                let n = match &noise {
-                    Some(d) if e.noise_sigma > 0.0 => d.sample(&mut rng),
-                    _ => 0.0,
-                };
-                c[k] = (img[3 * i + k] + n).round().clamp(0.0, 255.0) as u8;
+        let mut noise = vec![0f32; 3 * w];
+        for (y, row) in out.rows_mut().enumerate() {
+            super::noise::row_noise(scene.seed, y, e.noise_sigma as f32, &mut noise);
+            for (x, px) in row.enumerate() {
+                let i = y * w + x;
+                let mut c = [0u8; 3];
+                for k in 0..3 {
+                    c[k] = (img[3 * i + k] + noise[3 * x + k])
+                        .round()
+                        .clamp(0.0, 255.0) as u8;
+                }
+                *px = Rgb(c);
             }
-            *px = Rgb(c);
         }
         let truth = scene
             .marks
