@@ -6,6 +6,7 @@
 pub mod cli;
 mod noise;
 mod reference;
+pub mod texture_cache;
 
 use image::RgbImage;
 use nalgebra::{Point2, Vector3};

@@ -3,7 +3,7 @@
 
 use super::World;
 use crate::calibrate_stddev::operating_effects;
-use crate::camera::{MarkTexture, Scene, SceneMark, Shape};
+use crate::camera::{MarkTexture, Scene, SceneMark, Shape, texture_cache};
 use nalgebra::{Translation3, Vector3};
 use perception::description::{MarkSpec, Surface};
 use perception::geometry::Pose;
@@ -149,7 +149,11 @@ impl World {
             return Some(t.clone());
         }
         let design = self.designs.get(&(owner, mark))?;
-        let t = Arc::new(MarkTexture::from_design(design, TEXTURE_DPI));
+        let t = Arc::new(texture_cache::texture(
+            design,
+            TEXTURE_DPI,
+            texture_cache::cache_dir().as_deref(),
+        ));
         self.textures.insert((owner, mark), t.clone());
         Some(t)
     }
