@@ -2096,8 +2096,13 @@ enum Measured {
 const ZOOM_ON_UNREAD: f64 = 2.0;
 
 /// An unread mark this close in the image to where a table mark projects is that table
-/// mark (px).
+/// mark (px) — or closer than the mark's own projected half-diagonal, when that is more:
+/// a table mark cut off by the image's edge is detected at the middle of what is in the
+/// image, away from its centre.
 const TABLE_MARK_RADIUS_PX: f64 = 25.0;
+
+/// Half the diagonal of a table mark (60 mm a side; the table's description) (m).
+const TABLE_MARK_HALF_DIAGONAL_M: f64 = 0.0425;
 
 /// Does pixel `px` of a frame taken at `robot_from_camera` lie on a table mark?
 fn near_table_mark(
@@ -2113,7 +2118,8 @@ fn near_table_mark(
         camera.project(&p.coords).is_some_and(|q| {
             let u = camera.cx_px + (q.x - camera.cx_px) * zoom;
             let v = camera.cy_px + (q.y - camera.cy_px) * zoom;
-            (u - px[0]).hypot(v - px[1]) < TABLE_MARK_RADIUS_PX
+            let half_px = camera.fx_px * zoom * TABLE_MARK_HALF_DIAGONAL_M / p.z.max(1e-3);
+            (u - px[0]).hypot(v - px[1]) < TABLE_MARK_RADIUS_PX.max(half_px)
         })
     })
 }
