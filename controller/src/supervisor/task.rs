@@ -1291,14 +1291,16 @@ impl Task<'_> {
             let (on_ray, high) = self.centring_view(&point, &towards_camera);
             let mut outcome = Measured::Unread;
             let mut looking = false;
+            // A mark read from the search view reads here too, most likely: no probe.
+            let probe = object.is_none();
             if high && self.zoom_in(&seen_from, &on_ray, &point)? {
                 looking = true;
-                outcome = self.measure_here(1.0)?;
+                outcome = self.measure_here(1.0, probe)?;
             } else if let Some(turned) = self.turned_view(&seen_from, &point)
                 && self.camera_to_except(&turned, &point, "turn to a mark")?
             {
                 looking = true;
-                outcome = self.measure_here(1.0)?;
+                outcome = self.measure_here(1.0, probe)?;
             } else if self.camera_to_except(&seen_from, &point, "back to the search view")? {
                 looking = true;
             }
@@ -1307,14 +1309,14 @@ impl Task<'_> {
             }
             // Seen but not read there: zoom in (the mark twice as large in the image).
             if looking && outcome == Measured::Unread {
-                outcome = self.measure_here(ZOOM_ON_UNREAD)?;
+                outcome = self.measure_here(ZOOM_ON_UNREAD, true)?;
             }
             // Still not read: from straight above it (a mark facing up, or one seen too
             // obliquely from the side).
             if outcome == Measured::Unread && self.look_from_above(&point)? {
-                outcome = self.measure_here(1.0)?;
+                outcome = self.measure_here(1.0, true)?;
                 if outcome == Measured::Unread {
-                    outcome = self.measure_here(ZOOM_ON_UNREAD)?;
+                    outcome = self.measure_here(ZOOM_ON_UNREAD, true)?;
                 }
                 if outcome == Measured::Nothing {
                     outcome = Measured::Unread;
@@ -1482,9 +1484,9 @@ impl Task<'_> {
             if !self.camera_to_except(v, point, "look around an unread mark")? {
                 continue;
             }
-            outcome = self.measure_here(1.0)?;
+            outcome = self.measure_here(1.0, true)?;
             if outcome == Measured::Unread {
-                outcome = self.measure_here(ZOOM_ON_UNREAD)?;
+                outcome = self.measure_here(ZOOM_ON_UNREAD, true)?;
             }
             if outcome == Measured::Read {
                 return Ok(outcome);
@@ -1525,23 +1527,43 @@ impl Task<'_> {
         self.go(&hand, &moving, &obstacles, Way::Down, true, what)
     }
 
-    /// Repeated measurement at the current view, at `zoom`.
-    fn measure_here(&mut self, zoom: f64) -> Step<Measured> {
-        let reports = self.capture(self.cfg.frames_per_view, zoom)?;
+    /// Repeated measurement at the current view, at `zoom`. With `probe`, one frame first,
+    /// and the repeated measurement only when that frame read a mark: most looks at a mark
+    /// not read yet fail (it faces away, or is too oblique or cut off), and the frames after
+    /// the first would be taken for nothing (a read does not depend on the frames before).
+    fn measure_here(&mut self, zoom: f64, probe: bool) -> Step<Measured> {
+        let frames = self.cfg.frames_per_view;
+        if probe && frames > 1 {
+            let (first, _) = self.look(1, zoom)?;
+            if first != Measured::Read {
+                return Ok(first);
+            }
+        }
+        let (outcome, read) = self.look(frames, zoom)?;
+        self.rec.marks_measured += read as u64;
+        Ok(outcome)
+    }
+
+    /// A capture of `frames` at `zoom` here: what its last frame saw, and how many marks it
+    /// read.
+    fn look(&mut self, frames: u32, zoom: f64) -> Step<(Measured, usize)> {
+        let reports = self.capture(frames, zoom)?;
         self.absorb_perception();
         let Some(r) = reports.last() else {
-            return Ok(Measured::Nothing);
+            return Ok((Measured::Nothing, 0));
         };
         let seen = &r.sightings[..(r.sightings_len as usize).min(r.sightings.len())];
         let read = seen.iter().filter(|s| s.read == 1).count();
-        self.rec.marks_measured += read as u64;
-        Ok(if read > 0 {
-            Measured::Read
-        } else if seen.is_empty() {
-            Measured::Nothing
-        } else {
-            Measured::Unread
-        })
+        Ok((
+            if read > 0 {
+                Measured::Read
+            } else if seen.is_empty() {
+                Measured::Nothing
+            } else {
+                Measured::Unread
+            },
+            read,
+        ))
     }
 
     /// Is `p` in the space over one of the containers (with a margin), up to where what

@@ -145,7 +145,14 @@ mod tests {
         assert_eq!(again.image, drawn.image);
         assert_eq!(again.printed_side_m, drawn.printed_side_m);
         // Another design or dpi does not match the entry.
-        assert!(load(&path, &key(&design(perception::objects::BOTTLE_500ML, 1), 100.0), &d).is_none());
+        assert!(
+            load(
+                &path,
+                &key(&design(perception::objects::BOTTLE_500ML, 1), 100.0),
+                &d
+            )
+            .is_none()
+        );
         assert!(load(&path, &key(&d, 101.0), &d).is_none());
         // Cut short, or with a side that does not fit the bytes: drawn again, replaced.
         let bytes = std::fs::read(&path).expect("read");
