@@ -612,16 +612,28 @@ impl Task<'_> {
         let link = &mut self.link;
         // Straight there when all that moves stays over what may stand on the table unseen
         // and clear of what is known (no need to go up to the safe height and down again).
-        let route = if how == Way::Down
-            && straight_over_unknown(moving, &now, target, obstacles, &self.cfg.table)
-        {
-            Some(vec![*target])
-        } else {
-            clearance::plan_route(moving, &now, target, obstacles, &spec, &mut || {
-                let _ = link.tick();
-            })
-        }
-        .filter(|r| r.iter().all(inside));
+        let table = &self.cfg.table;
+        let route =
+            if how == Way::Down && straight_over_unknown(moving, &now, target, obstacles, table) {
+                Some(vec![*target])
+            } else if how == Way::Down
+                && let Some(r) = low_ways(&now, target, table, self.cfg.safe_z_m)
+                    .into_iter()
+                    .find(|r| {
+                        r.iter().all(inside)
+                            && std::iter::once(&now)
+                                .chain(r.iter())
+                                .zip(r.iter())
+                                .all(|(a, b)| straight_over_unknown(moving, a, b, obstacles, table))
+                    })
+            {
+                Some(r)
+            } else {
+                clearance::plan_route(moving, &now, target, obstacles, &spec, &mut || {
+                    let _ = link.tick();
+                })
+            }
+            .filter(|r| r.iter().all(inside));
         let Some(route) = route else {
             // Say what is in the way straight down.
             let mut over = *target;
@@ -2365,6 +2377,74 @@ fn straight_over_unknown(
     )
 }
 
+/// Ways for a move that cannot go straight, shortest first, for each leg to be checked
+/// with [`straight_over_unknown`] (the last point is `to`): up or down at the start to a
+/// crossing height, across, down or up at the end — from the higher end's height up to
+/// below the safe height (a crossing at the safe height is [`clearance::plan_route`]'s) —
+/// and, at the lower end's height, around a near corner of the table (two low views beside
+/// the table on different sides: the way across the table would have to rise over what may
+/// stand on it unseen). The start's orientation is kept up to the crossing, the end's from
+/// there.
+fn low_ways(from: &Transform, to: &Transform, table: &Table, safe_z_m: f64) -> Vec<Vec<Transform>> {
+    let (a, b) = (from.translation.vector, to.translation.vector);
+    let length = |r: &[Transform]| {
+        std::iter::once(from)
+            .chain(r.iter())
+            .zip(r.iter())
+            .map(|(p, q)| (q.translation.vector - p.translation.vector).norm())
+            .sum::<f64>()
+    };
+    let at = |pose: &Transform, p: Vector3<f64>| {
+        let mut t = *pose;
+        t.translation.vector = p;
+        t
+    };
+    let mut ways: Vec<Vec<Transform>> = Vec::new();
+    let mut h = a.z.max(b.z);
+    while h < safe_z_m - 0.01 {
+        let up = at(from, Vector3::new(a.x, a.y, h));
+        let over = at(to, Vector3::new(b.x, b.y, h));
+        let mut r: Vec<Transform> = Vec::new();
+        if (h - a.z).abs() > 1e-3 {
+            r.push(up);
+        }
+        if (h - b.z).abs() > 1e-3 {
+            r.push(over);
+        }
+        r.push(*to);
+        ways.push(r);
+        h += LOW_CROSSING_STEP_M;
+    }
+    let z = a.z.min(b.z);
+    let width = table.size_m[1];
+    for (corner, out) in [([0.0, 0.0], [-1.0, -1.0]), ([0.0, width], [-1.0, 1.0])] {
+        for d in CORNER_OFFSETS_M {
+            let p = table.robot_from_table
+                * Point3::new(corner[0] + out[0] * d, corner[1] + out[1] * d, 0.0);
+            let mid = from.lerp_slerp(to, 0.5);
+            let mut r = Vec::new();
+            if (z - a.z).abs() > 1e-3 {
+                r.push(at(from, Vector3::new(a.x, a.y, z)));
+            }
+            r.push(at(&mid, Vector3::new(p.x, p.y, z)));
+            if (z - b.z).abs() > 1e-3 {
+                r.push(at(to, Vector3::new(b.x, b.y, z)));
+            }
+            r.push(*to);
+            ways.push(r);
+        }
+    }
+    ways.sort_by(|p, q| length(p).total_cmp(&length(q)));
+    ways
+}
+
+/// Steps of the crossing heights [`low_ways`] tries (m).
+const LOW_CROSSING_STEP_M: f64 = 0.03;
+
+/// How far out from a near corner of the table, along both edges, the ways around it
+/// pass (m): the hand's corners must stay off the table's margin.
+const CORNER_OFFSETS_M: [f64; 2] = [0.12, 0.2];
+
 /// A mark seen but not read: somewhere along its line of sight.
 #[derive(Debug, Clone, Copy)]
 struct Spot {
@@ -2805,6 +2885,50 @@ mod tests {
             },
         };
         assert!(!straight_over_unknown(&moving, &a, &b, &[tall], &table));
+    }
+
+    #[test]
+    fn a_move_that_cannot_go_straight_rises_only_as_high_as_it_must_or_goes_round_a_corner() {
+        let moving = clearance::Moving::hand(&HandModel::paper_like(), 0.1);
+        let down = UnitQuaternion::from_euler_angles(std::f64::consts::PI, 0.0, 0.0);
+        let hand_at =
+            |x: f64, y: f64, z: f64| Transform::from_parts(Translation3::new(x, y, z), down);
+        let drop = 0.5 - moving.lowest_z(&hand_at(0.0, 0.0, 0.5));
+        let high = UNKNOWN_TOP_M + drop + 0.03;
+        let table = Table {
+            robot_from_table: Transform::translation(0.3, -0.3, 0.0),
+            size_m: [0.6, 0.6],
+            thickness_m: 0.02,
+            sigma_m: 0.001,
+        };
+        let safe_z = 0.6;
+        let first_clear = |from: &Transform, to: &Transform| {
+            low_ways(from, to, &table, safe_z).into_iter().find(|r| {
+                std::iter::once(from)
+                    .chain(r.iter())
+                    .zip(r.iter())
+                    .all(|(a, b)| straight_over_unknown(&moving, a, b, &[], &table))
+            })
+        };
+        // Low in front of the near edge to high over the table: straight up to the
+        // target's height, then across (not up to the safe height).
+        let (low, over) = (hand_at(0.15, 0.0, 0.12), hand_at(0.5, 0.0, high));
+        assert!(!straight_over_unknown(&moving, &low, &over, &[], &table));
+        let r = first_clear(&low, &over).expect("a way");
+        assert_eq!(r.len(), 2, "{r:?}");
+        assert!((r[0].translation.z - high).abs() < 1e-9);
+        assert_eq!(r[1], over);
+        // Low in front of the near edge to low beside the right edge: round the near right
+        // corner at that height, outside the table.
+        let side = hand_at(0.5, -0.45, 0.12);
+        assert!(!straight_over_unknown(&moving, &low, &side, &[], &table));
+        let r = first_clear(&low, &side).expect("a way");
+        assert_eq!(r.len(), 2, "{r:?}");
+        let corner = r[0].translation.vector;
+        assert!(corner.x < 0.3 && corner.y < -0.3 && (corner.z - 0.12).abs() < 1e-9);
+        // Every way ends at the target, shortest first.
+        let ways = low_ways(&low, &side, &table, safe_z);
+        assert!(ways.iter().all(|w| w.last() == Some(&side)));
     }
 
     #[test]

@@ -98,6 +98,7 @@ pub struct World {
     colours: Vec<[u8; 3]>,
     /// Each sensor's ray bundle, hand axes.
     sensor_rays: Vec<Vec<nalgebra::Vector3<f64>>>,
+    sense_cache: sensing::SenseCache,
 }
 
 impl std::fmt::Debug for World {
@@ -193,6 +194,7 @@ impl World {
                 .iter()
                 .map(|s| sensing::ray_directions(&s.direction, s.half_angle_rad))
                 .collect(),
+            sense_cache: sensing::SenseCache::default(),
         };
         if let Some((m, o, _, _)) = w.contacts_now().first() {
             return Err(error::invalid(

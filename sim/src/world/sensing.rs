@@ -9,6 +9,7 @@
 
 use super::World;
 use nalgebra::{Unit, Vector3};
+use perception::geometry::Pose;
 use rand_distr::{Distribution, Normal};
 
 /// The bundle, as (fraction of the half angle, azimuth) per ray.
@@ -35,6 +36,18 @@ pub(crate) fn ray_directions(axis: &Unit<Vector3<f64>>, half_angle_rad: f64) -> 
             (a * th.cos() + (u * phi.cos() + v * phi.sin()) * th.sin()).normalize()
         })
         .collect()
+}
+
+/// The noise-free distances of the last [`World::sense`] and what they were measured
+/// among: a hand that holds still among objects that stand still (every capture, every
+/// wait for the gripper) sees the same surfaces, and casting the rays again each tick was
+/// a fifth of the virtual cell's own CPU, taken from the camera's.
+#[derive(Debug, Default)]
+pub(super) struct SenseCache {
+    /// Hand pose, opening and held object.
+    at: Option<(Pose, f64, Option<usize>)>,
+    objects: Vec<Pose>,
+    exact: Vec<Option<f64>>,
 }
 
 impl World {
@@ -73,12 +86,28 @@ impl World {
     pub fn sense(&mut self, out: &mut [f32]) {
         let sigma = self.spec.sensor_noise_m;
         let noise = Normal::new(0.0, sigma.max(0.0)).ok();
+        let at = (self.hand_pose, self.opening_m, self.held.map(|h| h.0));
+        let c = &self.sense_cache;
+        let unchanged = c.at == Some(at)
+            && c.exact.len() == out.len()
+            && c.objects.len() == self.objects.len()
+            && (c.objects.iter())
+                .zip(&self.objects)
+                .all(|(p, o)| *p == o.robot_from_object);
+        if !unchanged {
+            let exact = (0..out.len()).map(|i| self.sense_exact(i)).collect();
+            self.sense_cache = SenseCache {
+                at: Some(at),
+                objects: self.objects.iter().map(|o| o.robot_from_object).collect(),
+                exact,
+            };
+        }
         for (i, slot) in out.iter_mut().enumerate() {
             let Some(cone) = self.spec.hand.cone(i, self.opening_m) else {
                 *slot = f32::INFINITY;
                 continue;
             };
-            *slot = match self.sense_exact(i) {
+            *slot = match self.sense_cache.exact[i] {
                 Some(d) => {
                     let n = match &noise {
                         Some(g) if sigma > 0.0 => g.sample(&mut self.rng),

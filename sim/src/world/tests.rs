@@ -848,3 +848,32 @@ fn diag_sweep() {
         left.retain(|s| !s.contains(&best));
     }
 }
+
+#[test]
+fn a_still_hand_reads_fresh_noise_about_the_same_surfaces_and_a_moved_one_new_ones() {
+    let mut w = World::new(&SceneSpec::paper(), 1).unwrap();
+    w.move_hand(&down_at([0.35, 0.0, 0.05]), 0.1);
+    let exact: Vec<Option<f64>> = (0..6).map(|i| w.sense_exact(i)).collect();
+    let (mut a, mut b) = ([0f32; 6], [0f32; 6]);
+    w.sense(&mut a);
+    w.sense(&mut b);
+    assert_ne!(a, b, "the noise is drawn anew each time");
+    for (k, e) in exact.iter().enumerate() {
+        match e {
+            Some(d) => {
+                assert!((f64::from(a[k]) - d).abs() < 0.01, "{k}: {a:?} {exact:?}");
+                assert!((f64::from(b[k]) - d).abs() < 0.01, "{k}: {b:?} {exact:?}");
+            }
+            None => assert!(a[k].is_infinite() && b[k].is_infinite()),
+        }
+    }
+    // 20 mm higher: every reading that saw the table reads about 20 mm more.
+    w.move_hand(&down_at([0.35, 0.0, 0.07]), 0.1);
+    w.sense(&mut b);
+    for k in 0..4 {
+        assert!(
+            (f64::from(b[k]) - f64::from(a[k]) - 0.02).abs() < 0.01,
+            "{k}: {a:?} -> {b:?}"
+        );
+    }
+}
