@@ -84,10 +84,11 @@ fn load(path: &Path, key: &[u8], design: &MarkDesign) -> Option<MarkTexture> {
     let side = u32::from_le_bytes(*side);
     let (printed, texels) = rest.split_first_chunk::<8>()?;
     let printed_side_m = f64::from_le_bytes(*printed);
-    if !(16..=MAX_SIDE).contains(&side)
-        || !(printed_side_m.is_finite() && printed_side_m > 0.0)
-        || texels.len() != 3 * side as usize * side as usize
-    {
+    let plausible = (16..=MAX_SIDE).contains(&side)
+        && printed_side_m.is_finite()
+        && printed_side_m > 0.0
+        && texels.len() == 3 * side as usize * side as usize;
+    if !plausible {
         return None;
     }
     let image = RgbImage::from_raw(side, side, texels.to_vec())?;
