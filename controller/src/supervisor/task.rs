@@ -1395,10 +1395,30 @@ impl Task<'_> {
             self.move_to(&hand_to, true, "to the centring view")?;
             return Ok(true);
         }
+        // In from the search view with all that moves kept over what may stand unseen (or
+        // beside the table): the line of sight is free, but not the space the hand sweeps
+        // beside it — a turn on the way swings the fingers down (random scenes 10057 and
+        // 10157: a finger into a bottle no view had read). Else turned at the search view
+        // first, then in; else not this way.
+        let table = &self.cfg.table;
+        let mut turned = hand_from;
+        turned.rotation = hand_to.rotation;
+        let legs: Vec<Transform> =
+            if straight_over_unknown(&moving, &hand_from, &hand_to, &obstacles, table) {
+                vec![hand_to]
+            } else if straight_over_unknown(&moving, &hand_from, &turned, &obstacles, table)
+                && straight_over_unknown(&moving, &turned, &hand_to, &obstacles, table)
+            {
+                vec![turned, hand_to]
+            } else {
+                return Ok(false);
+            };
         if !self.transit_checked(&hand_from, opening, true, "back to the search view")? {
             return Ok(false);
         }
-        self.move_to(&hand_to, true, "zoom in on a mark")?;
+        for leg in &legs {
+            self.move_to(leg, true, "zoom in on a mark")?;
+        }
         Ok(true)
     }
 

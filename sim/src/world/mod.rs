@@ -27,6 +27,7 @@ pub mod spec;
 
 mod body;
 mod contact;
+mod knowable;
 mod sensing;
 mod view;
 

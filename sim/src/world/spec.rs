@@ -7,6 +7,7 @@
 //! descriptions (all three shipped ones have the origin at the centre of the base, `z` up,
 //! so an object standing on the table has `z = 0` and a yaw).
 
+use super::World;
 use super::body::Body;
 use super::error::{WorldError, invalid};
 use super::hand::HandGeometry;
@@ -234,11 +235,19 @@ impl SceneSpec {
     /// (at an opening 20 mm wider than the object) is free of the table and 5 mm clear of
     /// the other objects at the grasp and along a 100 mm approach. About one object in seven has all
     /// its marks but one hidden, the others each mark with probability 0.2; every object
-    /// keeps one mark at least (without one it cannot be known, so never conveyed). No
+    /// keeps one mark at least (without one it cannot be known, so never conveyed), and one
+    /// that a camera within the arm's reach can see unoccluded and read ([`World::knowable`]:
+    /// one hidden mark is uncovered where that is needed, else the layout is drawn again). No
     /// container is sent more than it holds: the objects bound for it cover at most
     /// [`CONTAINER_FILL`] of its floor (a drawn kind that would overfill its container gives
     /// way to the next kind). Deterministic in `seed`.
     pub fn random(seed: u64) -> SceneSpec {
+        Self::random_ruled(seed, true)
+    }
+
+    /// [`SceneSpec::random`], with or without the rule that every object keeps a mark a
+    /// camera within reach can see (without: the scenes before the rule, for comparison).
+    pub(super) fn random_ruled(seed: u64, knowable_rule: bool) -> SceneSpec {
         let mut rng = StdRng::seed_from_u64(seed ^ 0x5EED_0FCE_1100);
         let mut s = SceneSpec::empty(&format!("random-{seed}"));
         s.name = format!("random-{seed}");
@@ -268,7 +277,9 @@ impl SceneSpec {
             if attempt > 0 && attempt % 50 == 0 && wanted > 2 {
                 wanted -= 1;
             }
-            let Some(objects) = try_random_layout(&mut rng, &s, &kinds, wanted, gap, &table) else {
+            let Some(objects) =
+                try_random_layout(&mut rng, &s, &kinds, wanted, gap, &table, knowable_rule)
+            else {
                 continue;
             };
             s.objects = objects;
@@ -278,6 +289,30 @@ impl SceneSpec {
     }
 }
 
+/// Every object keeps a mark some camera within the arm's reach can see and read
+/// ([`World::knowable`]): where each of its unhidden marks faces away out of reach or into
+/// a neighbour, its first hidden mark that can be seen is uncovered (no draw: the layout is
+/// the same); where none can, `None` (the layout is drawn again). Such an object could
+/// never be known, as one with every mark hidden — the rule is the one-mark rule, said of
+/// what a camera can see rather than of what is printed.
+fn make_knowable(s: &SceneSpec, objects: &mut [ObjectSpec]) -> Option<()> {
+    let mut spec = s.clone();
+    spec.objects = objects.to_vec();
+    let mut w = World::new(&spec, 0).ok()?;
+    for (i, o) in objects.iter_mut().enumerate() {
+        let n = o.description.marks.len();
+        if (0..n)
+            .filter(|k| !o.hidden_marks.contains(k))
+            .any(|k| w.knowable(i, k))
+        {
+            continue;
+        }
+        let uncover = o.hidden_marks.iter().position(|&k| w.knowable(i, k))?;
+        o.hidden_marks.remove(uncover);
+    }
+    Some(())
+}
+
 fn try_random_layout(
     rng: &mut StdRng,
     s: &SceneSpec,
@@ -285,6 +320,7 @@ fn try_random_layout(
     wanted: usize,
     gap: f64,
     table: &Body,
+    knowable_rule: bool,
 ) -> Option<Vec<ObjectSpec>> {
     let mut objects: Vec<ObjectSpec> = Vec::new();
     let mut bodies: Vec<Body> = Vec::new();
@@ -366,6 +402,9 @@ fn try_random_layout(
         if !has_free_grasp(&s.hand, &objects, i, &bodies, table) {
             return None;
         }
+    }
+    if knowable_rule {
+        make_knowable(s, &mut objects)?;
     }
     Some(objects)
 }
@@ -742,6 +781,7 @@ mod tests {
                 .map(|o| Body::of_object(&o.robot_from_object, &o.description.shape))
                 .collect();
             let table = table_body(&s.table);
+            let mut world = World::new(&s, seed).unwrap();
             let mut min_gap = f64::INFINITY;
             for (i, o) in s.objects.iter().enumerate() {
                 let r = o.robot_from_object.translation.vector.xy().norm();
@@ -750,6 +790,13 @@ mod tests {
                 assert!(
                     o.hidden_marks.len() < o.description.marks.len(),
                     "seed {seed}: {} has no mark left",
+                    o.name()
+                );
+                assert!(
+                    (0..o.description.marks.len())
+                        .filter(|k| !o.hidden_marks.contains(k))
+                        .any(|k| world.knowable(i, k)),
+                    "seed {seed}: no mark of {} can be seen from within reach",
                     o.name()
                 );
                 if o.hidden_marks.len() + 1 == o.description.marks.len() {

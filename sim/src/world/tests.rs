@@ -617,98 +617,30 @@ fn diag_never_seen() {
     }
 }
 
-/// Diagnosis (not a test): for every object of the scenes `DIAG_SEEDS` names, the smallest
-/// angle off a visible unhidden mark's normal at which a camera whose TCP stays in the
-/// controller's workspace box (x, y within ±0.9 m) sees the mark's centre unoccluded.
+/// Diagnosis (not a test): for every mark of every object of the scenes `DIAG_SEEDS` names,
+/// whether a camera within the arm's reach can see it ([`World::knowable`]), hidden or not.
 #[test]
 #[ignore]
 fn diag_knowable() {
-    use perception::description::Surface;
     let seeds = diag_seeds("10001");
     for seed in seeds {
         let s = SceneSpec::random(seed);
         let mut w = World::new(&s, seed).unwrap();
-        // Park the hand out of every line of sight.
-        w.hand_pose = pose_m_deg([-0.5, 0.0, 0.9], [180.0, 0.0, 0.0]);
         println!("== seed {seed}: {} objects", s.objects.len());
         for (i, o) in s.objects.iter().enumerate() {
             let p = o.robot_from_object.translation.vector;
-            let mut best_all = 180.0f64;
             let mut line = String::new();
+            let mut any = false;
             for (k, m) in o.description.marks.iter().enumerate() {
-                if o.hidden_marks.contains(&k) {
-                    continue;
-                }
-                let rm = o.robot_from_object * m.object_from_mark;
-                let n = rm.rotation * Vector3::z();
-                let c = rm.translation.vector;
-                let limit = match m.surface {
-                    Surface::Plane => 60.0,
-                    _ => 45.0,
-                };
-                let (u, v) = {
-                    let a = if n.z.abs() < 0.9 {
-                        Vector3::z()
-                    } else {
-                        Vector3::x()
-                    };
-                    let u = n.cross(&a).normalize();
-                    (u, n.cross(&u))
-                };
-                let mut best = 180.0f64;
-                for off in (0..=(limit as i32)).step_by(5) {
-                    for az in (0..360).step_by(15) {
-                        let (o_r, a_r) = ((off as f64).to_radians(), (az as f64).to_radians());
-                        let dir = n * o_r.cos() + (u * a_r.cos() + v * a_r.sin()) * o_r.sin();
-                        for dist in [0.2, 0.3, 0.4] {
-                            let eye = c + dir * dist;
-                            let tcp = eye - dir * 0.12;
-                            if tcp.x.abs() > 0.9
-                                || tcp.y.abs() > 0.9
-                                || eye.z < 0.02
-                                || tcp.z < 0.005
-                            {
-                                continue;
-                            }
-                            let cam = look_at(&eye, &c);
-                            let probe = |q: &Vector3<f64>| {
-                                Body::new(
-                                    Pose::from_parts(
-                                        nalgebra::Translation3::from(*q),
-                                        nalgebra::UnitQuaternion::identity(),
-                                    ),
-                                    Vector3::repeat(0.02),
-                                )
-                            };
-                            let (pe, pt) = (probe(&eye), probe(&tcp));
-                            let inside = w
-                                .object_bodies
-                                .iter()
-                                .chain(w.statics.iter().map(|(_, b)| b))
-                                .any(|b| b.distance(&pe) <= 0.0 || b.distance(&pt) <= 0.0);
-                            if inside {
-                                continue;
-                            }
-                            let seen = w
-                                .visible_marks(&cam)
-                                .iter()
-                                .any(|x| x.owner == MarkOwner::Object(i) && x.mark == k);
-                            if seen {
-                                best = best.min(off as f64);
-                            }
-                        }
-                    }
-                }
-                best_all = best_all.min(best);
+                let n = (o.robot_from_object * m.object_from_mark).rotation * Vector3::z();
+                let ok = w.knowable(i, k);
+                any |= ok && !o.hidden_marks.contains(&k);
                 line += &format!(
-                    " m{k}(az {:.0} el {:.0}):{}",
+                    " m{k}{}(az {:.0} el {:.0}):{}",
+                    if o.hidden_marks.contains(&k) { " hidden" } else { "" },
                     n.y.atan2(n.x).to_degrees(),
                     n.z.asin().to_degrees(),
-                    if best < 180.0 {
-                        format!("{best:.0}")
-                    } else {
-                        "NO".into()
-                    }
+                    if ok { "ok" } else { "NO" }
                 );
             }
             println!(
@@ -716,7 +648,7 @@ fn diag_knowable() {
                 o.description.name,
                 p.x,
                 p.y,
-                if best_all < 180.0 { "ok" } else { "UNKNOWABLE" }
+                if any { "ok" } else { "UNKNOWABLE" }
             );
         }
     }
@@ -874,6 +806,27 @@ fn a_still_hand_reads_fresh_noise_about_the_same_surfaces_and_a_moved_one_new_on
         assert!(
             (f64::from(b[k]) - f64::from(a[k]) - 0.02).abs() < 0.01,
             "{k}: {a:?} -> {b:?}"
+        );
+    }
+}
+
+/// Diagnosis (not a test): which scenes of `DIAG_SEEDS` the knowable-mark rule changes
+/// (`uncovered`: the same layout with a hidden mark uncovered; `redrawn`: another layout).
+#[test]
+#[ignore]
+fn diag_knowable_rule() {
+    for seed in diag_seeds("10000") {
+        let (with, without) = (SceneSpec::random(seed), SceneSpec::random_ruled(seed, false));
+        if with == without {
+            continue;
+        }
+        let same_layout = with.objects.len() == without.objects.len()
+            && (with.objects.iter())
+                .zip(&without.objects)
+                .all(|(a, b)| a.robot_from_object == b.robot_from_object);
+        println!(
+            "seed {seed}: {}",
+            if same_layout { "uncovered" } else { "redrawn" }
         );
     }
 }
