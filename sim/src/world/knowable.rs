@@ -39,13 +39,7 @@ impl World {
             Surface::Plane => PLANE_READ_DEG,
             _ => CURVED_READ_DEG,
         };
-        let helper = if n.z.abs() < 0.9 {
-            Vector3::z()
-        } else {
-            Vector3::x()
-        };
-        let u = n.cross(&helper).normalize();
-        let v = n.cross(&u);
+        let (u, v) = super::sensing::perpendicular_basis(&n);
         // Out of every line of sight, and unhidden for the test.
         let (hand, hidden) = (
             self.hand_pose,

@@ -23,13 +23,7 @@ fn bundle() -> impl Iterator<Item = (f64, f64)> {
 /// Unit ray directions of a cone with `axis` and `half_angle_rad`.
 pub(crate) fn ray_directions(axis: &Unit<Vector3<f64>>, half_angle_rad: f64) -> Vec<Vector3<f64>> {
     let a = axis.into_inner();
-    let helper = if a.x.abs() < 0.9 {
-        Vector3::x()
-    } else {
-        Vector3::y()
-    };
-    let u = a.cross(&helper).normalize();
-    let v = a.cross(&u);
+    let (u, v) = perpendicular_basis(&a);
     bundle()
         .map(|(f, phi)| {
             let th = f * half_angle_rad;
@@ -48,6 +42,18 @@ pub(super) struct SenseCache {
     at: Option<(Pose, f64, Option<usize>)>,
     objects: Vec<Pose>,
     exact: Vec<Option<f64>>,
+}
+
+/// Two unit vectors square to the unit vector `a` and to each other (`v = a × u`).
+pub(super) fn perpendicular_basis(a: &Vector3<f64>) -> (Vector3<f64>, Vector3<f64>) {
+    let helper = if a.x.abs() < 0.9 {
+        Vector3::x()
+    } else {
+        Vector3::y()
+    };
+    let u = a.cross(&helper).normalize();
+    let v = a.cross(&u);
+    (u, v)
 }
 
 impl World {

@@ -637,7 +637,11 @@ fn diag_knowable() {
                 any |= ok && !o.hidden_marks.contains(&k);
                 line += &format!(
                     " m{k}{}(az {:.0} el {:.0}):{}",
-                    if o.hidden_marks.contains(&k) { " hidden" } else { "" },
+                    if o.hidden_marks.contains(&k) {
+                        " hidden"
+                    } else {
+                        ""
+                    },
                     n.y.atan2(n.x).to_degrees(),
                     n.z.asin().to_degrees(),
                     if ok { "ok" } else { "NO" }
@@ -816,7 +820,10 @@ fn a_still_hand_reads_fresh_noise_about_the_same_surfaces_and_a_moved_one_new_on
 #[ignore]
 fn diag_knowable_rule() {
     for seed in diag_seeds("10000") {
-        let (with, without) = (SceneSpec::random(seed), SceneSpec::random_ruled(seed, false));
+        let (with, without) = (
+            SceneSpec::random(seed),
+            SceneSpec::random_ruled(seed, false),
+        );
         if with == without {
             continue;
         }
