@@ -13,7 +13,7 @@ use std::sync::OnceLock;
 const BITS: u32 = 14;
 
 /// Quantiles of the standard normal at (i + ½) / 2^BITS: equally likely values, the
-/// largest ±3.8 σ (what is beyond carries 0.007 % of the mass); variance 0.9995.
+/// largest ±4.0 σ (what is beyond carries 0.006 % of the mass); variance 0.9999.
 fn quantiles() -> &'static [f32] {
     static TABLE: OnceLock<Vec<f32>> = OnceLock::new();
     TABLE.get_or_init(|| {
