@@ -620,11 +620,7 @@ impl Task<'_> {
                 && let Some(r) = low_ways(&now, target, table, self.cfg.safe_z_m)
                     .into_iter()
                     .find(|r| {
-                        r.iter().all(inside)
-                            && std::iter::once(&now)
-                                .chain(r.iter())
-                                .zip(r.iter())
-                                .all(|(a, b)| straight_over_unknown(moving, a, b, obstacles, table))
+                        r.iter().all(inside) && way_over_unknown(moving, &now, r, obstacles, table)
                     })
             {
                 Some(r)
@@ -1403,16 +1399,12 @@ impl Task<'_> {
         let table = &self.cfg.table;
         let mut turned = hand_from;
         turned.rotation = hand_to.rotation;
-        let legs: Vec<Transform> =
-            if straight_over_unknown(&moving, &hand_from, &hand_to, &obstacles, table) {
-                vec![hand_to]
-            } else if straight_over_unknown(&moving, &hand_from, &turned, &obstacles, table)
-                && straight_over_unknown(&moving, &turned, &hand_to, &obstacles, table)
-            {
-                vec![turned, hand_to]
-            } else {
-                return Ok(false);
-            };
+        let Some(legs) = [vec![hand_to], vec![turned, hand_to]]
+            .into_iter()
+            .find(|way| way_over_unknown(&moving, &hand_from, way, &obstacles, table))
+        else {
+            return Ok(false);
+        };
         if !self.transit_checked(&hand_from, opening, true, "back to the search view")? {
             return Ok(false);
         }
@@ -2397,6 +2389,25 @@ fn straight_over_unknown(
     )
 }
 
+/// [`straight_over_unknown`] for every leg of `way` (its waypoints, in order) from `from`.
+fn way_over_unknown(
+    moving: &clearance::Moving,
+    from: &Transform,
+    way: &[Transform],
+    obstacles: &[clearance::KnownBox],
+    table: &Table,
+) -> bool {
+    legs(from, way).all(|(a, b)| straight_over_unknown(moving, a, b, obstacles, table))
+}
+
+/// The legs of `way` from `from`: (start, end) of each straight move.
+fn legs<'a>(
+    from: &'a Transform,
+    way: &'a [Transform],
+) -> impl Iterator<Item = (&'a Transform, &'a Transform)> {
+    std::iter::once(from).chain(way.iter()).zip(way.iter())
+}
+
 /// Ways for a move that cannot go straight, shortest first, for each leg to be checked
 /// with [`straight_over_unknown`] (the last point is `to`): up or down at the start to a
 /// crossing height, across, down or up at the end — from the higher end's height up to
@@ -2408,9 +2419,7 @@ fn straight_over_unknown(
 fn low_ways(from: &Transform, to: &Transform, table: &Table, safe_z_m: f64) -> Vec<Vec<Transform>> {
     let (a, b) = (from.translation.vector, to.translation.vector);
     let length = |r: &[Transform]| {
-        std::iter::once(from)
-            .chain(r.iter())
-            .zip(r.iter())
+        legs(from, r)
             .map(|(p, q)| (q.translation.vector - p.translation.vector).norm())
             .sum::<f64>()
     };
@@ -2437,11 +2446,11 @@ fn low_ways(from: &Transform, to: &Transform, table: &Table, safe_z_m: f64) -> V
     }
     let z = a.z.min(b.z);
     let width = table.size_m[1];
+    let mid = from.lerp_slerp(to, 0.5);
     for (corner, out) in [([0.0, 0.0], [-1.0, -1.0]), ([0.0, width], [-1.0, 1.0])] {
         for d in CORNER_OFFSETS_M {
             let p = table.robot_from_table
                 * Point3::new(corner[0] + out[0] * d, corner[1] + out[1] * d, 0.0);
-            let mid = from.lerp_slerp(to, 0.5);
             let mut r = Vec::new();
             if (z - a.z).abs() > 1e-3 {
                 r.push(at(from, Vector3::new(a.x, a.y, z)));
@@ -2923,12 +2932,9 @@ mod tests {
         };
         let safe_z = 0.6;
         let first_clear = |from: &Transform, to: &Transform| {
-            low_ways(from, to, &table, safe_z).into_iter().find(|r| {
-                std::iter::once(from)
-                    .chain(r.iter())
-                    .zip(r.iter())
-                    .all(|(a, b)| straight_over_unknown(&moving, a, b, &[], &table))
-            })
+            low_ways(from, to, &table, safe_z)
+                .into_iter()
+                .find(|r| way_over_unknown(&moving, from, r, &[], &table))
         };
         // Low in front of the near edge to high over the table: straight up to the
         // target's height, then across (not up to the safe height).
