@@ -20,13 +20,13 @@ use shm_schema::{
 
 use perception::geometry::look_at;
 
-use super::clearance;
 use super::drops::{Bin, container_walls, drop_candidates};
 use super::link::{Outcome, SupervisorLink, WaitError, Watch, request};
 use super::views::{
     EdgeView, UNKNOWN_TOP_M, edge_views, fingers_up, in_free_space, raise_view, search_views,
     table_centre, turned_view, views_around, views_of,
 };
+use super::{clearance, coverage};
 use crate::planning::frames::{Transform, shm_pose_from_transform, transform_from_shm_pose};
 use crate::planning::{
     Approach, BoxShape, GraspCandidate, HandModel, KnownObject, PlannerConfig, Scene, Table,
@@ -205,6 +205,9 @@ pub fn run_trial(
         edges_seen: Vec::new(),
         edges_in_last_search: 0,
         replan: false,
+        sights: Vec::new(),
+        picked_boxes: Vec::new(),
+        unshown_views: 0,
     };
     let result = task.run();
     let mut rec = std::mem::take(&mut task.rec);
@@ -284,6 +287,12 @@ struct Task<'a> {
     edges_in_last_search: usize,
     /// A look found an object not known: the plan is to be made again.
     replan: bool,
+    /// Every image taken, for what they showed of the table ([`coverage`]).
+    sights: Vec<coverage::Sight>,
+    /// The boxes of the objects picked, in the order they were.
+    picked_boxes: Vec<clearance::KnownBox>,
+    /// Views taken so far to show what no image had.
+    unshown_views: usize,
 }
 
 /// A watch that forwards to the processes.
@@ -325,6 +334,11 @@ impl Task<'_> {
                 // its mark face sideways), before calling the table empty — unless the search
                 // just looked from the low views beside the table, which see those better.
                 self.search(LOW_SEARCH_ELEVATION_DEG)?;
+                self.absorb_perception();
+            }
+            // Nothing known left: views that show what no image has, if the hand can take
+            // any (an object whose marks face where no search view looks from).
+            while self.estimates.is_empty() && self.search_unshown()? {
                 self.absorb_perception();
             }
             if self.estimates.is_empty() {
@@ -1035,6 +1049,15 @@ impl Task<'_> {
                     self.rec.frames += reports.len() as u64;
                     tracing::debug!("timing: capture {} frames at zoom {zoom}", reports.len());
                     for r in &reports {
+                        if let Some(robot_from_camera) =
+                            transform_from_shm_pose(&r.robot_from_camera)
+                        {
+                            self.sights.push(coverage::Sight {
+                                robot_from_camera,
+                                zoom: r.zoom,
+                                picks_before: self.picked_boxes.len(),
+                            });
+                        }
                         let read = r.read_ns as f64 * 1e-9;
                         let qr = (r.qr_ns as f64 * 1e-9).min(read);
                         self.rec.time.search_and_measurement_s +=
@@ -1104,13 +1127,14 @@ impl Task<'_> {
 
     /// Search: every viewpoint, then centre on and measure every mark seen.
     fn search(&mut self, elevation_deg: f64) -> Step<()> {
-        self.search_at(elevation_deg, None)
+        self.search_at(elevation_deg, Looks::Table)
     }
 
-    /// [`Self::search`], or with `around` only the views of that place (a look before the
-    /// hand goes down there), keeping what the last search found.
-    fn search_at(&mut self, elevation_deg: f64, around: Option<Vector3<f64>>) -> Step<()> {
-        tracing::debug!("timing: search at {elevation_deg}° (around {around:?})");
+    /// [`Self::search`], or only the views of a place (a look before the hand goes down
+    /// there) or the views given, keeping what the last search found.
+    fn search_at(&mut self, elevation_deg: f64, looks: Looks) -> Step<()> {
+        tracing::debug!("timing: search at {elevation_deg}° ({looks:?})");
+        let whole_table = matches!(looks, Looks::Table);
         let restarts = self.rec.perception_restarts;
         // Objects measured in an earlier search (they stand where they stood) need no more
         // looks; a search after a pick is for what it may have uncovered.
@@ -1118,13 +1142,15 @@ impl Task<'_> {
         let hand_lowest_z = self.hand_lowest_z();
         let mut views: Vec<Transform> = Vec::new();
         let mut edges_looked: Vec<EdgeView> = Vec::new();
-        if let Some(p) = around {
+        if let Looks::Around(p) = looks {
             let c = Vector3::new(p.x, p.y, p.z.min(0.1));
             views.extend(
                 views_of(&p, elevation_deg)
                     .iter()
                     .map(|v| raise_view(v, &c, &hand_lowest_z)),
             );
+        } else if let Looks::Views(given) = looks {
+            views = given;
         } else {
             self.unreadable = 0;
             self.unreadable_at.clear();
@@ -1166,7 +1192,7 @@ impl Task<'_> {
             .filter(|p| !self.explained(p))
             .collect();
         self.felt = felt;
-        for f in self.felt.iter().filter(|_| around.is_none()) {
+        for f in self.felt.iter().filter(|_| whole_table) {
             let c = Vector3::new(f.x, f.y, f.z.min(0.1));
             views.extend(
                 views_of(f, elevation_deg)
@@ -1301,14 +1327,19 @@ impl Task<'_> {
             let mut looking = false;
             // A mark read from the search view reads here too, most likely: no probe.
             let probe = object.is_none();
+            let aim = Aim {
+                eye: seen_from.translation.vector,
+                point,
+                object: object.clone(),
+            };
             if high && self.zoom_in(&seen_from, &on_ray, &point)? {
                 looking = true;
-                outcome = self.measure_here(1.0, probe)?;
+                outcome = self.measure_here(1.0, probe, &aim)?;
             } else if let Some(turned) = self.turned_view(&seen_from, &point)
                 && self.camera_to_except(&turned, &point, "turn to a mark")?
             {
                 looking = true;
-                outcome = self.measure_here(1.0, probe)?;
+                outcome = self.measure_here(1.0, probe, &aim)?;
             } else if self.camera_to_except(&seen_from, &point, "back to the search view")? {
                 looking = true;
             }
@@ -1317,14 +1348,14 @@ impl Task<'_> {
             }
             // Seen but not read there: zoom in (the mark twice as large in the image).
             if looking && outcome == Measured::Unread {
-                outcome = self.measure_here(ZOOM_ON_UNREAD, true)?;
+                outcome = self.measure_here(ZOOM_ON_UNREAD, true, &aim)?;
             }
             // Still not read: from straight above it (a mark facing up, or one seen too
             // obliquely from the side).
             if outcome == Measured::Unread && self.look_from_above(&point)? {
-                outcome = self.measure_here(1.0, true)?;
+                outcome = self.measure_here(1.0, true, &aim)?;
                 if outcome == Measured::Unread {
-                    outcome = self.measure_here(ZOOM_ON_UNREAD, true)?;
+                    outcome = self.measure_here(ZOOM_ON_UNREAD, true, &aim)?;
                 }
                 if outcome == Measured::Nothing {
                     outcome = Measured::Unread;
@@ -1335,7 +1366,7 @@ impl Task<'_> {
             // Not for a mark whose line of sight meets a known object: a mark of that
             // object, most likely, that did not read (what is known is opaque).
             if outcome == Measured::Unread && !self.spot_explained(&point) {
-                outcome = self.look_around(&point, &seen_from)?;
+                outcome = self.look_around(&aim)?;
             }
             if outcome == Measured::Unread {
                 self.unreadable += 1;
@@ -1349,6 +1380,64 @@ impl Task<'_> {
         self.edges_in_last_search = edges_looked.len();
         self.edges_seen.extend(edges_looked);
         Ok(())
+    }
+
+    /// Looks from views that show marks no image has shown yet ([`coverage`]): up to
+    /// [`UNSHOWN_VIEWS_A_SEARCH`] of them, [`UNSHOWN_VIEWS_A_TRIAL`] in all. Were any taken?
+    fn search_unshown(&mut self) -> Step<bool> {
+        let budget = UNSHOWN_VIEWS_A_TRIAL.saturating_sub(self.unshown_views);
+        if budget == 0 {
+            return Ok(false);
+        }
+        let t = Instant::now();
+        let table = &self.cfg.table;
+        let all = coverage::facings(table);
+        let standing = self.object_boxes();
+        let unshown = coverage::unshown(
+            &self.cfg.camera,
+            &all,
+            &self.sights,
+            &self.picked_boxes,
+            &standing,
+        );
+        let inv = self.cfg.hand_from_camera.inverse();
+        let moving = clearance::Moving::hand(&HandModel::paper_like(), self.opening());
+        let containers = self.container_boxes();
+        let candidates = coverage::candidate_views(table, &|c| {
+            let hand = c * inv;
+            let v = hand.translation.vector;
+            let inside = (0..3).all(|k| {
+                v[k] >= CONTROLLER_WORKSPACE_M.0[k] && v[k] <= CONTROLLER_WORKSPACE_M.1[k]
+            });
+            inside
+                && v.z >= MIN_VIEW_HAND_Z_M
+                && (moving.lowest_z(&hand) >= UNKNOWN_TOP_M
+                    || in_free_space(table, moving.corners_at(&hand)))
+                && clearance::pose_clear(&moving, &hand, &containers, CLEARANCE_M)
+        });
+        let views = coverage::covering_views(
+            &self.cfg.camera,
+            &unshown,
+            &candidates,
+            budget.min(UNSHOWN_VIEWS_A_SEARCH),
+            UNSHOWN_MIN_GAIN,
+        );
+        self.rec.time.planning_s += t.elapsed().as_secs_f64();
+        tracing::debug!(
+            "{} of {} marks unshown by {} images; {} candidate views, {} chosen ({:.0} ms)",
+            unshown.len(),
+            all.len(),
+            self.sights.len(),
+            candidates.len(),
+            views.len(),
+            t.elapsed().as_secs_f64() * 1e3
+        );
+        if views.is_empty() {
+            return Ok(false);
+        }
+        self.unshown_views += views.len();
+        self.search_at(SEARCH_ELEVATION_DEG, Looks::Views(views))?;
+        Ok(true)
     }
 
     /// From the search view `from` (reached before: free), straight to the centring view
@@ -1489,28 +1578,24 @@ impl Task<'_> {
     /// [`AROUND_VIEWS`] other sides ([`views_around`]) where the hand is in space known free
     /// or over [`UNKNOWN_TOP_M`], and measures there (zoomed when still unread) until a
     /// mark is read.
-    fn look_around(&mut self, point: &Vector3<f64>, seen_from: &Transform) -> Step<Measured> {
+    fn look_around(&mut self, aim: &Aim) -> Step<Measured> {
+        let point = &aim.point;
         let inv = self.cfg.hand_from_camera.inverse();
         let moving = clearance::Moving::hand(&HandModel::paper_like(), self.opening());
         let table = &self.cfg.table;
-        let views = views_around(
-            point,
-            &seen_from.translation.vector,
-            self.cfg.centre_distance_m,
-            &|c| {
-                let hand = c * inv;
-                moving.lowest_z(&hand) >= UNKNOWN_TOP_M
-                    || in_free_space(table, moving.corners_at(&hand))
-            },
-        );
+        let views = views_around(point, &aim.eye, self.cfg.centre_distance_m, &|c| {
+            let hand = c * inv;
+            moving.lowest_z(&hand) >= UNKNOWN_TOP_M
+                || in_free_space(table, moving.corners_at(&hand))
+        });
         let mut outcome = Measured::Unread;
         for v in views.iter().take(AROUND_VIEWS) {
             if !self.camera_to_except(v, point, "look around an unread mark")? {
                 continue;
             }
-            outcome = self.measure_here(1.0, true)?;
+            outcome = self.measure_here(1.0, true, aim)?;
             if outcome == Measured::Unread {
-                outcome = self.measure_here(ZOOM_ON_UNREAD, true)?;
+                outcome = self.measure_here(ZOOM_ON_UNREAD, true, aim)?;
             }
             if outcome == Measured::Read {
                 return Ok(outcome);
@@ -1551,26 +1636,28 @@ impl Task<'_> {
         self.go(&hand, &moving, &obstacles, Way::Down, true, what)
     }
 
-    /// Repeated measurement at the current view, at `zoom`. With `probe`, one frame first,
-    /// and the repeated measurement only when that frame read a mark: most looks at a mark
-    /// not read yet fail (it faces away, or is too oblique or cut off), and the frames after
-    /// the first would be taken for nothing (a read does not depend on the frames before).
-    fn measure_here(&mut self, zoom: f64, probe: bool) -> Step<Measured> {
+    /// Repeated measurement at the current view, at `zoom`, of the mark `aim` looks at. With
+    /// `probe`, one frame first, and the repeated measurement only when that frame read it:
+    /// most looks at a mark not read yet fail (it faces away, or is too oblique or cut
+    /// off), and the frames after the first would be taken for nothing (a read does not
+    /// depend on the frames before).
+    fn measure_here(&mut self, zoom: f64, probe: bool, aim: &Aim) -> Step<Measured> {
         let frames = self.cfg.frames_per_view;
         if probe && frames > 1 {
-            let (first, _) = self.look(1, zoom)?;
+            let (first, _) = self.look(1, zoom, aim)?;
             if first != Measured::Read {
                 return Ok(first);
             }
         }
-        let (outcome, read) = self.look(frames, zoom)?;
+        let (outcome, read) = self.look(frames, zoom, aim)?;
         self.rec.marks_measured += read as u64;
         Ok(outcome)
     }
 
-    /// A capture of `frames` at `zoom` here: what its last frame saw, and how many marks it
-    /// read.
-    fn look(&mut self, frames: u32, zoom: f64) -> Step<(Measured, usize)> {
+    /// A capture of `frames` at `zoom` here: what its last frame saw of the mark `aim` looks
+    /// at (read only when that mark read: another mark read in the same image — a table
+    /// mark, a neighbour's — leaves it as unread as it was), and how many marks it read.
+    fn look(&mut self, frames: u32, zoom: f64, aim: &Aim) -> Step<(Measured, usize)> {
         let reports = self.capture(frames, zoom)?;
         self.absorb_perception();
         let Some(r) = reports.last() else {
@@ -1578,8 +1665,13 @@ impl Task<'_> {
         };
         let seen = &r.sightings[..(r.sightings_len as usize).min(r.sightings.len())];
         let read = seen.iter().filter(|s| s.read == 1).count();
+        let aimed = seen.iter().any(|s| {
+            s.read == 1
+                && s.object_name.as_str() != TABLE_NAME
+                && aim.meets(s.object_name.as_str(), &vec3(&s.robot_from_mark))
+        });
         Ok((
-            if read > 0 {
+            if aimed {
                 Measured::Read
             } else if seen.is_empty() {
                 Measured::Nothing
@@ -1591,8 +1683,18 @@ impl Task<'_> {
     }
 
     /// Is `p` in the space over one of the containers (with a margin), up to where what
-    /// stands in it could reach?
+    /// stands in it could reach? Not over the table's footprint: the containers stand beside it, and the margin round
+    /// them reaches over its edge (random scene 10001: a juice pack at the table's edge
+    /// beside a container, its unread mark taken for something conveyed, never read).
     fn in_container(&self, p: &Vector3<f64>) -> bool {
+        let table = &self.cfg.table;
+        let local = table
+            .robot_from_table
+            .inverse_transform_point(&Point3::from(*p));
+        if (0.0..=table.size_m[0]).contains(&local.x) && (0.0..=table.size_m[1]).contains(&local.y)
+        {
+            return false;
+        }
         let half = self.cfg.container_half_m + 0.03;
         self.cfg.containers.values().any(|c| {
             (p.x - c.x).abs() < half
@@ -1833,7 +1935,7 @@ impl Task<'_> {
             if !down && !self.looked.iter().any(|q| (q - near).norm() < LOOK_REUSE_M) {
                 self.looked.push(near);
                 let known = self.estimates.len();
-                self.search_at(SEARCH_ELEVATION_DEG, Some(near))?;
+                self.search_at(SEARCH_ELEVATION_DEG, Looks::Around(near))?;
                 self.absorb_perception();
                 if self.estimates.len() != known || !self.estimates.contains_key(name) {
                     // Something new is known there: plan again with it.
@@ -2114,6 +2216,10 @@ impl Task<'_> {
             self.link
                 .perception_command(PerceptionCommandKind::Forget, name)?;
             self.rec.picked.push(name.to_owned());
+            if let Some(e) = &estimate {
+                let one = BTreeMap::from([(name.to_owned(), e.clone())]);
+                self.picked_boxes.extend(self.boxes_of(&one));
+            }
             self.looked.clear();
             return Ok(true);
         }
@@ -2131,12 +2237,57 @@ enum Way {
 }
 
 /// What a measurement at one view got.
+/// What a search looks at.
+#[derive(Debug)]
+enum Looks {
+    /// The whole table: the search views, the edge views when due, and the places felt.
+    Table,
+    /// The views of one place.
+    Around(Vector3<f64>),
+    /// These camera poses.
+    Views(Vec<Transform>),
+}
+
 #[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord)]
 enum Measured {
     Nothing,
     Unread,
     Read,
 }
+
+/// A mark looked at: seen from `eye`, at about `point` on that line of sight (an unread
+/// mark's depth is known only roughly), of `object` when it read there.
+struct Aim {
+    eye: Vector3<f64>,
+    point: Vector3<f64>,
+    object: Option<String>,
+}
+
+/// A mark read this close to the line of sight an aimed-at mark was seen on is that mark
+/// (m): half a mark's size and the error of a depth from an unread mark's size across it.
+const AIM_RADIUS_M: f64 = 0.05;
+
+impl Aim {
+    /// Is a mark of `object` read at `p` the mark aimed at: of the same object, or on its
+    /// line of sight?
+    fn meets(&self, object: &str, p: &Vector3<f64>) -> bool {
+        if self.object.as_deref() == Some(object) {
+            return true;
+        }
+        let Some(dir) = (self.point - self.eye).try_normalize(1e-9) else {
+            return (p - self.point).norm() < AIM_RADIUS_M;
+        };
+        let off = p - self.eye;
+        off.dot(&dir) > 0.0 && off.cross(&dir).norm() < AIM_RADIUS_M
+    }
+}
+
+/// At most this many views a search to show what no image has, and this many a trial
+/// ([`Task::search_unshown`]); a view shows at least this many such marks
+/// ([`coverage::facings`]: 13 a place), or is not taken.
+const UNSHOWN_VIEWS_A_SEARCH: usize = 4;
+const UNSHOWN_VIEWS_A_TRIAL: usize = 12;
+const UNSHOWN_MIN_GAIN: usize = 6;
 
 /// Zoom of the second look at a mark seen but not read.
 const ZOOM_ON_UNREAD: f64 = 2.0;
