@@ -459,3 +459,43 @@ pub fn print_summary(summary: &Summary, report_dir: &Path) {
         report_dir.display()
     );
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use clap::Parser;
+
+    #[derive(Parser)]
+    struct Cli {
+        #[command(flatten)]
+        demo: DemoArgs,
+    }
+
+    fn paper_config() -> TaskConfig {
+        let args = Cli::try_parse_from(["demo"]).unwrap().demo;
+        task_config(&SceneSpec::paper(), &args).unwrap()
+    }
+
+    #[test]
+    fn the_space_over_a_container_is_in_it_but_not_over_the_table_beside_it() {
+        let mut cfg = paper_config();
+        let t = cfg.table;
+        // A container standing close beside the table's +y edge: its margin reaches over it.
+        let edge = (t.robot_from_table * nalgebra::Point3::new(0.2, t.size_m[1], 0.0)).coords;
+        let rim = edge + Vector3::new(0.0, cfg.container_half_m + 0.01, 0.1);
+        cfg.containers = BTreeMap::from([("near".to_owned(), rim)]);
+        assert!(cfg.in_container(&rim));
+        assert!(cfg.in_container(&(rim + Vector3::new(0.0, 0.0, 0.1))));
+        assert!(
+            !cfg.in_container(&(rim + Vector3::new(0.0, 0.0, 0.4))),
+            "far above"
+        );
+        let beside = edge + Vector3::new(0.0, 0.005, 0.05);
+        assert!(cfg.in_container(&beside), "in the margin, off the table");
+        let on_table = edge + Vector3::new(0.0, -0.005, 0.05);
+        assert!(
+            !cfg.in_container(&on_table),
+            "in the margin, but over the table"
+        );
+    }
+}

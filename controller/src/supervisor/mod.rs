@@ -8,18 +8,18 @@
 //! | [`task`] | the task sequence of one trial: search, centre, measure, fuse, plan, approach, grasp, convey, release |
 //! | [`views`] | where the camera looks from: search, edge and place views, turned over the unseen |
 //! | [`clearance`] | is a hand pose, or a straight move, clear of the boxes the cell knows |
-//! | `coverage` | what the images of a trial showed of the table, and views that show what none did |
+//! | `shown` | what the images of a trial showed of the table, and views that show what none did |
 //! | `drops` | where a held object can go in its container, clear of the walls and of what is there |
 //! | [`demo`] | `cell demo`: trials, tables, `summary.json` |
 //! | [`report`] | the SVG top view of a trial |
 
 pub mod clearance;
-mod coverage;
 pub mod demo;
 mod drops;
 pub mod heartbeat;
 pub mod link;
 pub mod processes;
 pub mod report;
+mod shown;
 pub mod task;
 pub mod views;

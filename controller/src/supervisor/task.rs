@@ -26,7 +26,7 @@ use super::views::{
     EdgeView, UNKNOWN_TOP_M, edge_views, fingers_up, in_free_space, raise_view, search_views,
     table_centre, turned_view, views_around, views_of,
 };
-use super::{clearance, coverage};
+use super::{clearance, shown};
 use crate::planning::frames::{Transform, shm_pose_from_transform, transform_from_shm_pose};
 use crate::planning::{
     Approach, BoxShape, GraspCandidate, HandModel, KnownObject, PlannerConfig, Scene, Table,
@@ -70,6 +70,30 @@ pub struct TaskConfig {
     pub frame_time_s: f64,
     /// Most search rounds (search → pick) before the trial gives up.
     pub max_rounds: usize,
+}
+
+impl TaskConfig {
+    /// Is `p` in the space over one of the containers (with a margin), up to where what
+    /// stands in it could reach? Not over the table's footprint: the containers stand
+    /// beside it, and the margin round them reaches over its edge, where an unread mark of
+    /// an object at the edge would be taken for something conveyed and never looked at.
+    pub fn in_container(&self, p: &Vector3<f64>) -> bool {
+        let table = &self.table;
+        let local = table
+            .robot_from_table
+            .inverse_transform_point(&Point3::from(*p));
+        if (0.0..=table.size_m[0]).contains(&local.x) && (0.0..=table.size_m[1]).contains(&local.y)
+        {
+            return false;
+        }
+        let half = self.container_half_m + 0.03;
+        self.containers.values().any(|c| {
+            (p.x - c.x).abs() < half
+                && (p.y - c.y).abs() < half
+                && p.z > c.z - self.container_depth_m - 0.02
+                && p.z < c.z + 0.25
+        })
+    }
 }
 
 /// Where cell time went, in the paper's Fig. 12 categories (seconds of cell time).
@@ -287,8 +311,8 @@ struct Task<'a> {
     edges_in_last_search: usize,
     /// A look found an object not known: the plan is to be made again.
     replan: bool,
-    /// Every image taken, for what they showed of the table ([`coverage`]).
-    sights: Vec<coverage::Sight>,
+    /// Every image taken, for what they showed of the table ([`shown`]).
+    sights: Vec<shown::Sight>,
     /// The boxes of the objects picked, in the order they were.
     picked_boxes: Vec<clearance::KnownBox>,
     /// Views taken so far to show what no image had.
@@ -1052,7 +1076,7 @@ impl Task<'_> {
                         if let Some(robot_from_camera) =
                             transform_from_shm_pose(&r.robot_from_camera)
                         {
-                            self.sights.push(coverage::Sight {
+                            self.sights.push(shown::Sight {
                                 robot_from_camera,
                                 zoom: r.zoom,
                                 picks_before: self.picked_boxes.len(),
@@ -1291,6 +1315,7 @@ impl Task<'_> {
         } in targets
         {
             if measured.iter().any(|m| (m - point).norm() < 0.03) {
+                tracing::debug!("target at {:?}: looked at already", point.as_slice());
                 continue;
             }
             measured.push(point);
@@ -1299,6 +1324,7 @@ impl Task<'_> {
                 known_before.contains(o)
                     || self.estimates.get(o).is_some_and(|e| e.marks_used_len >= 2)
             }) {
+                tracing::debug!("target at {:?}: {object:?} known", point.as_slice());
                 continue;
             }
             // An unread sighting of a mark read before, of an object known precisely
@@ -1368,6 +1394,11 @@ impl Task<'_> {
             if outcome == Measured::Unread && !self.spot_explained(&point) {
                 outcome = self.look_around(&aim)?;
             }
+            tracing::debug!(
+                "target at {:?} ({:?}): {outcome:?}",
+                point.as_slice(),
+                aim.object
+            );
             if outcome == Measured::Unread {
                 self.unreadable += 1;
                 self.unreadable_at.push(point);
@@ -1382,18 +1413,46 @@ impl Task<'_> {
         Ok(())
     }
 
-    /// Looks from views that show marks no image has shown yet ([`coverage`]): up to
+    /// Looks from views that show marks no image has shown yet ([`shown`]): up to
     /// [`UNSHOWN_VIEWS_A_SEARCH`] of them, [`UNSHOWN_VIEWS_A_TRIAL`] in all. Were any taken?
     fn search_unshown(&mut self) -> Step<bool> {
         let budget = UNSHOWN_VIEWS_A_TRIAL.saturating_sub(self.unshown_views);
         if budget == 0 {
             return Ok(false);
         }
+        let Some(views) =
+            self.views_of_unshown(None, budget.min(UNSHOWN_VIEWS_A_SEARCH), UNSHOWN_MIN_GAIN)
+        else {
+            return Ok(false);
+        };
+        if views.is_empty() {
+            return Ok(false);
+        }
+        self.unshown_views += views.len();
+        self.search_at(SEARCH_ELEVATION_DEG, Looks::Views(views))?;
+        Ok(true)
+    }
+
+    /// Up to `max` views ([`shown::covering_views`], each showing at least `min_gain`) of the
+    /// marks no image has shown — on the whole table, or within [`UNSHOWN_NEAR_M`] of
+    /// `near` (horizontally): `None` when there are no such marks, empty when no view the
+    /// hand can take shows them.
+    fn views_of_unshown(
+        &mut self,
+        near: Option<&Vector3<f64>>,
+        max: usize,
+        min_gain: usize,
+    ) -> Option<Vec<Transform>> {
         let t = Instant::now();
         let table = &self.cfg.table;
-        let all = coverage::facings(table);
+        let mut all = shown::facings(table);
+        if let Some(p) = near {
+            all.retain(|f| (f.point - p).xy().norm() < UNSHOWN_NEAR_M);
+        }
         let standing = self.object_boxes();
-        let unshown = coverage::unshown(
+        // No other object's mark is in (or at) one that is known.
+        all.retain(|f| !standing.iter().any(|b| shown::within(b, &f.point, 0.02)));
+        let unshown = shown::unshown(
             &self.cfg.camera,
             &all,
             &self.sights,
@@ -1403,7 +1462,7 @@ impl Task<'_> {
         let inv = self.cfg.hand_from_camera.inverse();
         let moving = clearance::Moving::hand(&HandModel::paper_like(), self.opening());
         let containers = self.container_boxes();
-        let candidates = coverage::candidate_views(table, &|c| {
+        let candidates = shown::candidate_views(table, &|c| {
             let hand = c * inv;
             let v = hand.translation.vector;
             let inside = (0..3).all(|k| {
@@ -1415,13 +1474,11 @@ impl Task<'_> {
                     || in_free_space(table, moving.corners_at(&hand)))
                 && clearance::pose_clear(&moving, &hand, &containers, CLEARANCE_M)
         });
-        let views = coverage::covering_views(
-            &self.cfg.camera,
-            &unshown,
-            &candidates,
-            budget.min(UNSHOWN_VIEWS_A_SEARCH),
-            UNSHOWN_MIN_GAIN,
-        );
+        let views = if unshown.is_empty() {
+            Vec::new()
+        } else {
+            shown::covering_views(&self.cfg.camera, &unshown, &candidates, max, min_gain)
+        };
         self.rec.time.planning_s += t.elapsed().as_secs_f64();
         tracing::debug!(
             "{} of {} marks unshown by {} images; {} candidate views, {} chosen ({:.0} ms)",
@@ -1432,12 +1489,7 @@ impl Task<'_> {
             views.len(),
             t.elapsed().as_secs_f64() * 1e3
         );
-        if views.is_empty() {
-            return Ok(false);
-        }
-        self.unshown_views += views.len();
-        self.search_at(SEARCH_ELEVATION_DEG, Looks::Views(views))?;
-        Ok(true)
+        (!unshown.is_empty()).then_some(views)
     }
 
     /// From the search view `from` (reached before: free), straight to the centring view
@@ -1682,26 +1734,8 @@ impl Task<'_> {
         ))
     }
 
-    /// Is `p` in the space over one of the containers (with a margin), up to where what
-    /// stands in it could reach? Not over the table's footprint: the containers stand beside it, and the margin round
-    /// them reaches over its edge (random scene 10001: a juice pack at the table's edge
-    /// beside a container, its unread mark taken for something conveyed, never read).
     fn in_container(&self, p: &Vector3<f64>) -> bool {
-        let table = &self.cfg.table;
-        let local = table
-            .robot_from_table
-            .inverse_transform_point(&Point3::from(*p));
-        if (0.0..=table.size_m[0]).contains(&local.x) && (0.0..=table.size_m[1]).contains(&local.y)
-        {
-            return false;
-        }
-        let half = self.cfg.container_half_m + 0.03;
-        self.cfg.containers.values().any(|c| {
-            (p.x - c.x).abs() < half
-                && (p.y - c.y).abs() < half
-                && p.z > c.z - self.cfg.container_depth_m - 0.02
-                && p.z < c.z + 0.25
-        })
+        self.cfg.in_container(p)
     }
 
     fn absorb_perception(&mut self) {
@@ -1929,13 +1963,24 @@ impl Task<'_> {
             self.set_opening(a.jaw_opening_m, "set the jaw opening")?;
             // The way down to a standoff of a hand not pointing down is not watched by its
             // sensors (they look ahead, across the way): look at that place first, from
-            // closer and four sides, for what the search did not see there.
+            // closer and four sides, for what the search did not see there; then from
+            // views chosen for the marks there no image has shown yet, if any (random scene
+            // 10188: a finger, on the way down, into a bottle whose one mark faced away
+            // from all four).
             let down = (standoff.rotation * Vector3::z()).z < -0.9;
             let near = standoff.translation.vector;
             if !down && !self.looked.iter().any(|q| (q - near).norm() < LOOK_REUSE_M) {
                 self.looked.push(near);
                 let known = self.estimates.len();
                 self.search_at(SEARCH_ELEVATION_DEG, Looks::Around(near))?;
+                self.absorb_perception();
+                if self.estimates.len() == known
+                    && let Some(views) =
+                        self.views_of_unshown(Some(&near), UNSHOWN_VIEWS_A_SEARCH, 1)
+                    && !views.is_empty()
+                {
+                    self.search_at(SEARCH_ELEVATION_DEG, Looks::Views(views))?;
+                }
                 self.absorb_perception();
                 if self.estimates.len() != known || !self.estimates.contains_key(name) {
                     // Something new is known there: plan again with it.
@@ -2217,7 +2262,7 @@ impl Task<'_> {
                 .perception_command(PerceptionCommandKind::Forget, name)?;
             self.rec.picked.push(name.to_owned());
             if let Some(e) = &estimate {
-                let one = BTreeMap::from([(name.to_owned(), e.clone())]);
+                let one = BTreeMap::from([(name.to_owned(), *e)]);
                 self.picked_boxes.extend(self.boxes_of(&one));
             }
             self.looked.clear();
@@ -2284,10 +2329,14 @@ impl Aim {
 
 /// At most this many views a search to show what no image has, and this many a trial
 /// ([`Task::search_unshown`]); a view shows at least this many such marks
-/// ([`coverage::facings`]: 13 a place), or is not taken.
+/// ([`shown::facings`]: 13 a place), or is not taken.
 const UNSHOWN_VIEWS_A_SEARCH: usize = 4;
 const UNSHOWN_VIEWS_A_TRIAL: usize = 12;
 const UNSHOWN_MIN_GAIN: usize = 6;
+/// The marks no image has shown within this of a side standoff (horizontally, m) are looked
+/// for before the hand goes down to it: the hand's reach beside the standoff and an
+/// object's half-width.
+const UNSHOWN_NEAR_M: f64 = 0.15;
 
 /// Zoom of the second look at a mark seen but not read.
 const ZOOM_ON_UNREAD: f64 = 2.0;
@@ -2775,12 +2824,14 @@ fn collect_targets(
         } else {
             // Unread: along its pixel's ray, at the depth a 55 mm mark of that size has.
             if s.size_px < 8.0 {
+                tracing::debug!("unread at {:?}: too small ({} px)", s.centre_px, s.size_px);
                 continue;
             }
             let ray = camera.ray(s.centre_px[0], s.centre_px[1]).normalize();
             let depth = camera.fx_px * r.zoom * 0.055 / s.size_px;
             if near_table_mark(&cam, camera, r.zoom, &s.centre_px, table_marks) {
-                continue; // one of the table's own marks
+                tracing::debug!("unread at {:?}: a table mark", s.centre_px);
+                continue;
             }
             let depth = depth.clamp(0.1, 1.0);
             // Its size gives the depth only roughly (marks differ in size): anywhere from
@@ -2790,6 +2841,7 @@ fn collect_targets(
                 let d = depth * (0.6 + 0.05 * f64::from(k));
                 in_bin(&(eye + world_ray * d))
             }) {
+                tracing::debug!("unread at {:?}: in a container", s.centre_px);
                 continue;
             }
             let mut p = (cam * Point3::from(ray * depth)).coords;
@@ -2799,6 +2851,12 @@ fn collect_targets(
             if p.z < LOWEST_MARK_Z_M && down < -1e-3 {
                 p = eye + world_ray * ((LOWEST_MARK_Z_M - eye.z) / down);
             }
+            tracing::debug!(
+                "unread at {:?}: a target at {:?} ({} px)",
+                s.centre_px,
+                p.as_slice(),
+                s.size_px
+            );
             unread.push(Spot {
                 point: p,
                 eye,
@@ -2847,6 +2905,28 @@ fn symmetric(c: &Matrix6<f64>) -> Matrix6<f64> {
 mod tests {
     use super::*;
     use nalgebra::{Translation3, UnitQuaternion};
+
+    #[test]
+    fn a_mark_read_is_the_one_aimed_at_when_on_its_line_of_sight_or_of_its_object() {
+        let aim = Aim {
+            eye: Vector3::new(0.3, 0.0, 0.4),
+            point: Vector3::new(0.6, 0.0, 0.1),
+            object: None,
+        };
+        // On the line of sight, nearer or farther than the rough depth: that mark.
+        assert!(aim.meets("bottle", &Vector3::new(0.5, 0.0, 0.2)));
+        assert!(aim.meets("bottle", &Vector3::new(0.68, 0.03, 0.02)));
+        // Beside it (a neighbour's mark, a table mark), or behind the camera: not.
+        assert!(!aim.meets("juice", &Vector3::new(0.6, 0.08, 0.1)));
+        assert!(!aim.meets("juice", &Vector3::new(0.1, 0.0, 0.6)));
+        // A mark read before: any mark of its object.
+        let read = Aim {
+            object: Some("juice".into()),
+            ..aim
+        };
+        assert!(read.meets("juice", &Vector3::new(0.6, 0.08, 0.1)));
+        assert!(!read.meets("bottle", &Vector3::new(0.6, 0.08, 0.1)));
+    }
 
     #[test]
     fn jaw_opening_is_the_width_across_the_jaw_plus_margin() {

@@ -1,11 +1,11 @@
 //! What the images of a trial have shown of the table: for places on it and the ways a mark
-//! there may face, whether some image showed such a mark near and head-on enough to read
+//! there may face, whether some image showed such a mark near and head-on enough to be seen
 //! (and nothing then standing on the table hid it); and the views that would show what no
-//! image has. The table looks empty only when no view the hand can take would show more.
+//! image has, a few of which the task takes before it calls the table empty.
 //!
 //! The fixed search views look at the table's centre and the edge views at its edges: a
 //! mark facing a corner from the middle of a side, behind where an object stood, is shown
-//! by neither (random scenes 10001, 10029: an object never read, the table called empty).
+//! by neither (random scenes 10029 and 10051: an object never read, the table called empty).
 
 use nalgebra::{Point3, Vector3};
 
@@ -145,6 +145,16 @@ fn crosses(a: &Vector3<f64>, b: &Vector3<f64>, known: &KnownBox) -> bool {
         }
     }
     true
+}
+
+/// Is `p` in `known`'s box grown by `grow_m`?
+pub fn within(known: &KnownBox, p: &Vector3<f64>, grow_m: f64) -> bool {
+    let local = known
+        .robot_from_object
+        .inverse_transform_point(&Point3::from(*p));
+    (0..3).all(|k| {
+        (local[k] - known.shape.center_m[k]).abs() <= known.shape.half_extents_m[k] + grow_m
+    })
 }
 
 /// The marks of `all` no sight shows: a sight counts for a mark when it showed it and
@@ -288,12 +298,12 @@ mod tests {
         let (cam, f) = (camera(), facing_x());
         let head_on = look_at(&Vector3::new(0.8, 0.0, 0.06), &f.point);
         assert!(shows(&cam, &head_on, 1.0, &f));
-        // From behind, from 60° off, too far, or looking away: not.
+        // From behind, from 70° off, too far, or looking away: not.
         let behind = look_at(&Vector3::new(0.2, 0.0, 0.06), &f.point);
         assert!(!shows(&cam, &behind, 1.0, &f));
         let oblique = look_at(
             &(f.point
-                + Vector3::new(60f64.to_radians().cos(), 60f64.to_radians().sin(), 0.0) * 0.3),
+                + Vector3::new(70f64.to_radians().cos(), 70f64.to_radians().sin(), 0.0) * 0.3),
             &f.point,
         );
         assert!(!shows(&cam, &oblique, 1.0, &f));
@@ -333,6 +343,9 @@ mod tests {
         };
         assert!(unshown(&cam, &all, &[later], &[between], &[]).is_empty());
         assert_eq!(unshown(&cam, &all, &[later], &[], &[between]), vec![f]);
+        assert!(within(&between, &Vector3::new(0.65, 0.0, 0.1), 0.0));
+        assert!(!within(&between, &Vector3::new(0.69, 0.0, 0.1), 0.0));
+        assert!(within(&between, &Vector3::new(0.69, 0.0, 0.1), 0.02));
     }
 
     #[test]
