@@ -635,12 +635,7 @@ impl Task<'_> {
             },
             sideways: matches!(how, Way::ToStandoff),
         };
-        let inside = |p: &Transform| {
-            let v = p.translation.vector;
-            (0..3)
-                .all(|k| v[k] >= CONTROLLER_WORKSPACE_M.0[k] && v[k] <= CONTROLLER_WORKSPACE_M.1[k])
-        };
-        if !inside(target) {
+        if !in_workspace(target) {
             tracing::debug!(
                 "{what}: {:?} is outside the controller's workspace",
                 target.translation.vector.as_slice()
@@ -658,7 +653,8 @@ impl Task<'_> {
                 && let Some(r) = low_ways(&now, target, table, self.cfg.safe_z_m)
                     .into_iter()
                     .find(|r| {
-                        r.iter().all(inside) && way_over_unknown(moving, &now, r, obstacles, table)
+                        r.iter().all(in_workspace)
+                            && way_over_unknown(moving, &now, r, obstacles, table)
                     })
             {
                 Some(r)
@@ -667,7 +663,7 @@ impl Task<'_> {
                     let _ = link.tick();
                 })
             }
-            .filter(|r| r.iter().all(inside));
+            .filter(|r| r.iter().all(in_workspace));
         let Some(route) = route else {
             // Say what is in the way straight down.
             let mut over = *target;
@@ -1464,12 +1460,8 @@ impl Task<'_> {
         let containers = self.container_boxes();
         let candidates = shown::candidate_views(table, &|c| {
             let hand = c * inv;
-            let v = hand.translation.vector;
-            let inside = (0..3).all(|k| {
-                v[k] >= CONTROLLER_WORKSPACE_M.0[k] && v[k] <= CONTROLLER_WORKSPACE_M.1[k]
-            });
-            inside
-                && v.z >= MIN_VIEW_HAND_Z_M
+            in_workspace(&hand)
+                && hand.translation.z >= MIN_VIEW_HAND_Z_M
                 && (moving.lowest_z(&hand) >= UNKNOWN_TOP_M
                     || in_free_space(table, moving.corners_at(&hand)))
                 && clearance::pose_clear(&moving, &hand, &containers, CLEARANCE_M)
@@ -1497,10 +1489,7 @@ impl Task<'_> {
     fn zoom_in(&mut self, from: &Transform, to: &Transform, mark: &Vector3<f64>) -> Step<bool> {
         let inv = self.cfg.hand_from_camera.inverse();
         let (hand_from, hand_to) = (from * inv, to * inv);
-        let v = hand_to.translation.vector;
-        let inside = (0..3)
-            .all(|k| v[k] >= CONTROLLER_WORKSPACE_M.0[k] && v[k] <= CONTROLLER_WORKSPACE_M.1[k]);
-        if hand_to.translation.z < MIN_VIEW_HAND_Z_M || !inside {
+        if hand_to.translation.z < MIN_VIEW_HAND_Z_M || !in_workspace(&hand_to) {
             return Ok(false);
         }
         let opening = self
@@ -2407,6 +2396,13 @@ pub(super) const CLEARANCE_M: f64 = 0.005;
 /// The controller's workspace for the hand origin (its default limits, less 20 mm), min
 /// and max corner (m).
 const CONTROLLER_WORKSPACE_M: ([f64; 3], [f64; 3]) = ([-0.88, -0.88, -0.03], [0.88, 0.88, 0.98]);
+
+/// Is the hand's origin at `hand` inside [`CONTROLLER_WORKSPACE_M`] (a move there is not
+/// refused)?
+fn in_workspace(hand: &Transform) -> bool {
+    let v = hand.translation.vector;
+    (0..3).all(|k| v[k] >= CONTROLLER_WORKSPACE_M.0[k] && v[k] <= CONTROLLER_WORKSPACE_M.1[k])
+}
 
 /// Lowest fingertip height of a measuring view (m).
 const MIN_VIEW_HAND_Z_M: f64 = 0.10;
