@@ -12,10 +12,12 @@ use nalgebra::{Point3, Vector3};
 use perception::Camera;
 use perception::geometry::look_at;
 
+use parry3d::query::{Ray, RayCast};
+
 use super::clearance::KnownBox;
 use super::views::fingers_up;
 use crate::planning::Table;
-use crate::planning::frames::Transform;
+use crate::planning::frames::{Transform, parry_cuboid, to_parry_vector};
 
 /// One image taken: where the camera was, its zoom, and how many objects had been picked
 /// before it (those picked after stood on the table then, and may have hidden a mark).
@@ -119,32 +121,14 @@ fn shows_within(
     camera.in_image(&zoomed, IMAGE_BORDER_PX * zoom * (1.0 + 3.0 * margin))
 }
 
-/// Does the segment from `a` to `b` pass through `known`?
+/// Does the segment from `a` to `b` pass through `known` (or start in it)? A ray cast on
+/// the box in its own frame, the segment's length as the longest time of impact.
 fn crosses(a: &Vector3<f64>, b: &Vector3<f64>, known: &KnownBox) -> bool {
     let inv = known.robot_from_object.inverse();
     let p = inv * Point3::from(*a) - Point3::from(known.shape.center_m);
     let q = inv * Point3::from(*b) - Point3::from(known.shape.center_m);
-    let dir = q - p;
-    let (mut t0, mut t1) = (0.0f64, 1.0f64);
-    for k in 0..3 {
-        let h = known.shape.half_extents_m[k];
-        if dir[k].abs() < 1e-12 {
-            if p[k].abs() > h {
-                return false;
-            }
-            continue;
-        }
-        let (mut lo, mut hi) = ((-h - p[k]) / dir[k], (h - p[k]) / dir[k]);
-        if lo > hi {
-            std::mem::swap(&mut lo, &mut hi);
-        }
-        t0 = t0.max(lo);
-        t1 = t1.min(hi);
-        if t0 > t1 {
-            return false;
-        }
-    }
-    true
+    let ray = Ray::new(to_parry_vector(&p), to_parry_vector(&(q - p)));
+    parry_cuboid(&known.shape.half_extents_m).intersects_local_ray(&ray, 1.0)
 }
 
 /// Is `p` in `known`'s box grown by `grow_m`?

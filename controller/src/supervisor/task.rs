@@ -981,21 +981,23 @@ impl Task<'_> {
 
     /// The boxes of `estimates`.
     fn boxes_of(&self, estimates: &BTreeMap<String, ObjectEstimate>) -> Vec<clearance::KnownBox> {
-        estimates
-            .iter()
-            .filter_map(|(name, e)| {
-                let d = self.described.get(name)?;
-                let pose = transform_from_shm_pose(&e.robot_from_object)?;
-                let (lo, hi) = (Vector3::from(d.shape.min), Vector3::from(d.shape.max));
-                Some(clearance::KnownBox {
-                    robot_from_object: pose,
-                    shape: BoxShape {
-                        center_m: (lo + hi) / 2.0,
-                        half_extents_m: (hi - lo) / 2.0,
-                    },
-                })
-            })
+        (estimates.iter())
+            .filter_map(|(name, e)| self.box_of(name, e))
             .collect()
+    }
+
+    /// The box of object `name` where `e` puts it (its description's shape).
+    fn box_of(&self, name: &str, e: &ObjectEstimate) -> Option<clearance::KnownBox> {
+        let d = self.described.get(name)?;
+        let pose = transform_from_shm_pose(&e.robot_from_object)?;
+        let (lo, hi) = (Vector3::from(d.shape.min), Vector3::from(d.shape.max));
+        Some(clearance::KnownBox {
+            robot_from_object: pose,
+            shape: BoxShape {
+                center_m: (lo + hi) / 2.0,
+                half_extents_m: (hi - lo) / 2.0,
+            },
+        })
     }
 
     fn gripper(&mut self, opening_m: f64, what: &str) -> Step<GripperObjectStatus> {
@@ -2250,9 +2252,8 @@ impl Task<'_> {
             self.link
                 .perception_command(PerceptionCommandKind::Forget, name)?;
             self.rec.picked.push(name.to_owned());
-            if let Some(e) = &estimate {
-                let one = BTreeMap::from([(name.to_owned(), *e)]);
-                self.picked_boxes.extend(self.boxes_of(&one));
+            if let Some(b) = estimate.and_then(|e| self.box_of(name, &e)) {
+                self.picked_boxes.push(b);
             }
             self.looked.clear();
             return Ok(true);
