@@ -362,7 +362,7 @@ impl PerceptionNode {
                 mark_index: u32::from(m.payload.mark_index),
                 object_name: Name::truncated(&m.payload.name),
                 centre_px: centre(&m.corners_px),
-                size_px: min_side(&m.corners_px),
+                size_px: max_side(&m.corners_px),
                 robot_from_mark: crate::reliability::fuser::to_shm_pose(&robot_from_mark),
                 reason: Reason::EMPTY,
             });
@@ -388,7 +388,7 @@ impl PerceptionNode {
             sightings.push(MarkSighting {
                 read: 0,
                 centre_px: r.centre_px,
-                size_px: min_side(&r.corners_px),
+                size_px: max_side(&r.corners_px),
                 reason: Reason::truncated(&r.reason.to_string()),
                 ..MarkSighting::default()
             });
@@ -494,18 +494,28 @@ fn centre(c: &[[f64; 2]; 4]) -> [f64; 2] {
     [x, y]
 }
 
-fn min_side(c: &[[f64; 2]; 4]) -> f64 {
+/// The longest side of a mark's image (px): the least foreshortened one, so that the depth
+/// a mark's size gives is not twice too far for a mark seen 60° off head-on.
+fn max_side(c: &[[f64; 2]; 4]) -> f64 {
     (0..4)
         .map(|i| {
             let (a, b) = (c[i], c[(i + 1) % 4]);
             ((a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2)).sqrt()
         })
-        .fold(f64::INFINITY, f64::min)
+        .fold(0.0, f64::max)
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_marks_size_is_its_least_foreshortened_side() {
+        // A 40 px mark seen 60° off head-on about its vertical axis: 20 px wide, 40 px tall
+        // (slightly tapered by perspective).
+        let corners = [[100.0, 100.0], [120.0, 101.0], [120.0, 139.0], [100.0, 140.0]];
+        assert!((max_side(&corners) - 40.0).abs() < 1e-9);
+    }
 
     fn header(camera: &Camera) -> CameraFrameHeader {
         CameraFrameHeader {

@@ -79,7 +79,8 @@ pub struct MarkSighting {
     pub object_name: Name,
     /// Centre of the mark in the image (px).
     pub centre_px: [f64; 2],
-    /// Smaller side of the mark's image in px (how large it appears).
+    /// Longest side of the mark's image in px (how large it appears: the side least
+    /// foreshortened when the mark is seen obliquely).
     pub size_px: f64,
     /// With `read`: `T_robot_mark`.
     pub robot_from_mark: Pose,

@@ -227,7 +227,7 @@ pub fn run_trial(
         standoff_watch: None,
         looked: Vec::new(),
         edges_seen: Vec::new(),
-        edges_in_last_search: 0,
+        edges_taken: false,
         replan: false,
         sights: Vec::new(),
         picked_boxes: Vec::new(),
@@ -307,8 +307,9 @@ struct Task<'a> {
     looked: Vec<Vector3<f64>>,
     /// The edge views taken that nothing picked since could have hidden a mark from.
     edges_seen: Vec<EdgeView>,
-    /// How many edge views the last search looked from.
-    edges_in_last_search: usize,
+    /// Every edge view was taken (at the first search, or the first after perception
+    /// restarted).
+    edges_taken: bool,
     /// A look found an object not known: the plan is to be made again.
     replan: bool,
     /// Every image taken, for what they showed of the table ([`shown`]).
@@ -353,13 +354,6 @@ impl Task<'_> {
             // standoff is not watched by the sensors: what stands there must be known.
             self.search(SEARCH_ELEVATION_DEG)?;
             self.absorb_perception();
-            if self.estimates.is_empty() && self.edges_in_last_search == 0 {
-                // Nothing found: look once more, lower (an object may lie flat and low, or
-                // its mark face sideways), before calling the table empty — unless the search
-                // just looked from the low views beside the table, which see those better.
-                self.search(LOW_SEARCH_ELEVATION_DEG)?;
-                self.absorb_perception();
-            }
             // Nothing known left: views that show what no image has, if the hand can take
             // any (an object whose marks face where no search view looks from).
             while self.estimates.is_empty() && self.search_unshown()? {
@@ -1132,6 +1126,7 @@ impl Task<'_> {
         // Its fusion state is gone: what it knew must be measured again.
         self.estimates.clear();
         self.edges_seen.clear();
+        self.edges_taken = false;
         self.link.object_inbox.clear();
         if self.rec.perception_restarts > MAX_PERCEPTION_RESTARTS {
             return Err(Failure(format!(
@@ -1147,6 +1142,25 @@ impl Task<'_> {
         table_centre(&self.cfg.table)
     }
 
+    /// The edge views ([`edge_views`]) the hand can take, but those looked from since the
+    /// last pick in their field.
+    fn edge_views_due(&self) -> Vec<EdgeView> {
+        let table = &self.cfg.table;
+        let inv = self.cfg.hand_from_camera.inverse();
+        let moving = clearance::Moving::hand(&HandModel::paper_like(), self.opening());
+        // Beside the table stand the containers: a low view there must keep the hand off
+        // them too, or its move is refused and the view lost.
+        let containers = self.container_boxes();
+        edge_views(table, &|c| {
+            let hand = c * inv;
+            in_free_space(table, moving.corners_at(&hand))
+                && clearance::pose_clear(&moving, &hand, &containers, CLEARANCE_M)
+        })
+        .into_iter()
+        .filter(|e| !self.edges_seen.iter().any(|p| p.same_as(e)))
+        .collect()
+    }
+
     /// Search: every viewpoint, then centre on and measure every mark seen.
     fn search(&mut self, elevation_deg: f64) -> Step<()> {
         self.search_at(elevation_deg, Looks::Table)
@@ -1156,6 +1170,13 @@ impl Task<'_> {
     /// there) or the views given, keeping what the last search found.
     fn search_at(&mut self, elevation_deg: f64, looks: Looks) -> Step<()> {
         tracing::debug!("timing: search at {elevation_deg}° ({looks:?})");
+        let kind = match &looks {
+            Looks::Table => "table",
+            Looks::Around(_) => "around",
+            Looks::Views(_) => "chosen views",
+        };
+        let spent_before = self.rec.time.search_and_measurement_s;
+        let frames_before = self.rec.frames;
         let whole_table = matches!(looks, Looks::Table);
         let restarts = self.rec.perception_restarts;
         // Objects measured in an earlier search (they stand where they stood) need no more
@@ -1185,27 +1206,14 @@ impl Task<'_> {
             // The views from the table's centre look steeply down at the strips along its
             // edges (raised over the unknown top there): a mark there facing out of the
             // table is too oblique. Low views from the free space beside the edges look at
-            // them: all of them at the first search, and again, where something was picked
-            // since (it may have hidden a mark there), once nothing known is left to pick —
-            // looking again after every pick would double the views of a round for marks
-            // that can as well be found last.
-            let edges_due = self.edges_seen.is_empty() || self.estimates.is_empty();
-            if edges_due {
-                let table = &self.cfg.table;
-                let inv = self.cfg.hand_from_camera.inverse();
-                let moving = clearance::Moving::hand(&HandModel::paper_like(), self.opening());
-                // Beside the table stand the containers: a low view there must keep the hand
-                // off them too, or its move is refused and the view lost.
-                let containers = self.container_boxes();
-                for e in edge_views(table, &|c| {
-                    let hand = c * inv;
-                    in_free_space(table, moving.corners_at(&hand))
-                        && clearance::pose_clear(&moving, &hand, &containers, CLEARANCE_M)
-                }) {
-                    if !self.edges_seen.iter().any(|p| p.same_as(&e)) {
-                        views.push(e.robot_from_camera);
-                        edges_looked.push(e);
-                    }
+            // them: all of them at the first search. Those where something was picked since
+            // (it may have hidden a mark there) are looked from again only where they show
+            // what no image has since, among the views chosen once nothing known is left
+            // ([`Self::search_unshown`]): taking them all again cost 15–30 s a trial.
+            if !self.edges_taken {
+                for e in self.edge_views_due() {
+                    views.push(e.robot_from_camera);
+                    edges_looked.push(e);
                 }
             }
         }
@@ -1406,8 +1414,14 @@ impl Task<'_> {
             // Perception restarted mid-search: search again with a fresh fusion.
             return self.search(elevation_deg);
         }
-        self.edges_in_last_search = edges_looked.len();
+        self.edges_taken |= !edges_looked.is_empty();
         self.edges_seen.extend(edges_looked);
+        tracing::debug!(
+            "cost: search ({kind}, {elevation_deg}°): {} views, {} frames, {:.1} s cell",
+            views.len(),
+            self.rec.frames - frames_before,
+            self.rec.time.search_and_measurement_s - spent_before
+        );
         Ok(())
     }
 
@@ -1427,6 +1441,13 @@ impl Task<'_> {
             return Ok(false);
         }
         self.unshown_views += views.len();
+        // An edge view chosen is looked from again: not due until the next pick in its field.
+        let edges = self.edge_views_due();
+        self.edges_seen.extend(edges.into_iter().filter(|e| {
+            views.iter().any(|v| {
+                (v.translation.vector - e.robot_from_camera.translation.vector).norm() < 1e-9
+            })
+        }));
         self.search_at(SEARCH_ELEVATION_DEG, Looks::Views(views))?;
         Ok(true)
     }
@@ -1460,7 +1481,7 @@ impl Task<'_> {
         let inv = self.cfg.hand_from_camera.inverse();
         let moving = clearance::Moving::hand(&HandModel::paper_like(), self.opening());
         let containers = self.container_boxes();
-        let candidates = shown::candidate_views(table, &|c| {
+        let mut candidates = shown::candidate_views(table, &|c| {
             let hand = c * inv;
             in_workspace(&hand)
                 && hand.translation.z >= MIN_VIEW_HAND_Z_M
@@ -1468,6 +1489,10 @@ impl Task<'_> {
                     || in_free_space(table, moving.corners_at(&hand)))
                 && clearance::pose_clear(&moving, &hand, &containers, CLEARANCE_M)
         });
+        // On the whole table, also the low views from beside its edges due again.
+        if near.is_none() {
+            candidates.extend(self.edge_views_due().iter().map(|e| e.robot_from_camera));
+        }
         let views = if unshown.is_empty() {
             Vec::new()
         } else {
@@ -2372,7 +2397,6 @@ const TABLE_NAME: &str = "table";
 
 /// Elevation of the search viewpoints above the table (deg), and of the second, lower look.
 const SEARCH_ELEVATION_DEG: f64 = 35.0;
-const LOW_SEARCH_ELEVATION_DEG: f64 = 25.0;
 
 /// Unread spots this close to the mark looked at are taken for the same object (m).
 const LOOKED_AT_RADIUS_M: f64 = 0.05;
@@ -2819,7 +2843,8 @@ fn collect_targets(
         let point = if s.read == 1 {
             vec3(&s.robot_from_mark)
         } else {
-            // Unread: along its pixel's ray, at the depth a 55 mm mark of that size has.
+            // Unread: along its pixel's ray, at the depth a 55 mm mark of that size (its
+            // longest side, the least foreshortened) has.
             if s.size_px < 8.0 {
                 tracing::debug!("unread at {:?}: too small ({} px)", s.centre_px, s.size_px);
                 continue;
