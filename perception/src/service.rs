@@ -513,7 +513,12 @@ mod tests {
     fn a_marks_size_is_its_least_foreshortened_side() {
         // A 40 px mark seen 60° off head-on about its vertical axis: 20 px wide, 40 px tall
         // (slightly tapered by perspective).
-        let corners = [[100.0, 100.0], [120.0, 101.0], [120.0, 139.0], [100.0, 140.0]];
+        let corners = [
+            [100.0, 100.0],
+            [120.0, 101.0],
+            [120.0, 139.0],
+            [100.0, 140.0],
+        ];
         assert!((max_side(&corners) - 40.0).abs() < 1e-9);
     }
 
