@@ -507,7 +507,7 @@ mod tests {
     }
 
     #[test]
-    fn an_edge_view_looks_again_only_after_a_pick_in_its_field() {
+    fn an_edge_view_is_due_again_only_after_a_pick_in_its_field() {
         let table = test_table();
         let views = edge_views(&table, &|_| true);
         let near_middle = views
