@@ -1432,9 +1432,14 @@ impl Task<'_> {
         if budget == 0 {
             return Ok(false);
         }
-        let Some(views) =
-            self.views_of_unshown(None, budget.min(UNSHOWN_VIEWS_A_SEARCH), UNSHOWN_MIN_GAIN)
-        else {
+        // On the whole table, the low views from beside its edges due again are candidates too.
+        let edges = self.edge_views_due();
+        let Some(views) = self.views_of_unshown(
+            None,
+            &edges,
+            budget.min(UNSHOWN_VIEWS_A_SEARCH),
+            UNSHOWN_MIN_GAIN,
+        ) else {
             return Ok(false);
         };
         if views.is_empty() {
@@ -1442,7 +1447,6 @@ impl Task<'_> {
         }
         self.unshown_views += views.len();
         // An edge view chosen is looked from again: not due until the next pick in its field.
-        let edges = self.edge_views_due();
         self.edges_seen.extend(edges.into_iter().filter(|e| {
             views.iter().any(|v| {
                 (v.translation.vector - e.robot_from_camera.translation.vector).norm() < 1e-9
@@ -1454,11 +1458,12 @@ impl Task<'_> {
 
     /// Up to `max` views ([`shown::covering_views`], each showing at least `min_gain`) of the
     /// marks no image has shown — on the whole table, or within [`UNSHOWN_NEAR_M`] of
-    /// `near` (horizontally): `None` when there are no such marks, empty when no view the
-    /// hand can take shows them.
+    /// `near` (horizontally) — from the candidate views the hand can take and the `edges`:
+    /// `None` when there are no such marks, empty when no view shows them.
     fn views_of_unshown(
         &mut self,
         near: Option<&Vector3<f64>>,
+        edges: &[EdgeView],
         max: usize,
         min_gain: usize,
     ) -> Option<Vec<Transform>> {
@@ -1489,10 +1494,7 @@ impl Task<'_> {
                     || in_free_space(table, moving.corners_at(&hand)))
                 && clearance::pose_clear(&moving, &hand, &containers, CLEARANCE_M)
         });
-        // On the whole table, also the low views from beside its edges due again.
-        if near.is_none() {
-            candidates.extend(self.edge_views_due().iter().map(|e| e.robot_from_camera));
-        }
+        candidates.extend(edges.iter().map(|e| e.robot_from_camera));
         let views = if unshown.is_empty() {
             Vec::new()
         } else {
@@ -1992,7 +1994,7 @@ impl Task<'_> {
                 self.absorb_perception();
                 if self.estimates.len() == known
                     && let Some(views) =
-                        self.views_of_unshown(Some(&near), UNSHOWN_VIEWS_A_SEARCH, 1)
+                        self.views_of_unshown(Some(&near), &[], UNSHOWN_VIEWS_A_SEARCH, 1)
                     && !views.is_empty()
                 {
                     self.search_at(SEARCH_ELEVATION_DEG, Looks::Views(views))?;
@@ -2395,7 +2397,7 @@ const LOWEST_MARK_Z_M: f64 = 0.03;
 /// The name the table's marks carry.
 const TABLE_NAME: &str = "table";
 
-/// Elevation of the search viewpoints above the table (deg), and of the second, lower look.
+/// Elevation of the search viewpoints above the table (deg).
 const SEARCH_ELEVATION_DEG: f64 = 35.0;
 
 /// Unread spots this close to the mark looked at are taken for the same object (m).
