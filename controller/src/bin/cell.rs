@@ -75,7 +75,7 @@ fn main() -> anyhow::Result<std::process::ExitCode> {
     if let Command::Demo(args) = &cli.command {
         return run_demo(args);
     }
-    tracing_init();
+    tracing_init(false);
     run(cli.command).map(|()| std::process::ExitCode::SUCCESS)
 }
 
@@ -83,7 +83,7 @@ fn main() -> anyhow::Result<std::process::ExitCode> {
 fn run_demo(
     args: &controller::supervisor::demo::DemoArgs,
 ) -> anyhow::Result<std::process::ExitCode> {
-    tracing_init();
+    tracing_init(true);
     let summary = controller::supervisor::demo::run_demo(args)?;
     if args.json {
         println!("{}", serde_json::to_string(&summary)?);
@@ -97,13 +97,27 @@ fn run_demo(
     })
 }
 
-fn tracing_init() {
-    let _ = tracing_subscriber::fmt()
-        .with_env_filter(
+/// Warnings (or `RUST_LOG`) to stderr; for the demo also the supervisor's debug events to
+/// its flight recorder (a failed trial's log in the report).
+fn tracing_init(flight_recorder: bool) {
+    use tracing_subscriber::Layer as _;
+    use tracing_subscriber::layer::SubscriberExt as _;
+    use tracing_subscriber::util::SubscriberInitExt as _;
+    let stderr = tracing_subscriber::fmt::layer()
+        .with_writer(std::io::stderr)
+        .with_filter(
             tracing_subscriber::EnvFilter::try_from_default_env()
                 .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("warn")),
+        );
+    let recorder = flight_recorder.then(|| {
+        controller::supervisor::flight_log::FlightRecorder.with_filter(
+            tracing_subscriber::filter::Targets::new()
+                .with_target("controller::supervisor", tracing::Level::DEBUG),
         )
-        .with_writer(std::io::stderr)
+    });
+    let _ = tracing_subscriber::registry()
+        .with(stderr)
+        .with(recorder)
         .try_init();
 }
 

@@ -340,6 +340,7 @@ pub fn run_demo(args: &DemoArgs) -> anyhow::Result<Summary> {
         let (spec, scene_args) = scene_of(args, k)?;
         let cfg = task_config(&spec, args)?;
         let trial_instance = format!("{instance}-{k}");
+        super::flight_log::start();
         let record =
             match TrialCell::start(args, &trial_instance, &scene_args, k, &controller_config) {
                 Ok(mut cell) => {
@@ -354,6 +355,12 @@ pub fn run_demo(args: &DemoArgs) -> anyhow::Result<Summary> {
                 },
             };
         report::write_trial_svg(&args.report, k + 1, &spec, &record)?;
+        let log = super::flight_log::take();
+        if record.failure.is_some() && !log.is_empty() {
+            let path = args.report.join(format!("trial-{:02}.log", k + 1));
+            std::fs::write(&path, log.join("\n") + "\n")
+                .with_context(|| format!("cannot write {}", path.display()))?;
+        }
         bar.set_message(match &record.failure {
             None => format!("trial {} ok", k + 1),
             Some(f) => format!("trial {} failed: {f}", k + 1),
@@ -455,7 +462,7 @@ pub fn print_summary(summary: &Summary, report_dir: &Path) {
         summary.wall_time_s
     );
     println!(
-        "report: {} (trial-NN.svg top views, summary.json)",
+        "report: {} (trial-NN.svg top views, trial-NN.log of a failed trial, summary.json)",
         report_dir.display()
     );
 }
@@ -474,6 +481,74 @@ mod tests {
     fn paper_config() -> TaskConfig {
         let args = Cli::try_parse_from(["demo"]).unwrap().demo;
         task_config(&SceneSpec::paper(), &args).unwrap()
+    }
+
+    /// A grasp the object's own box forbids (too wide for the jaw, or a finger in the box at
+    /// the grasp pose) is refused in every scene: a description shipped with one offers
+    /// fewer candidates than it seems to (the bottle's diagonal side grasps did).
+    #[test]
+    fn every_shipped_grasp_fits_its_own_object_standing_alone_on_the_table() {
+        use crate::planning::{
+            HandModel, KnownObject, ObstacleRef, RefusalReason, Scene, Workspace, plan,
+        };
+        let cfg = paper_config();
+        let t = cfg.table;
+        let centre =
+            t.robot_from_table * nalgebra::Point3::new(t.size_m[0] / 2.0, t.size_m[1] / 2.0, 0.0);
+        let hand = HandModel::paper_like();
+        let mut checked = 0;
+        for (file, text) in perception::objects::ALL {
+            let d = perception::ObjectDescription::from_toml_str(text).unwrap();
+            if d.kind != perception::description::Kind::Object {
+                continue;
+            }
+            for yaw_deg in [0.0_f64, 35.0, 90.0] {
+                let shape = super::super::candidates::box_of(&d.shape);
+                let object = KnownObject {
+                    name: d.name.clone(),
+                    storage: d.container.clone(),
+                    shape,
+                    robot_from_object: nalgebra::Isometry3::from_parts(
+                        nalgebra::Translation3::from(centre.coords),
+                        nalgebra::UnitQuaternion::from_euler_angles(0.0, 0.0, yaw_deg.to_radians()),
+                    ),
+                    covariance: nalgebra::Matrix6::from_diagonal(&nalgebra::Vector6::new(
+                        1e-6, 1e-6, 1e-6, 1e-5, 1e-5, 1e-5,
+                    )),
+                    candidates: super::super::candidates::grasp_candidates(
+                        &shape,
+                        &d.grasps,
+                        hand.max_opening_m,
+                    ),
+                };
+                let scene = Scene {
+                    name: file.into(),
+                    table: t,
+                    objects: vec![object],
+                    unseen: Vec::new(),
+                    hand: hand.clone(),
+                    workspace: Workspace::default(),
+                    config: cfg.planner,
+                };
+                let p = plan(&scene).unwrap();
+                for r in &p.objects[0].refused {
+                    let own = match &r.reason {
+                        RefusalReason::JawOpening { .. } => true,
+                        RefusalReason::Collision { obstacle, .. } => {
+                            *obstacle == ObstacleRef::Target
+                        }
+                        _ => false,
+                    };
+                    assert!(
+                        !own,
+                        "{file} at yaw {yaw_deg}°: {} refused: {:?}",
+                        r.candidate_name, r.reason
+                    );
+                }
+                checked += d.grasps.len();
+            }
+        }
+        assert!(checked >= 3 * 3 * 4, "{checked} grasps checked");
     }
 
     #[test]

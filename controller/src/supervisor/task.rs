@@ -26,11 +26,10 @@ use super::views::{
     EdgeView, UNKNOWN_TOP_M, edge_views, fingers_up, in_free_space, raise_view, search_views,
     table_centre, turned_view, views_around, views_of,
 };
-use super::{clearance, shown};
+use super::{candidates, clearance, shown};
 use crate::planning::frames::{Transform, shm_pose_from_transform, transform_from_shm_pose};
 use crate::planning::{
-    Approach, BoxShape, GraspCandidate, HandModel, KnownObject, PlannerConfig, Scene, Table,
-    Workspace,
+    Approach, BoxShape, HandModel, KnownObject, PlannerConfig, Scene, Table, Workspace,
 };
 
 /// Fixed settings of the task (the cell's configuration, not the scene's truth).
@@ -984,13 +983,9 @@ impl Task<'_> {
     fn box_of(&self, name: &str, e: &ObjectEstimate) -> Option<clearance::KnownBox> {
         let d = self.described.get(name)?;
         let pose = transform_from_shm_pose(&e.robot_from_object)?;
-        let (lo, hi) = (Vector3::from(d.shape.min), Vector3::from(d.shape.max));
         Some(clearance::KnownBox {
             robot_from_object: pose,
-            shape: BoxShape {
-                center_m: (lo + hi) / 2.0,
-                half_extents_m: (hi - lo) / 2.0,
-            },
+            shape: candidates::box_of(&d.shape),
         })
     }
 
@@ -1797,29 +1792,8 @@ impl Task<'_> {
             let Some((pose, cov)) = crate::planning::scene::pose_from_estimate(e) else {
                 continue;
             };
-            let min = Vector3::from(d.shape.min);
-            let max = Vector3::from(d.shape.max);
-            let shape = BoxShape {
-                center_m: (min + max) / 2.0,
-                half_extents_m: (max - min) / 2.0,
-            };
-            // Every candidate at the roomy opening first; then, for the tight spots where a
-            // finger would meet a neighbour, each again at the narrow one (the planner keeps
-            // the user's order within a coverage class, so a narrow one is taken only where
-            // it is better covered or the roomy ones are refused).
-            let candidates = [(JAW_ROOM_M, ""), (JAW_ROOM_NARROW_M, " narrow")]
-                .iter()
-                .flat_map(|&(room, tag)| {
-                    d.grasps
-                        .iter()
-                        .enumerate()
-                        .map(move |(k, g)| GraspCandidate {
-                            name: format!("grasp {k}{tag}"),
-                            object_from_hand: *g,
-                            jaw_opening_m: jaw_opening(&shape, g, room, hand.max_opening_m),
-                        })
-                })
-                .collect();
+            let shape = candidates::box_of(&d.shape);
+            let candidates = candidates::grasp_candidates(&shape, &d.grasps, hand.max_opening_m);
             objects.push(KnownObject {
                 name: name.clone(),
                 storage: d.storage.clone(),
@@ -1943,10 +1917,9 @@ impl Task<'_> {
                 .and_then(|e| transform_from_shm_pose(&e.robot_from_object));
             let (Some(robot_from_object), Some(shape)) = (
                 object,
-                self.described.get(name).map(|d| BoxShape {
-                    center_m: (Vector3::from(d.shape.min) + Vector3::from(d.shape.max)) / 2.0,
-                    half_extents_m: (Vector3::from(d.shape.max) - Vector3::from(d.shape.min)) / 2.0,
-                }),
+                self.described
+                    .get(name)
+                    .map(|d| candidates::box_of(&d.shape)),
             ) else {
                 continue;
             };
@@ -2901,26 +2874,6 @@ fn collect_targets(
     }
 }
 
-/// The jaw opening for a candidate: the box's width across the jaw plus 30 mm, at most the
-/// hand's.
-/// Jaw opening beyond the object's width for a grasp (m): 15 mm each side, room for the
-/// fingers to pass the object's edges however it was estimated.
-const JAW_ROOM_M: f64 = 0.030;
-/// The narrow opening beyond the object's width (m), for a grasp between close neighbours:
-/// 10 mm each side, still many times the worst position error of the demo runs (≈ 1 mm).
-const JAW_ROOM_NARROW_M: f64 = 0.020;
-
-/// The jaw opening for grasping `shape` at `object_from_hand`: its width across the jaw and
-/// `room_m`, at most `max_m`.
-fn jaw_opening(shape: &BoxShape, object_from_hand: &Transform, room_m: f64, max_m: f64) -> f64 {
-    let jaw = object_from_hand.rotation * Vector3::y();
-    let width = 2.0
-        * (0..3)
-            .map(|k| jaw[k].abs() * shape.half_extents_m[k])
-            .sum::<f64>();
-    (width + room_m).min(max_m)
-}
-
 fn symmetric(c: &Matrix6<f64>) -> Matrix6<f64> {
     (c + c.transpose()) / 2.0
 }
@@ -2950,22 +2903,6 @@ mod tests {
         };
         assert!(read.meets("juice", &Vector3::new(0.6, 0.08, 0.1)));
         assert!(!read.meets("bottle", &Vector3::new(0.6, 0.08, 0.1)));
-    }
-
-    #[test]
-    fn jaw_opening_is_the_width_across_the_jaw_plus_margin() {
-        let shape = BoxShape {
-            center_m: Vector3::zeros(),
-            half_extents_m: Vector3::new(0.03, 0.02, 0.1),
-        };
-        let straight = Transform::identity();
-        assert!((jaw_opening(&shape, &straight, JAW_ROOM_M, 0.1) - 0.07).abs() < 1e-9);
-        let turned = Transform::from_parts(
-            Translation3::identity(),
-            UnitQuaternion::from_euler_angles(0.0, 0.0, std::f64::consts::FRAC_PI_2),
-        );
-        assert!((jaw_opening(&shape, &turned, JAW_ROOM_M, 0.1) - 0.09).abs() < 1e-9);
-        assert!((jaw_opening(&shape, &turned, JAW_ROOM_M, 0.08) - 0.08).abs() < 1e-9);
     }
 
     #[test]
