@@ -1851,13 +1851,8 @@ impl Task<'_> {
         let c = Matrix6::from_row_slice(&e.covariance);
         let yaw = |p: &Transform| p.rotation.euler_angles().2.to_degrees();
         let (half, centre) = d.map_or(([0.02; 3], [0.0; 3]), |d| {
-            let mut h = [0.0; 3];
-            let mut c = [0.0; 3];
-            for k in 0..3 {
-                h[k] = (d.shape.max[k] - d.shape.min[k]) / 2.0;
-                c[k] = (d.shape.max[k] + d.shape.min[k]) / 2.0;
-            }
-            (h, c)
+            let b = candidates::box_of(&d.shape);
+            (b.half_extents_m.into(), b.center_m.into())
         });
         self.rec.estimates.push(EstimateRecord {
             object: name.to_owned(),
