@@ -28,8 +28,8 @@ use drivers::protocol::gripper::{GripperError, GripperFault, GripperStatus, Obje
 use drivers::protocol::proximity::{ProximityReading, SensorStatus};
 use nalgebra::Isometry3;
 use shm_schema::{
-    AbortCause, AbortEvent, ControllerMode, GripperFaultCause, GripperRequestState, GripperState,
-    MAX_SENSORS, MotionKind, MotionRequest, Pose, Reason, SensorReading, Stamp,
+    AbortCause, AbortEvent, ArmFaultCause, ControllerMode, GripperFaultCause, GripperRequestState,
+    GripperState, MAX_SENSORS, MotionKind, MotionRequest, Pose, Reason, SensorReading, Stamp,
 };
 
 /// Marker for "no sensor involved" in an abort.
@@ -146,6 +146,12 @@ pub struct ControllerCore {
     arm_state: Option<ArmState>,
     arm_report_ns: Option<u64>,
     arm_streaming_requested: bool,
+    /// Why mode `Fault` was latched for the arm (until a Reset).
+    arm_fault_cause: ArmFaultCause,
+    /// The arm's error code of its last status frame.
+    arm_error_code: u8,
+    /// Cell time the current (or last) motion has run.
+    motion_elapsed_s: f64,
     heartbeat_ns: Option<u64>,
     active_request_id: u64,
     completed_request_id: u64,
@@ -179,6 +185,9 @@ impl ControllerCore {
             arm_state: None,
             arm_report_ns: None,
             arm_streaming_requested: false,
+            arm_fault_cause: ArmFaultCause::None,
+            arm_error_code: 0,
+            motion_elapsed_s: 0.0,
             heartbeat_ns: None,
             active_request_id: 0,
             completed_request_id: 0,
@@ -192,6 +201,12 @@ impl ControllerCore {
                 ..Outbox::default()
             },
         }
+    }
+
+    /// Makes `request_id` the one being executed; its motion has not run yet.
+    fn begin_request(&mut self, request_id: u64) {
+        self.active_request_id = request_id;
+        self.motion_elapsed_s = 0.0;
     }
 
     pub fn config(&self) -> &Resolved {
@@ -231,14 +246,16 @@ impl ControllerCore {
         self.arm_report_ns = Some(now_ns);
         match report {
             ArmReport::Feedback { pose } => self.measured = Some(to_isometry(&pose)),
-            ArmReport::Status { state, .. } => {
+            ArmReport::Status { state, error, .. } => {
                 self.arm_state = Some(state);
+                self.arm_error_code = error;
                 if state == ArmState::Fault {
                     if self.is_moving() {
                         self.abort(AbortCause::ArmFault, NO_SENSOR, f64::NAN, now_ns);
                     }
                     if self.arm_streaming_requested || self.mode != ControllerMode::Holding {
                         self.mode = ControllerMode::Fault;
+                        self.arm_fault_cause = ArmFaultCause::Device;
                     }
                     self.arm_streaming_requested = false;
                 }
@@ -296,7 +313,7 @@ impl ControllerCore {
         };
         match kind {
             MotionKind::Stop => {
-                self.active_request_id = req.request_id;
+                self.begin_request(req.request_id);
                 self.cancel_gripper_move();
                 if let Some(m) = self.motion.as_mut() {
                     m.segment.brake(self.cfg.stop_decel_m_s2);
@@ -341,8 +358,9 @@ impl ControllerCore {
                 if let Some(m) = self.measured {
                     self.commanded = m;
                 }
+                self.arm_fault_cause = ArmFaultCause::None;
                 self.mode = ControllerMode::Holding;
-                self.active_request_id = req.request_id;
+                self.begin_request(req.request_id);
                 self.completed_request_id = req.request_id;
                 self.outbox.request_done = true;
                 Ok(())
@@ -404,7 +422,7 @@ impl ControllerCore {
             slot.request_id = req.request_id;
             slot.request_state = GripperRequestState::Executing;
         }
-        self.active_request_id = req.request_id;
+        self.begin_request(req.request_id);
         Ok(())
     }
 
@@ -509,7 +527,7 @@ impl ControllerCore {
             },
             trip_distance_m: req.trip_distance_m,
         });
-        self.active_request_id = req.request_id;
+        self.begin_request(req.request_id);
         self.mode = match kind {
             MotionKind::Approach => ControllerMode::Approaching,
             _ => ControllerMode::Moving,
@@ -753,6 +771,7 @@ impl ControllerCore {
             return;
         };
         let status = m.segment.step(dt_s * self.cfg.time_scale);
+        self.motion_elapsed_s = m.segment.elapsed_s();
         self.commanded = m.segment.pose();
         self.outbox.setpoint = Some(from_isometry(&self.commanded));
         match status {
@@ -793,6 +812,7 @@ impl ControllerCore {
         if !self.arm_fresh(now_ns) {
             self.abort(AbortCause::ArmFault, NO_SENSOR, f64::NAN, now_ns);
             self.mode = ControllerMode::Fault;
+            self.arm_fault_cause = ArmFaultCause::FeedbackLost;
             return;
         }
         if let Some(m) = self.motion
@@ -873,6 +893,9 @@ impl ControllerCore {
         state.supervisor_heartbeat_ns = self.heartbeat_ns.unwrap_or(0);
         state.arm_report_ns = self.arm_report_ns.unwrap_or(0);
         state.time_scale = self.cfg.time_scale;
+        state.arm_fault_cause = self.arm_fault_cause as u32;
+        state.arm_error_code = u32::from(self.arm_error_code);
+        state.motion_elapsed_s = self.motion_elapsed_s;
         state.gripper = match self.gripper {
             None => GripperState::default(),
             Some(g) => {

@@ -519,6 +519,9 @@ impl<B: CanBus, S: SerialLink> HardLoop<B, S> {
             stats: self.stats.snapshot(),
             gripper: Default::default(),
             time_scale: 1.0,
+            arm_fault_cause: 0,
+            arm_error_code: 0,
+            motion_elapsed_s: 0.0,
         };
         self.core.fill_state(&mut state);
         if sample.write_payload(state).send().is_err() {

@@ -29,6 +29,7 @@ pub struct Segment {
     v_m_s: f64,
     braking: bool,
     brake_decel_m_s2: f64,
+    elapsed_s: f64,
 }
 
 /// What a step produced.
@@ -59,12 +60,19 @@ impl Segment {
             v_m_s: 0.0,
             braking: false,
             brake_decel_m_s2: limits.accel_m_s2,
+            elapsed_s: 0.0,
         }
     }
 
     /// Path length (m or equivalent metres).
     pub fn length_m(&self) -> f64 {
         self.length_m
+    }
+
+    /// Time the segment has been stepped for while it moved (the step that arrives counts
+    /// whole): the duration of the motion, once done.
+    pub fn elapsed_s(&self) -> f64 {
+        self.elapsed_s
     }
 
     pub fn speed_m_s(&self) -> f64 {
@@ -97,6 +105,7 @@ impl Segment {
             self.s_m = self.length_m;
             return SegmentStatus::Done;
         }
+        self.elapsed_s += dt_s;
         let a = self.limits.accel_m_s2;
         let v = if self.braking {
             (self.v_m_s - self.brake_decel_m_s2 * dt_s).max(0.0)
@@ -173,6 +182,17 @@ mod tests {
         assert!(max_a <= 2.0 + 1e-6, "accel {max_a}");
         // Trapezoid time: 0.25 s up, 0.25 s down, 0.35 s cruise = 0.85 s.
         assert!((steps as f64 * 0.001 - 0.85).abs() < 0.01, "{steps}");
+    }
+
+    #[test]
+    fn elapsed_time_is_the_motions_duration_and_stops_at_the_goal() {
+        let goal = Isometry3::translation(0.3, 0.0, 0.0);
+        let mut seg = Segment::new(Isometry3::identity(), goal, limits(0.5, 2.0));
+        let (steps, _, _) = run(&mut seg, 0.001, 10_000);
+        assert!((seg.elapsed_s() - steps as f64 * 0.001).abs() < 1e-9);
+        // Stepping a finished segment adds nothing.
+        seg.step(0.1);
+        assert!((seg.elapsed_s() - steps as f64 * 0.001).abs() < 1e-9);
     }
 
     #[test]

@@ -3,14 +3,14 @@
 use controller::config::ControllerConfig;
 use controller::core::GripperCommand;
 use controller::core::{ControllerCore, Outbox};
-use drivers::protocol::arm_can::{ArmReport, ArmState, ControlCommand, StopReason};
+use drivers::protocol::arm_can::{ArmReport, ArmState, ControlCommand, StopReason, error_code};
 use drivers::protocol::gripper::{
     Activation, GripperError, GripperFault, GripperStatus, ObjectStatus, Operation,
 };
 use drivers::protocol::proximity::{ProximityReading, SensorStatus};
 use shm_schema::{
-    AbortCause, ControllerMode, ControllerState, GripperFaultCause, GripperObjectStatus,
-    GripperRequestState, MotionKind, MotionRequest, Pose, Stamp,
+    AbortCause, ArmFaultCause, ControllerMode, ControllerState, GripperFaultCause,
+    GripperObjectStatus, GripperRequestState, MotionKind, MotionRequest, Pose, Stamp,
 };
 
 const MS: u64 = 1_000_000;
@@ -290,6 +290,51 @@ fn missing_arm_feedback_during_motion_faults_and_stops() {
     assert!(stopped);
     assert_eq!(rig.core.mode(), ControllerMode::Fault);
     assert_eq!(rig.last.abort.unwrap().cause, AbortCause::ArmFault as u32);
+    assert_eq!(
+        rig.state().arm_fault_cause,
+        ArmFaultCause::FeedbackLost as u32
+    );
+}
+
+#[test]
+fn an_arm_fault_during_motion_stops_and_says_the_arms_error_until_a_reset() {
+    let mut rig = Rig::new();
+    rig.core.on_request(
+        &request(3, MotionKind::MoveTo, pose(0.4, 0.3, 0.3)),
+        rig.now,
+    );
+    rig.tick();
+    assert_eq!(rig.state().arm_fault_cause, ArmFaultCause::None as u32);
+    rig.core.on_arm_report(
+        ArmReport::Status {
+            state: ArmState::Fault,
+            error: error_code::SETPOINT_JUMP,
+            applied_seq: 0,
+            quick_stops: 0,
+        },
+        rig.now,
+    );
+    let out = rig.core.take_outbox();
+    assert_eq!(
+        out.abort.expect("an abort").cause,
+        AbortCause::ArmFault as u32
+    );
+    assert_eq!(rig.core.mode(), ControllerMode::Fault);
+    let s = rig.state();
+    assert_eq!(s.arm_fault_cause, ArmFaultCause::Device as u32);
+    assert_eq!(s.arm_error_code, u32::from(error_code::SETPOINT_JUMP));
+    // Nothing moves until a Reset, which clears the cause (the arm's code is what it
+    // reports next).
+    let reason = rig.refusal_of(request(4, MotionKind::MoveTo, pose(0.4, 0.0, 0.3)));
+    assert!(reason.contains("Fault"), "{reason}");
+    rig.core
+        .on_request(&request(5, MotionKind::Reset, Pose::IDENTITY), rig.now);
+    assert_eq!(rig.core.mode(), ControllerMode::Holding);
+    assert_eq!(rig.state().arm_fault_cause, ArmFaultCause::None as u32);
+    assert_eq!(
+        rig.core.take_outbox().control,
+        Some(ControlCommand::ResetFault)
+    );
 }
 
 #[test]

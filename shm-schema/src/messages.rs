@@ -512,6 +512,38 @@ pub struct ControllerState {
     /// Cell time per wall time of the motion generator (`motion.time_scale`); 1 on a real
     /// cell, > 1 only on a virtual one.
     pub time_scale: f64,
+    /// An [`ArmFaultCause`] as `u32`: why the controller last latched mode `Fault` for the
+    /// arm (cleared by a Reset).
+    pub arm_fault_cause: u32,
+    /// The arm's own error code of its last status frame (`arm_can::error_code`); 0 = none.
+    pub arm_error_code: u32,
+    /// Cell time the motion generator has run the current motion for, or the last one once
+    /// it ended (done or aborted): the motion's duration as the arm moves it, free of the
+    /// latency of whoever waits for it (which a time scale > 1 would stretch); 0 = none.
+    pub motion_elapsed_s: f64,
+}
+
+/// Why the controller latched a fault for the arm (the `arm_fault_cause` field of
+/// [`ControllerState`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[repr(u32)]
+pub enum ArmFaultCause {
+    None = 0,
+    /// The arm reported state Fault (see [`ControllerState::arm_error_code`]).
+    Device = 1,
+    /// The arm's status and feedback frames stopped arriving during a motion.
+    FeedbackLost = 2,
+}
+
+impl ArmFaultCause {
+    pub fn from_raw(raw: u32) -> Option<Self> {
+        match raw {
+            0 => Some(Self::None),
+            1 => Some(Self::Device),
+            2 => Some(Self::FeedbackLost),
+            _ => None,
+        }
+    }
 }
 
 /// Why an approach was aborted (the `cause` field of [`AbortEvent`]).
@@ -655,6 +687,11 @@ mod tests {
             Some(GripperFaultCause::NoResponse)
         );
         assert_eq!(ControllerMode::from_raw(99), None);
+        assert_eq!(
+            ArmFaultCause::from_raw(2),
+            Some(ArmFaultCause::FeedbackLost)
+        );
+        assert_eq!(ArmFaultCause::from_raw(3), None);
         assert_eq!(AbortCause::from_raw(3), Some(AbortCause::SensorSilent));
         assert_eq!(PixelFormat::from_raw(7), None);
     }

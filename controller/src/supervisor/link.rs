@@ -11,11 +11,47 @@ use iceoryx2::port::subscriber::Subscriber;
 use iceoryx2::prelude::*;
 
 use super::heartbeat::{HeartbeatPacer, PROGRESS_BOUND};
+use drivers::protocol::arm_can;
 use shm_schema::{
-    AbortCause, AbortEvent, CaptureRequest, CellBus, ControllerMode, ControllerState, FrameReport,
-    GripperObjectStatus, MarkObservation, MotionKind, MotionRequest, Name, ObjectEstimate,
-    PerceptionCommand, PerceptionCommandKind, Pose, SimTruth, Stamp, catalogue,
+    AbortCause, AbortEvent, ArmFaultCause, CaptureRequest, CellBus, ControllerMode,
+    ControllerState, FrameReport, GripperFaultCause, GripperObjectStatus, MarkObservation,
+    MotionKind, MotionRequest, Name, ObjectEstimate, PerceptionCommand, PerceptionCommandKind,
+    Pose, SimTruth, Stamp, catalogue,
 };
+
+/// What a controller in mode `Fault` says about why: the arm's cause (with the arm's own
+/// error code) and the gripper's, whichever is set.
+pub fn fault_description(s: &ControllerState) -> String {
+    let mut parts = Vec::new();
+    match ArmFaultCause::from_raw(s.arm_fault_cause) {
+        Some(ArmFaultCause::None) => {}
+        Some(ArmFaultCause::Device) => {
+            let code = u8::try_from(s.arm_error_code).unwrap_or(u8::MAX);
+            parts.push(format!(
+                "the arm faulted: {} (error {})",
+                arm_can::error_code::describe(code),
+                s.arm_error_code
+            ));
+        }
+        Some(ArmFaultCause::FeedbackLost) => {
+            parts.push("the arm's feedback stopped arriving".to_owned());
+        }
+        None => parts.push(format!("arm fault cause {}", s.arm_fault_cause)),
+    }
+    match GripperFaultCause::from_raw(s.gripper.fault_cause) {
+        Some(GripperFaultCause::None) => {}
+        Some(c) => parts.push(format!(
+            "the gripper faulted: {c:?} (fault code {:#04x})",
+            s.gripper.fault_code
+        )),
+        None => parts.push(format!("gripper fault cause {}", s.gripper.fault_cause)),
+    }
+    if parts.is_empty() {
+        "controller fault (no cause reported)".to_owned()
+    } else {
+        format!("controller fault: {}", parts.join("; "))
+    }
+}
 
 /// Poll interval of every wait.
 const POLL: Duration = Duration::from_micros(500);
@@ -87,6 +123,9 @@ pub struct SupervisorLink {
     pub last_state: Option<ControllerState>,
     /// The newest truth of the virtual cell.
     pub last_truth: Option<SimTruth>,
+    /// Cell time the arm has moved for in the requests executed so far, as the controller's
+    /// motion generator ran them ([`ControllerState::motion_elapsed_s`]).
+    pub moved_cell_s: f64,
     /// Mark observations received, in order (drained by the task).
     pub mark_inbox: Vec<MarkObservation>,
     /// Object estimates received, in order (drained by the task).
@@ -119,6 +158,7 @@ impl SupervisorLink {
             seq: 0,
             next_id: 1,
             last_state: None,
+            moved_cell_s: 0.0,
             last_truth: None,
             mark_inbox: Vec::new(),
             object_inbox: Vec::new(),
@@ -200,7 +240,8 @@ impl SupervisorLink {
         Ok(id)
     }
 
-    /// Sends a request and waits for its end.
+    /// Sends a request and waits for its end; the cell time the arm moved for it is added
+    /// to [`Self::moved_cell_s`].
     pub fn execute(
         &mut self,
         req: MotionRequest,
@@ -210,6 +251,23 @@ impl SupervisorLink {
         // Drop stale abort events first.
         while self.aborts.receive().map_err(bus_err)?.is_some() {}
         let id = self.send(req)?;
+        let outcome = self.await_outcome(id, timeout, watch);
+        // The newest state of this request has how long its motion ran (up to a cycle
+        // short of the end of an aborted one, whose event can come first).
+        if let Some(s) = &self.last_state
+            && s.active_request_id == id
+        {
+            self.moved_cell_s += s.motion_elapsed_s;
+        }
+        outcome
+    }
+
+    fn await_outcome(
+        &mut self,
+        id: u64,
+        timeout: Duration,
+        watch: &mut dyn Watch,
+    ) -> Result<Outcome, WaitError> {
         let end = Instant::now() + timeout;
         loop {
             self.tick()?;
@@ -232,10 +290,7 @@ impl SupervisorLink {
                 }
                 match ControllerMode::from_raw(s.mode) {
                     Some(ControllerMode::Fault) => {
-                        return Ok(Outcome::Fault(format!(
-                            "controller fault (gripper fault cause {})",
-                            s.gripper.fault_cause
-                        )));
+                        return Ok(Outcome::Fault(fault_description(s)));
                     }
                     Some(ControllerMode::SupervisorLost) => {
                         return Ok(Outcome::Fault("the controller lost the supervisor".into()));
@@ -355,5 +410,38 @@ pub fn request(kind: MotionKind, target: Pose) -> MotionRequest {
         trip_distance_m: 0.0,
         jaw_opening_m: 0.0,
         grip_force_n: 0.0,
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_fault_says_which_device_and_why() {
+        let mut s = ControllerState {
+            mode: ControllerMode::Fault as u32,
+            arm_fault_cause: ArmFaultCause::Device as u32,
+            arm_error_code: u32::from(arm_can::error_code::SETPOINT_JUMP),
+            ..Default::default()
+        };
+        let arm = fault_description(&s);
+        assert!(
+            arm.contains("the arm faulted") && arm.contains("jumped"),
+            "{arm}"
+        );
+        assert!(!arm.contains("gripper"), "{arm}");
+        s.arm_fault_cause = ArmFaultCause::None as u32;
+        s.gripper.fault_cause = GripperFaultCause::NoResponse as u32;
+        let gripper = fault_description(&s);
+        assert!(
+            gripper.contains("the gripper faulted: NoResponse"),
+            "{gripper}"
+        );
+        assert!(!gripper.contains("arm"), "{gripper}");
+        s.gripper.fault_cause = 0;
+        assert!(fault_description(&s).contains("no cause reported"));
+        s.arm_fault_cause = 77;
+        assert!(fault_description(&s).contains("arm fault cause 77"));
     }
 }

@@ -21,7 +21,7 @@ use shm_schema::{
 use perception::geometry::look_at;
 
 use super::drops::{Bin, container_walls, drop_candidates};
-use super::link::{Outcome, SupervisorLink, WaitError, Watch, request};
+use super::link::{self, Outcome, SupervisorLink, WaitError, Watch, request};
 use super::views::{
     EdgeView, UNKNOWN_TOP_M, edge_views, fingers_up, in_free_space, raise_view, search_views,
     table_centre, turned_view, views_around, views_of,
@@ -458,9 +458,21 @@ impl Task<'_> {
         Ok(())
     }
 
-    /// Cell time of a motion that took `wall` (the virtual cell runs scaled).
+    /// Cell time of a step that took `wall` (the virtual cell runs scaled).
     fn cell_s(&self, wall: Duration) -> f64 {
         wall.as_secs_f64() * self.cfg.time_scale
+    }
+
+    /// Cell time of a step of the arm's that took `wall`, from `moved_before` (the link's
+    /// [`SupervisorLink::moved_cell_s`] when it began): the arm's motion for as long as the
+    /// controller's generator ran it, and the rest of the step (requests and replies going
+    /// between processes: milliseconds, on a real cell too) as the wall time it took.
+    /// Scaling the whole step would count every millisecond of latency in the virtual cell
+    /// as the time scale's worth (0.2 s at the default 200) — as much again as the motion,
+    /// for a short move at 500 mm/s.
+    fn arm_step_cell_s(&self, wall: Duration, moved_before: f64) -> f64 {
+        let moved = self.link.moved_cell_s - moved_before;
+        moved + (wall.as_secs_f64() - moved / self.cfg.time_scale).max(0.0)
     }
 
     fn motion_timeout(&self, distance_m: f64, speed_m_s: f64) -> Duration {
@@ -488,9 +500,10 @@ impl Task<'_> {
         let mut req = request(MotionKind::MoveTo, shm_pose_from_transform(target));
         req.speed_m_s = self.cfg.speed_m_s;
         let t = Instant::now();
+        let moved_before = self.link.moved_cell_s;
         let timeout = self.motion_timeout(d, self.cfg.speed_m_s);
         let outcome = self.execute_recovering(req, timeout, what);
-        let cell = self.cell_s(t.elapsed());
+        let cell = self.arm_step_cell_s(t.elapsed(), moved_before);
         tracing::debug!(
             "timing: {what}: {cell:.2} s cell for {:.0} mm, {:.0}°",
             (target.translation.vector - from.translation.vector).norm() * 1e3,
@@ -532,7 +545,19 @@ impl Task<'_> {
                 Outcome::Aborted {
                     cause: Some(c @ (AbortCause::ArmFault | AbortCause::GripperFault)),
                     ..
-                } => format!("{c:?}"),
+                } => {
+                    // The abort event can come before the state that says why: wait for it.
+                    let procs = &mut *self.procs;
+                    let latched = self.link.wait_state(
+                        Duration::from_millis(50),
+                        &mut ProcWatch(procs),
+                        |s| ControllerMode::from_raw(s.mode) == Some(ControllerMode::Fault),
+                    )?;
+                    match (&self.link.last_state, latched) {
+                        (Some(s), true) => format!("{c:?}: {}", link::fault_description(s)),
+                        _ => format!("{c:?}"),
+                    }
+                }
                 _ => return Ok(outcome),
             };
             if self.rec.recoveries.len() >= MAX_RECOVERIES {
@@ -757,9 +782,10 @@ impl Task<'_> {
                 req.trip_distance_m = trip_m;
                 let d = (target.translation.vector - here.translation.vector).norm();
                 let t = Instant::now();
+                let moved_before = self.link.moved_cell_s;
                 let timeout = self.motion_timeout(d, DESCENT_WATCH_SPEED_M_S);
                 let outcome = self.execute_recovering(req, timeout, what);
-                self.rec.time.motion_s += self.cell_s(t.elapsed());
+                self.rec.time.motion_s += self.arm_step_cell_s(t.elapsed(), moved_before);
                 match outcome? {
                     Outcome::Done => return Ok(true),
                     Outcome::Aborted {
@@ -2057,6 +2083,7 @@ impl Task<'_> {
                 continue;
             }
             let t = Instant::now();
+            let moved_before = self.link.moved_cell_s;
             let timeout = self.motion_timeout(a.approach_length_m, a.speed_m_s);
             let mut outcome;
             let mut tries = 0;
@@ -2140,8 +2167,9 @@ impl Task<'_> {
                     _ => break,
                 }
             }
-            self.rec.time.motion_s += self.cell_s(t.elapsed());
-            tracing::debug!("timing: approach: {:.2} s cell", self.cell_s(t.elapsed()));
+            let cell = self.arm_step_cell_s(t.elapsed(), moved_before);
+            self.rec.time.motion_s += cell;
+            tracing::debug!("timing: approach: {cell:.2} s cell");
             let mut record = ApproachRecord {
                 object: name.to_owned(),
                 candidate: a.candidate_name.clone(),

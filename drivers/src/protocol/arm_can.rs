@@ -104,6 +104,17 @@ pub mod error_code {
     pub const SETPOINT_JUMP: u8 = 2;
     /// A setpoint outside the arm's reach.
     pub const UNREACHABLE: u8 = 3;
+
+    /// What an error code means, for messages ("unknown" for a code this layout lacks).
+    pub fn describe(code: u8) -> &'static str {
+        match code {
+            NONE => "no error",
+            SETPOINT_TIMEOUT => "setpoints stopped arriving",
+            SETPOINT_JUMP => "a setpoint jumped too far from the arm",
+            UNREACHABLE => "a setpoint out of reach",
+            _ => "unknown error code",
+        }
+    }
 }
 
 /// Host → arm messages.

@@ -48,6 +48,8 @@ const PUBLISH_PERIOD: Duration = Duration::from_millis(10);
 const SENSOR_PERIOD_NS: u64 = 1_000_000;
 /// Arm report period (wall).
 const ARM_REPORT_PERIOD_WALL_NS: u64 = 1_000_000;
+/// The longest stall of a process (wall) the virtual arm's timing checks tolerate.
+const TOLERATED_STALL_WALL_NS: u64 = 60_000_000;
 /// Jaw opening beyond the grasped width at which the object counts as let go.
 const RELEASE_MARGIN_M: f64 = 0.002;
 
@@ -141,6 +143,30 @@ fn validate_options(o: &CellOptions) -> anyhow::Result<()> {
     Ok(())
 }
 
+/// The emulated arm of a cell whose time runs `scale` times faster than the wall.
+///
+/// Both of its timing checks tolerate a scheduling stall of [`TOLERATED_STALL_WALL_NS`]
+/// (four processes share two cores here), a stall that the time scale stretches: the
+/// setpoint watchdog (the controller streams every wall millisecond), and the setpoint jump
+/// check, which compares a setpoint with the TCP when the arm reads it, so a stalled arm
+/// reads setpoints that ran ahead at up to the speed limit for the whole stall. At scale
+/// 1 (a real-time cell) the jump check keeps the arm's own 0.25 m; at the demo's 200 a
+/// 2.5 ms stall at 500 mm/s already leads by 0.25 m, and faulted the arm several times a
+/// run.
+fn virtual_arm_config(scale: f64, initial_pose: shm_schema::Pose) -> ArmConfig {
+    let defaults = ArmConfig::default();
+    let stall_s = TOLERATED_STALL_WALL_NS as f64 * 1e-9 * scale;
+    ArmConfig {
+        report_period_ns: (ARM_REPORT_PERIOD_WALL_NS as f64 * scale) as u64,
+        watchdog_ns: (TOLERATED_STALL_WALL_NS as f64 * scale) as u64,
+        max_setpoint_jump_m: defaults
+            .max_setpoint_jump_m
+            .max(defaults.max_speed_m_s * stall_s),
+        initial_pose,
+        ..defaults
+    }
+}
+
 impl VirtualCell {
     /// Builds the world and opens every device on its transport.
     pub fn open(options: CellOptions) -> anyhow::Result<Self> {
@@ -156,15 +182,7 @@ impl VirtualCell {
         let home = world.hand_pose();
         let arm = ArmEmulator::new(
             open_can(&options.arm_bus)?,
-            ArmConfig {
-                report_period_ns: (ARM_REPORT_PERIOD_WALL_NS as f64 * scale) as u64,
-                // The controller streams every wall millisecond; allow 60 of them (three
-                // processes share two cores here).
-                watchdog_ns: (60_000_000.0 * scale) as u64,
-                max_setpoint_jump_m: 0.25,
-                initial_pose: to_shm_pose(&home),
-                ..ArmConfig::default()
-            },
+            virtual_arm_config(scale, to_shm_pose(&home)),
         )?;
         let sensor_count = world.hand().sensors.len();
         let layout = ProximityCanLayout {
@@ -399,5 +417,29 @@ impl VirtualCell {
         }
         self.truth.send_copy(truth)?;
         Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_virtual_arm_tolerates_the_same_wall_stall_at_every_time_scale() {
+        let real_time = virtual_arm_config(1.0, shm_schema::Pose::IDENTITY);
+        assert_eq!(
+            real_time.max_setpoint_jump_m,
+            ArmConfig::default().max_setpoint_jump_m
+        );
+        assert_eq!(real_time.watchdog_ns, TOLERATED_STALL_WALL_NS);
+        let demo = virtual_arm_config(200.0, shm_schema::Pose::IDENTITY);
+        assert_eq!(demo.watchdog_ns, 200 * TOLERATED_STALL_WALL_NS);
+        // A stall of the tolerated length at 500 mm/s leads the TCP by this much.
+        let lead_m = 0.5 * TOLERATED_STALL_WALL_NS as f64 * 1e-9 * 200.0;
+        assert!(
+            demo.max_setpoint_jump_m >= lead_m,
+            "{}",
+            demo.max_setpoint_jump_m
+        );
     }
 }
