@@ -44,16 +44,21 @@ pub(crate) fn grasp_candidates(
         .collect()
 }
 
+/// The width of `shape` across the jaw of a hand at `object_from_hand`: the opening of
+/// jaws closed on it.
+pub(crate) fn width_across_jaw(shape: &BoxShape, object_from_hand: &Transform) -> f64 {
+    let jaw = object_from_hand.rotation * Vector3::y();
+    2.0 * (0..3)
+        .map(|k| jaw[k].abs() * shape.half_extents_m[k])
+        .sum::<f64>()
+}
+
 /// The jaw opening for grasping `shape` at `object_from_hand`: its width across the jaw and
 /// `room_m`, at most `max_m` — unless even the narrow room does not fit: then the width the
 /// grasp needs, which the planner refuses for what it is (too wide for the jaw) rather than
 /// as a finger meeting the object at a capped opening.
 fn jaw_opening(shape: &BoxShape, object_from_hand: &Transform, room_m: f64, max_m: f64) -> f64 {
-    let jaw = object_from_hand.rotation * Vector3::y();
-    let width = 2.0
-        * (0..3)
-            .map(|k| jaw[k].abs() * shape.half_extents_m[k])
-            .sum::<f64>();
+    let width = width_across_jaw(shape, object_from_hand);
     if width + JAW_ROOM_NARROW_M.min(room_m) > max_m {
         width + room_m
     } else {

@@ -20,7 +20,7 @@ use shm_schema::{
 
 use perception::geometry::look_at;
 
-use super::drops::{Bin, container_walls, drop_candidates};
+use super::drops::{Bin, Drop as DropPlace, container_walls, drop_candidates};
 use super::link::{self, Outcome, SupervisorLink, WaitError, Watch, request};
 use super::views::{
     EdgeView, UNKNOWN_TOP_M, edge_views, fingers_up, in_free_space, raise_view, search_views,
@@ -625,6 +625,61 @@ impl Task<'_> {
             })
     }
 
+    /// How [`Self::route`] plans a way of kind `how`.
+    fn route_spec(&self, how: Way) -> clearance::RouteSpec {
+        clearance::RouteSpec {
+            safe_z_m: self.cfg.safe_z_m,
+            min_turn_z_m: MIN_TURN_HAND_Z_M,
+            margins: match how {
+                Way::ToStandoff => clearance::Margins {
+                    way_m: CLEARANCE_M,
+                    end_m: 0.0,
+                    end_zone_m: STANDOFF_END_ZONE_M,
+                    step_m: ROUTE_STEP_M,
+                },
+                Way::Down => clearance::Margins::uniform(CLEARANCE_M, ROUTE_STEP_M),
+            },
+            sideways: matches!(how, Way::ToStandoff),
+        }
+    }
+
+    /// The way [`Self::go`] would take from `from` to `target` for what moves (`moving`),
+    /// clear of `obstacles` (a pure computation: nothing moves); `None` when there is none.
+    fn route(
+        &mut self,
+        from: &Transform,
+        target: &Transform,
+        moving: &clearance::Moving,
+        obstacles: &[clearance::KnownBox],
+        how: Way,
+    ) -> Option<Vec<Transform>> {
+        if !in_workspace(target) {
+            return None;
+        }
+        let spec = self.route_spec(how);
+        let link = &mut self.link;
+        // Straight there when all that moves stays over what may stand on the table unseen
+        // and clear of what is known (no need to go up to the safe height and down again).
+        let table = &self.cfg.table;
+        if how == Way::Down && straight_over_unknown(moving, from, target, obstacles, table) {
+            Some(vec![*target])
+        } else if how == Way::Down
+            && let Some(r) = low_ways(from, target, table, self.cfg.safe_z_m)
+                .into_iter()
+                .find(|r| {
+                    r.iter().all(in_workspace)
+                        && way_over_unknown(moving, from, r, obstacles, table)
+                })
+        {
+            Some(r)
+        } else {
+            clearance::plan_route(moving, from, target, obstacles, &spec, &mut || {
+                let _ = link.tick();
+            })
+        }
+        .filter(|r| r.iter().all(in_workspace))
+    }
+
     /// Goes to `target` along a way [`clearance::plan_route`] found clear of `obstacles`
     /// for what moves (`moving`). `Ok(false)` when there is none (nothing moved).
     fn go(
@@ -639,20 +694,6 @@ impl Task<'_> {
         let Some(now) = self.hand_pose() else {
             return Err(Failure("no controller state".into()));
         };
-        let spec = clearance::RouteSpec {
-            safe_z_m: self.cfg.safe_z_m,
-            min_turn_z_m: MIN_TURN_HAND_Z_M,
-            margins: match how {
-                Way::ToStandoff => clearance::Margins {
-                    way_m: CLEARANCE_M,
-                    end_m: 0.0,
-                    end_zone_m: STANDOFF_END_ZONE_M,
-                    step_m: ROUTE_STEP_M,
-                },
-                Way::Down => clearance::Margins::uniform(CLEARANCE_M, ROUTE_STEP_M),
-            },
-            sideways: matches!(how, Way::ToStandoff),
-        };
         if !in_workspace(target) {
             tracing::debug!(
                 "{what}: {:?} is outside the controller's workspace",
@@ -660,28 +701,8 @@ impl Task<'_> {
             );
             return Ok(false);
         }
-        let link = &mut self.link;
-        // Straight there when all that moves stays over what may stand on the table unseen
-        // and clear of what is known (no need to go up to the safe height and down again).
-        let table = &self.cfg.table;
-        let route =
-            if how == Way::Down && straight_over_unknown(moving, &now, target, obstacles, table) {
-                Some(vec![*target])
-            } else if how == Way::Down
-                && let Some(r) = low_ways(&now, target, table, self.cfg.safe_z_m)
-                    .into_iter()
-                    .find(|r| {
-                        r.iter().all(in_workspace)
-                            && way_over_unknown(moving, &now, r, obstacles, table)
-                    })
-            {
-                Some(r)
-            } else {
-                clearance::plan_route(moving, &now, target, obstacles, &spec, &mut || {
-                    let _ = link.tick();
-                })
-            }
-            .filter(|r| r.iter().all(in_workspace));
+        let spec = self.route_spec(how);
+        let route = self.route(&now, target, moving, obstacles, how);
         let Some(route) = route else {
             // Say what is in the way straight down.
             let mut over = *target;
@@ -1909,6 +1930,36 @@ impl Task<'_> {
     }
 
     /// Tries the candidates in order; true when the object was conveyed.
+    /// The `drops` into which the way from the lift (the hand at `grasp` raised to the safe
+    /// height, as [`Self::rise`] does) is clear for the hand holding object `name` at
+    /// `hand_from_object`, among what will be known then (everything known but the object).
+    fn reachable_drops(
+        &mut self,
+        name: &str,
+        grasp: &Transform,
+        hand_from_object: &Transform,
+        shape: &BoxShape,
+        drops: Vec<DropPlace>,
+    ) -> Vec<DropPlace> {
+        let closed_m = candidates::width_across_jaw(shape, &hand_from_object.inverse());
+        let held = clearance::Moving::hand(&HandModel::paper_like(), closed_m)
+            .carrying(hand_from_object, shape);
+        let mut lift = *grasp;
+        lift.translation.z = lift.translation.z.max(self.cfg.safe_z_m);
+        let estimate = self.estimates.remove(name);
+        let obstacles = self.known_boxes();
+        if let Some(e) = estimate {
+            self.estimates.insert(name.to_owned(), e);
+        }
+        drops
+            .into_iter()
+            .filter(|d| {
+                self.route(&lift, &d.robot_from_hand, &held, &obstacles, Way::Down)
+                    .is_some()
+            })
+            .collect()
+    }
+
     fn pick(&mut self, name: &str, storage: &str, candidates: &[Approach]) -> Step<bool> {
         let Some(rim) = self.cfg.containers.get(storage).copied() else {
             return Err(Failure(format!(
@@ -1968,6 +2019,19 @@ impl Task<'_> {
             if drops.is_empty() {
                 self.rec.approaches.push(skipped(
                     format!("no room left in {storage} for it held this way"),
+                    None,
+                ));
+                continue;
+            }
+            // Of those, the places the hand can carry it into, from where it lifts it: a
+            // grasp after which it cannot be put away leaves it stuck in the hand (random
+            // scene 10132: a bottle held from the side, past a box beside the bin).
+            let t = Instant::now();
+            let drops = self.reachable_drops(name, &grasp, &hand_from_object, &shape, drops);
+            self.rec.time.planning_s += t.elapsed().as_secs_f64();
+            if drops.is_empty() {
+                self.rec.approaches.push(skipped(
+                    format!("no clear way into {storage} for it held this way"),
                     None,
                 ));
                 continue;
