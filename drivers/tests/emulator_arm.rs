@@ -328,6 +328,66 @@ fn setpoints_are_ignored_unless_streaming() {
     });
 }
 
+/// An L-shaped route, 0.1 m along x then 0.1 m along y at 0.5 m/s, one setpoint a
+/// millisecond.
+fn l_route(start: &Pose) -> Vec<Pose> {
+    (1..=400u32)
+        .map(|t| {
+            let d = f64::from(t) * 0.5e-3;
+            let mut p = *start;
+            p.translation_m[0] += d.min(0.1);
+            p.translation_m[1] += (d - 0.1).clamp(0.0, 0.1);
+            p
+        })
+        .collect()
+}
+
+#[test]
+fn setpoints_queued_while_the_arm_was_not_stepped_are_followed_in_order() {
+    with_watchdog("arm_batch", || {
+        // All 800 frames of the route read in one step; a jump limit the end of the route
+        // is past, seen from its start.
+        let config = ArmConfig {
+            max_frames_per_step: 1024,
+            max_setpoint_jump_m: 0.1,
+            ..ArmConfig::default()
+        };
+        let route = l_route(&config.initial_pose);
+        let end = *route.last().unwrap();
+        // Stepped every millisecond, one setpoint each.
+        let (_c1, mut host, mut live) = setup("armbatchlive", config);
+        host.control(ControlCommand::EnableStreaming);
+        live.step(0).unwrap();
+        for (k, p) in route.iter().enumerate() {
+            host.setpoint(p, (k % 64) as u8);
+            live.step((k as u64 + 1) * MS).unwrap();
+        }
+        // Stalled: the same setpoints, read in one step 400 ms later. The newest setpoint is
+        // 0.14 m from where the arm stood (past the jump limit): jumping to it would fault;
+        // following the queue takes the corner the way the live arm did.
+        let (_c2, mut host2, mut stalled) = setup("armbatchstall", config);
+        host2.control(ControlCommand::EnableStreaming);
+        stalled.step(0).unwrap();
+        for (k, p) in route.iter().enumerate() {
+            host2.setpoint(p, (k % 64) as u8);
+        }
+        stalled.step(400 * MS).unwrap();
+        host2.drain();
+        assert_eq!(stalled.state(), ArmState::Streaming);
+        assert_eq!(stalled.counters().setpoints_applied, 400);
+        let (a, b) = (live.tcp_pose(), stalled.tcp_pose());
+        for i in 0..3 {
+            assert!(
+                (a.translation_m[i] - b.translation_m[i]).abs() < 0.01,
+                "live {a:?} stalled {b:?}"
+            );
+        }
+        // Both are still rounding the corner (0.5 m/s into a right angle at 4 m/s² runs
+        // past it along x), short of the end.
+        assert!(b.translation_m[0] > end.translation_m[0], "{b:?}");
+    });
+}
+
 #[test]
 fn unreachable_and_jumping_setpoints_fault_the_arm() {
     with_watchdog("arm_limits", || {

@@ -183,6 +183,8 @@ pub struct ArmEmulator<B: CanBus> {
     status_pending: bool,
     first_quick_stop: Option<QuickStopRecord>,
     counters: ArmCounters,
+    /// The frames read in one step (capacity `max_frames_per_step`, reused).
+    batch: Vec<CanFrame>,
 }
 
 impl<B: CanBus> ArmEmulator<B> {
@@ -208,6 +210,7 @@ impl<B: CanBus> ArmEmulator<B> {
             status_pending: false,
             first_quick_stop: None,
             counters: ArmCounters::default(),
+            batch: Vec::with_capacity(config.max_frames_per_step),
             config,
         })
     }
@@ -215,24 +218,38 @@ impl<B: CanBus> ArmEmulator<B> {
     /// Does everything the arm does up to `now_ns`: reads and applies the pending frames,
     /// checks the setpoint watchdog, moves the TCP, and sends the reports that are due.
     pub fn step(&mut self, now_ns: u64) -> Result<(), EmulatorError> {
+        let mut batch = std::mem::take(&mut self.batch);
+        batch.clear();
         for _ in 0..self.config.max_frames_per_step {
             let frame = self.bus.receive().map_err(|source| EmulatorError::Can {
                 device: DEVICE,
                 source,
             })?;
             let Some(frame) = frame else { break };
-            self.handle_frame(&frame, now_ns);
-        }
-        if self.state == ArmState::Streaming
-            && now_ns.saturating_sub(self.last_setpoint_ns) > self.config.watchdog_ns
-        {
-            self.fault(error_code::SETPOINT_TIMEOUT);
+            batch.push(frame);
         }
         let dt = self
             .last_step_ns
             .map_or(0.0, |last| now_ns.saturating_sub(last) as f64 * 1e-9);
         self.last_step_ns = Some(now_ns);
-        self.integrate(dt);
+        // Frames that queued up while the arm was not stepped (its process stalled) came
+        // spread over that time: each governs an equal share of it, as a real arm reading
+        // them one cycle at a time would have it. Jumping to the newest setpoint instead cuts
+        // the corner between two legs of a route.
+        if batch.is_empty() {
+            self.check_watchdog(now_ns);
+            self.integrate(dt);
+        } else {
+            let share = dt / batch.len() as f64;
+            for frame in &batch {
+                self.handle_frame(frame, now_ns);
+                self.integrate(share);
+            }
+            // Their arrival times are known only as this step's: the gap since the last
+            // setpoint is judged once all are read.
+            self.check_watchdog(now_ns);
+        }
+        self.batch = batch;
         if self.reports.due(now_ns) {
             self.send_status()?;
             self.send_feedback()?;
@@ -240,6 +257,14 @@ impl<B: CanBus> ArmEmulator<B> {
             self.send_status()?;
         }
         Ok(())
+    }
+
+    fn check_watchdog(&mut self, now_ns: u64) {
+        if self.state == ArmState::Streaming
+            && now_ns.saturating_sub(self.last_setpoint_ns) > self.config.watchdog_ns
+        {
+            self.fault(error_code::SETPOINT_TIMEOUT);
+        }
     }
 
     fn integrate(&mut self, dt: f64) {

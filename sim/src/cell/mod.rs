@@ -148,11 +148,12 @@ fn validate_options(o: &CellOptions) -> anyhow::Result<()> {
 /// Both of its timing checks tolerate a scheduling stall of [`TOLERATED_STALL_WALL_NS`]
 /// (four processes share two cores here), a stall that the time scale stretches: the
 /// setpoint watchdog (the controller streams every wall millisecond), and the setpoint jump
-/// check, which compares a setpoint with the TCP when the arm reads it, so a stalled arm
-/// reads setpoints that ran ahead at up to the speed limit for the whole stall. At scale
-/// 1 (a real-time cell) the jump check keeps the arm's own 0.25 m; at the demo's 200 a
-/// 2.5 ms stall at 500 mm/s already leads by 0.25 m, and faulted the arm several times a
-/// run.
+/// check, which compares a setpoint with the TCP: after a stall of the controller its
+/// generator advances up to four cycles at once (`HardLoop`'s clamp), and the arm's own
+/// stalls are followed frame by frame ([`ArmEmulator::step`]) but may end with frames left
+/// for the next step. At scale 1 (a real-time cell) the jump check keeps the arm's own
+/// 0.25 m; at the demo's 200 a 2.5 ms stall at 500 mm/s already leads by 0.25 m, and faulted
+/// the arm several times a run.
 fn virtual_arm_config(scale: f64, initial_pose: shm_schema::Pose) -> ArmConfig {
     let defaults = ArmConfig::default();
     let stall_s = TOLERATED_STALL_WALL_NS as f64 * 1e-9 * scale;
