@@ -53,6 +53,25 @@ pub fn fault_description(s: &ControllerState) -> String {
     }
 }
 
+/// How long [`SupervisorLink::execute`] waits after a motion for feedback of the arm there.
+const SETTLE_TIMEOUT: Duration = Duration::from_millis(50);
+
+/// Is the arm's feedback within 0.2 mm and 0.1° of the setpoint last sent?
+fn arm_is_at_setpoint(s: &ControllerState) -> bool {
+    let (c, m) = (&s.commanded_tcp, &s.measured_tcp);
+    let d = (0..3)
+        .map(|k| (c.translation_m[k] - m.translation_m[k]).powi(2))
+        .sum::<f64>()
+        .sqrt();
+    // The angle between two unit quaternions: 2·acos(|⟨a, b⟩|).
+    let dot = (0..4)
+        .map(|k| c.rotation_xyzw[k] * m.rotation_xyzw[k])
+        .sum::<f64>()
+        .abs()
+        .min(1.0);
+    d < 2e-4 && 2.0 * dot.acos() < 0.1f64.to_radians()
+}
+
 /// Poll interval of every wait.
 const POLL: Duration = Duration::from_micros(500);
 
@@ -251,7 +270,14 @@ impl SupervisorLink {
         // Drop stale abort events first.
         while self.aborts.receive().map_err(bus_err)?.is_some() {}
         let id = self.send(req)?;
-        let outcome = self.await_outcome(id, timeout, watch);
+        let mut outcome = self.await_outcome(id, timeout, watch);
+        let moves_the_arm = matches!(
+            MotionKind::from_raw(req.kind),
+            Some(MotionKind::MoveTo | MotionKind::Approach)
+        );
+        if moves_the_arm && matches!(outcome, Ok(Outcome::Done)) {
+            outcome = self.await_settled(watch).map(|()| Outcome::Done);
+        }
         // The newest state of this request has how long its motion ran (up to a cycle
         // short of the end of an aborted one, whose event can come first).
         if let Some(s) = &self.last_state
@@ -260,6 +286,25 @@ impl SupervisorLink {
             self.moved_cell_s += s.motion_elapsed_s;
         }
         outcome
+    }
+
+    /// After a motion is done (its setpoints ended), waits for feedback that has the arm
+    /// there: the feedback at that moment can be a report period old (0.2 s of cell time at
+    /// scale 200, 100 mm or 30° at full speed), and the next step is planned from where the
+    /// arm is. Bounded: an arm that does not arrive is the controller's to judge.
+    fn await_settled(&mut self, watch: &mut dyn Watch) -> Result<(), WaitError> {
+        let Some(done) = self.last_state.map(|s| s.arm_report_ns) else {
+            return Ok(());
+        };
+        let settled = self.wait_state(SETTLE_TIMEOUT, watch, |s| {
+            s.arm_report_ns > done && arm_is_at_setpoint(s)
+        })?;
+        if !settled {
+            tracing::debug!(
+                "the arm's feedback did not reach the setpoint within {SETTLE_TIMEOUT:?} of the motion's end"
+            );
+        }
+        Ok(())
     }
 
     fn await_outcome(

@@ -3,6 +3,7 @@
 //! binaries are looked up next to the running `cell` executable.
 
 use std::io::{BufRead, BufReader};
+use std::os::unix::process::CommandExt;
 use std::path::PathBuf;
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
@@ -59,7 +60,26 @@ impl Managed {
         args: &[String],
         verbose: bool,
     ) -> anyhow::Result<Self> {
-        let child = Command::new(binary)
+        let mut command = Command::new(binary);
+        let supervisor = std::process::id();
+        // SAFETY: the closure runs in the child between fork and exec and makes only
+        // async-signal-safe calls (prctl, getppid), allocating nothing.
+        unsafe {
+            command.pre_exec(move || {
+                // The child gets SIGTERM when the supervisor dies, however it dies (each
+                // process stops cleanly on it: the arm stopped, no shared memory left
+                // behind); killed with SIGKILL or SIGTERM the supervisor cannot stop them.
+                if libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGTERM) != 0 {
+                    return Err(std::io::Error::last_os_error());
+                }
+                // It died before the prctl took effect.
+                if libc::getppid() as u32 != supervisor {
+                    return Err(std::io::Error::from_raw_os_error(libc::ESRCH));
+                }
+                Ok(())
+            });
+        }
+        let child = command
             .args(args)
             .stdin(Stdio::null())
             .stdout(Stdio::piped())
@@ -146,5 +166,46 @@ impl Managed {
 impl Drop for Managed {
     fn drop(&mut self) {
         self.stop(Duration::from_millis(500));
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The death signal is tied to the thread that forked; one that exits stands in for a
+    /// supervisor killed before it could stop its children.
+    #[test]
+    fn a_child_gets_sigterm_when_whoever_started_it_dies() {
+        let pid = std::thread::spawn(|| {
+            let m = Managed::spawn(
+                "sleep",
+                std::path::Path::new("/bin/sleep"),
+                &["30".to_owned()],
+                false,
+            )
+            .expect("spawn sleep");
+            let pid = m.child.id() as libc::pid_t;
+            // Not stopped by Drop: only the death signal can end it.
+            std::mem::forget(m);
+            pid
+        })
+        .join()
+        .unwrap();
+        let mut status = 0;
+        let mut reaped = 0;
+        for _ in 0..500 {
+            // SAFETY: waitpid on our own child with a valid status pointer.
+            reaped = unsafe { libc::waitpid(pid, &mut status, libc::WNOHANG) };
+            if reaped != 0 {
+                break;
+            }
+            std::thread::sleep(Duration::from_millis(10));
+        }
+        assert_eq!(
+            reaped, pid,
+            "the child still runs 5 s after its starter died"
+        );
+        assert!(libc::WIFSIGNALED(status) && libc::WTERMSIG(status) == libc::SIGTERM);
     }
 }
