@@ -11,6 +11,7 @@ use iceoryx2::port::subscriber::Subscriber;
 use iceoryx2::prelude::*;
 
 use super::heartbeat::{HeartbeatPacer, PROGRESS_BOUND};
+use crate::planning::frames::transform_from_shm_pose;
 use drivers::protocol::arm_can;
 use shm_schema::{
     AbortCause, AbortEvent, ArmFaultCause, CaptureRequest, CellBus, ControllerMode,
@@ -58,18 +59,16 @@ const SETTLE_TIMEOUT: Duration = Duration::from_millis(50);
 
 /// Is the arm's feedback within 0.2 mm and 0.1° of the setpoint last sent?
 fn arm_is_at_setpoint(s: &ControllerState) -> bool {
-    let (c, m) = (&s.commanded_tcp, &s.measured_tcp);
-    let d = (0..3)
-        .map(|k| (c.translation_m[k] - m.translation_m[k]).powi(2))
-        .sum::<f64>()
-        .sqrt();
-    // The angle between two unit quaternions: 2·acos(|⟨a, b⟩|).
-    let dot = (0..4)
-        .map(|k| c.rotation_xyzw[k] * m.rotation_xyzw[k])
-        .sum::<f64>()
-        .abs()
-        .min(1.0);
-    d < 2e-4 && 2.0 * dot.acos() < 0.1f64.to_radians()
+    match (
+        transform_from_shm_pose(&s.commanded_tcp),
+        transform_from_shm_pose(&s.measured_tcp),
+    ) {
+        (Some(c), Some(m)) => {
+            (c.translation.vector - m.translation.vector).norm() < 2e-4
+                && c.rotation.angle_to(&m.rotation) < 0.1f64.to_radians()
+        }
+        _ => false,
+    }
 }
 
 /// Poll interval of every wait.

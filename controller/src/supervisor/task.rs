@@ -1929,7 +1929,6 @@ impl Task<'_> {
         Ok(())
     }
 
-    /// Tries the candidates in order; true when the object was conveyed.
     /// The `drops` into which the way from the lift (the hand at `grasp` raised to the safe
     /// height, as [`Self::rise`] does) is clear for the hand holding object `name` at
     /// `hand_from_object`, among what will be known then (everything known but the object).
@@ -1960,6 +1959,7 @@ impl Task<'_> {
             .collect()
     }
 
+    /// Tries the candidates in order; true when the object was conveyed.
     fn pick(&mut self, name: &str, storage: &str, candidates: &[Approach]) -> Step<bool> {
         let Some(rim) = self.cfg.containers.get(storage).copied() else {
             return Err(Failure(format!(
