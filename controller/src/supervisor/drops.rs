@@ -73,8 +73,9 @@ pub(super) fn container_walls(
 }
 
 /// Where in `bin` an object held at `hand_from_object` (picked with the hand at `grasp`)
-/// can be dropped, best first: turned about the vertical in steps of 45° and moved on a
-/// 10 mm grid, its footprint inside the walls and clear of what was `placed` there, packed
+/// can be dropped, best first: turned about the vertical in steps of 45° from square with
+/// the walls, and moved on a 10 mm grid or flush with a wall or with what was `placed`
+/// there (a gap apart), its footprint inside the walls and clear of the placed, packed
 /// from one corner; the hand (at the release opening `release_m`) and the object clear of
 /// the walls and of what stands there, opening with their lowest point 30 mm over the rim
 /// (or higher when the hand would meet something standing in the container). When nothing
@@ -108,11 +109,13 @@ pub(super) fn drop_candidates(
     let mut floor_places: Vec<(f64, Drop)> = Vec::new();
     let mut stacked: Vec<(f64, Drop)> = Vec::new();
     let n = (bin.half_m / DROP_GRID_M).floor() as i32;
+    let grid: Vec<f64> = (-n..=n).map(|i| f64::from(i) * DROP_GRID_M).collect();
+    let square = squaring_yaw(&robot_from_object);
     for turn in 0..8 {
         keep_alive();
         let yaw = UnitQuaternion::from_axis_angle(
             &Vector3::z_axis(),
-            f64::from(turn) * std::f64::consts::FRAC_PI_4,
+            square + f64::from(turn) * std::f64::consts::FRAC_PI_4,
         );
         // The object turned about its centre, then moved.
         let turned = Translation3::from(centre.coords)
@@ -122,14 +125,24 @@ pub(super) fn drop_candidates(
         let (lo, hi) = bounds_of(&turned, shape);
         let (cx, cy) = ((lo.x + hi.x) / 2.0, (lo.y + hi.y) / 2.0);
         let (hx, hy) = ((hi.x - lo.x) / 2.0, (hi.y - lo.y) / 2.0);
-        for i in -n..=n {
-            for j in -n..=n {
-                let x = bin.rim.x + f64::from(i) * DROP_GRID_M;
-                let y = bin.rim.y + f64::from(j) * DROP_GRID_M;
-                let room = bin.half_m - WALL_GAP_M;
-                if (x - bin.rim.x).abs() + hx > room || (y - bin.rim.y).abs() + hy > room {
-                    continue;
-                }
+        let room = bin.half_m - WALL_GAP_M;
+        // Offsets from the rim's centre: the grid, and flush with the walls and the placed
+        // (a grid alone leaves up to a step unused beside each: a third bottle in a row).
+        let flush = |h: f64, axis: usize| {
+            let mut at = grid.clone();
+            at.extend([-room + h, room - h]);
+            for p in placed {
+                let (plo, phi) = p.bounds();
+                at.push(phi[axis] + PLACED_GAP_M + FLUSH_EPS_M + h - bin.rim[axis]);
+                at.push(plo[axis] - PLACED_GAP_M - FLUSH_EPS_M - h - bin.rim[axis]);
+            }
+            at.retain(|o| o.abs() + h <= room);
+            at
+        };
+        let (xs, ys) = (flush(hx, 0), flush(hy, 1));
+        for dx in &xs {
+            for dy in &ys {
+                let (x, y) = (bin.rim.x + dx, bin.rim.y + dy);
                 let moved = Translation3::new(x - cx, y - cy, 0.0) * turned;
                 // Standing on the floor, or on the highest of what is under its footprint.
                 let below = placed
@@ -200,6 +213,23 @@ pub(super) fn drop_candidates(
 /// Drop places worth trying (the best few).
 pub(super) const MAX_DROP_PLACES: usize = 6;
 
+/// Beyond the gap, so that a place flush with a placed object is not taken for one on it (m).
+const FLUSH_EPS_M: f64 = 1e-4;
+
+/// The turn about the vertical that brings the box of an object at `robot_from_object`
+/// square with the robot's axes (and so with the containers' walls): its footprint is then
+/// its smallest (a 66 mm bottle turned 22° takes an 86 mm square).
+fn squaring_yaw(robot_from_object: &Transform) -> f64 {
+    let r = robot_from_object.rotation;
+    // The object axis that lies most nearly level gives its heading.
+    let axis = [Vector3::x(), Vector3::y(), Vector3::z()]
+        .into_iter()
+        .map(|a| r * a)
+        .max_by(|a, b| a.xy().norm().total_cmp(&b.xy().norm()))
+        .unwrap_or_else(Vector3::x);
+    -axis.y.atan2(axis.x)
+}
+
 fn corners_of(shape: &BoxShape) -> [Vector3<f64>; 8] {
     let h = shape.half_extents_m;
     std::array::from_fn(|k| {
@@ -221,7 +251,7 @@ mod tests {
     use super::*;
 
     #[test]
-    fn drops_spread_over_the_container_floor_and_keep_clear_of_what_is_there() {
+    fn drops_pack_the_container_floor_and_keep_clear_of_what_is_there() {
         let hand = HandModel::paper_like();
         let bin = Bin {
             rim: Vector3::new(0.42, 0.38, 0.10),
@@ -233,7 +263,12 @@ mod tests {
             center_m: Vector3::new(0.0, 0.0, 0.1025),
             half_extents_m: Vector3::new(0.033, 0.033, 0.1025),
         };
-        let object = Transform::translation(0.6, 0.0, 0.0);
+        // Standing turned 20° from square with the walls: squared again, six go on the
+        // floor, three in a row (66 + 10 + 66 + 10 + 66 mm of the 220 inside the wall gaps).
+        let object = Transform::from_parts(
+            Translation3::new(0.6, 0.0, 0.0),
+            UnitQuaternion::from_euler_angles(0.0, 0.0, 20f64.to_radians()),
+        );
         let grasp = object
             * Transform::from_parts(
                 Translation3::new(0.0, 0.0, 0.13),
@@ -241,7 +276,7 @@ mod tests {
             );
         let hand_from_object = grasp.inverse() * object;
         let mut placed: Vec<clearance::KnownBox> = Vec::new();
-        for k in 0..4 {
+        for k in 0..6 {
             let drops = drop_candidates(
                 &hand,
                 &grasp,
