@@ -1309,11 +1309,13 @@ impl Task<'_> {
             let mut spots = std::mem::take(&mut self.spots);
             for r in &reports {
                 let in_bin = |p: &Vector3<f64>| self.in_container(p);
+                let on_table = |p: &Vector3<f64>| over_table(&self.cfg.table, p);
                 collect_targets(
                     r,
                     &self.cfg.camera,
                     &self.cfg.table_marks_m,
                     &in_bin,
+                    &on_table,
                     &mut found,
                     &mut spots,
                 );
@@ -2891,6 +2893,7 @@ fn collect_targets(
     camera: &perception::Camera,
     table_marks: &[Vector3<f64>],
     in_bin: &dyn Fn(&Vector3<f64>) -> bool,
+    on_table: &dyn Fn(&Vector3<f64>) -> bool,
     out: &mut Vec<Target>,
     unread: &mut Vec<Spot>,
 ) {
@@ -2918,13 +2921,8 @@ fn collect_targets(
                 continue;
             }
             let depth = depth.clamp(0.1, 1.0);
-            // Its size gives the depth only roughly (marks differ in size): anywhere from
-            // 0.6 to 1.4 times that along the ray, in a container, it is something conveyed.
             let world_ray = cam.rotation * ray;
-            if (0..=16).any(|k| {
-                let d = depth * (0.6 + 0.05 * f64::from(k));
-                in_bin(&(eye + world_ray * d))
-            }) {
+            if conveyed(&eye, &world_ray, depth, in_bin, on_table) {
                 tracing::debug!("unread at {:?}: in a container", s.centre_px);
                 continue;
             }
@@ -2959,6 +2957,35 @@ fn collect_targets(
             object: (s.read == 1).then(|| s.object_name.as_str().to_owned()),
         });
     }
+}
+
+/// Is the unread mark seen from `eye` along `ray`, at about `depth` (from its size), in a
+/// container: something conveyed? Its size gives the depth only roughly (marks differ in
+/// size): anywhere from 0.6 to 1.4 times that along the ray. It is when its likeliest place
+/// is in one, or it may be in one and nowhere over the table: a ray from a camera over a
+/// container starts in its space, also on the way to a mark on the table beside it (a juice
+/// pack by a bin whose one mark faces over the bin is seen only from there).
+fn conveyed(
+    eye: &Vector3<f64>,
+    ray: &Vector3<f64>,
+    depth: f64,
+    in_bin: &dyn Fn(&Vector3<f64>) -> bool,
+    on_table: &dyn Fn(&Vector3<f64>) -> bool,
+) -> bool {
+    let along = |k: u32| eye + ray * (depth * (0.6 + 0.05 * f64::from(k)));
+    in_bin(&(eye + ray * depth))
+        || ((0..=16).any(|k| in_bin(&along(k))) && !(0..=16).any(|k| on_table(&along(k))))
+}
+
+/// Is `p` where an object standing on `table` may be: over its top, up to
+/// [`UNKNOWN_TOP_M`] above it?
+fn over_table(table: &Table, p: &Vector3<f64>) -> bool {
+    let l = table
+        .robot_from_table
+        .inverse_transform_point(&Point3::from(*p));
+    (0.0..=table.size_m[0]).contains(&l.x)
+        && (0.0..=table.size_m[1]).contains(&l.y)
+        && (0.0..=UNKNOWN_TOP_M).contains(&l.z)
 }
 
 fn symmetric(c: &Matrix6<f64>) -> Matrix6<f64> {
@@ -3095,6 +3122,41 @@ mod tests {
         let mut s = spot(near);
         s.dir = (Vector3::new(0.57, 0.0, 0.06) - eye).normalize();
         assert!(!s.explained_by(&known));
+    }
+
+    #[test]
+    fn an_unread_mark_is_conveyed_only_when_it_cannot_be_on_the_table() {
+        // The table at x 0.3–0.9, y ±0.225; a bin beside it at y 0.26–0.50.
+        let table = Table {
+            robot_from_table: Transform::translation(0.3, -0.225, 0.0),
+            size_m: [0.6, 0.45],
+            thickness_m: 0.02,
+            sigma_m: 0.001,
+        };
+        let in_bin = |p: &Vector3<f64>| {
+            (0.30..0.54).contains(&p.x) && (0.26..0.50).contains(&p.y) && p.z < 0.35
+        };
+        let on_table = |p: &Vector3<f64>| over_table(&table, p);
+        let seen = |eye: Vector3<f64>, mark: Vector3<f64>| {
+            let d = mark - eye;
+            conveyed(&eye, &d.normalize(), d.norm(), &in_bin, &on_table)
+        };
+        // From over the bin, a mark on the table 45 mm from its edge (random 10001): the ray
+        // passes over the bin's space, the mark may be on the table.
+        let over_bin = Vector3::new(0.438, 0.376, 0.255);
+        assert!(!seen(over_bin, Vector3::new(0.385, 0.178, 0.055)));
+        // From there, a mark in the bin below: conveyed.
+        assert!(seen(over_bin, Vector3::new(0.40, 0.38, 0.05)));
+        // From over the table, a mark in the bin, its likeliest place there: conveyed.
+        assert!(seen(
+            Vector3::new(0.6, 0.0, 0.3),
+            Vector3::new(0.45, 0.40, 0.05)
+        ));
+        // From over the table, a mark on it: not.
+        assert!(!seen(
+            Vector3::new(0.6, 0.0, 0.3),
+            Vector3::new(0.5, 0.1, 0.05)
+        ));
     }
 
     #[test]
