@@ -471,8 +471,11 @@ impl Task<'_> {
     /// as the time scale's worth (0.2 s at the default 200) — as much again as the motion,
     /// for a short move at 500 mm/s.
     fn arm_step_cell_s(&self, wall: Duration, moved_before: f64) -> f64 {
-        let moved = self.link.moved_cell_s - moved_before;
-        moved + (wall.as_secs_f64() - moved / self.cfg.time_scale).max(0.0)
+        step_cell_s(
+            wall,
+            self.link.moved_cell_s - moved_before,
+            self.cfg.time_scale,
+        )
     }
 
     fn motion_timeout(&self, distance_m: f64, speed_m_s: f64) -> Duration {
@@ -1039,10 +1042,24 @@ impl Task<'_> {
     fn gripper(&mut self, opening_m: f64, what: &str) -> Step<GripperObjectStatus> {
         let mut req = request(MotionKind::Gripper, shm_schema::Pose::IDENTITY);
         req.jaw_opening_m = opening_m;
+        req.speed_m_s = JAW_SPEED_M_S;
+        let opening = |link: &SupervisorLink| link.last_state.map(|s| s.gripper.opening_m);
+        let before = opening(self.link);
         let t = Instant::now();
         let outcome = self.execute_recovering(req, Duration::from_secs(10), what)?;
-        self.rec.time.motion_s += self.cell_s(t.elapsed());
-        tracing::debug!("timing: {what}: {:.2} s cell", self.cell_s(t.elapsed()));
+        // The jaws' travel at their speed, and the rest of the step as the wall time it
+        // took, as for the arm: the gripper's status is polled every 10 ms of wall time, 2 s
+        // of cell time at scale 200, and scaling the whole step counted that wait too.
+        let cell = match (before, opening(self.link)) {
+            (Some(a), Some(b)) => step_cell_s(
+                t.elapsed(),
+                (b - a).abs() / JAW_SPEED_M_S,
+                self.cfg.time_scale,
+            ),
+            _ => self.cell_s(t.elapsed()),
+        };
+        self.rec.time.motion_s += cell;
+        tracing::debug!("timing: {what}: {cell:.2} s cell");
         match outcome {
             Outcome::Done => Ok(self
                 .link
@@ -2469,6 +2486,16 @@ const LOOKED_AT_RADIUS_M: f64 = 0.05;
 /// again above the mark) (m).
 const SPOT_HALF_M: f64 = 0.06;
 
+/// Cell time of a step that took `wall`, `moved_s` of it (cell time) a device's own motion,
+/// in a cell running `time_scale` times the wall clock: that motion, and the rest of the
+/// step as the wall time it took (at scale 1, the wall time).
+fn step_cell_s(wall: Duration, moved_s: f64, time_scale: f64) -> f64 {
+    moved_s + (wall.as_secs_f64() - moved_s / time_scale).max(0.0)
+}
+
+/// Speed of the gripper's jaws (m/s): asked for in every gripper request.
+const JAW_SPEED_M_S: f64 = 0.1;
+
 /// Lowest hand origin of a point a way to a standoff turns at (m).
 const MIN_TURN_HAND_Z_M: f64 = 0.03;
 
@@ -2962,9 +2989,10 @@ fn collect_targets(
 /// Is the unread mark seen from `eye` along `ray`, at about `depth` (from its size), in a
 /// container: something conveyed? Its size gives the depth only roughly (marks differ in
 /// size): anywhere from 0.6 to 1.4 times that along the ray. It is when its likeliest place
-/// is in one, or it may be in one and nowhere over the table: a ray from a camera over a
-/// container starts in its space, also on the way to a mark on the table beside it (a juice
-/// pack by a bin whose one mark faces over the bin is seen only from there).
+/// is in one, or off the table with one of its possible places in one. Not when that is
+/// over the table: a ray from a camera over a container starts in its space, also on the
+/// way to a mark on the table beside it (a juice pack by a bin whose one mark faces over the
+/// bin is seen only from there).
 fn conveyed(
     eye: &Vector3<f64>,
     ray: &Vector3<f64>,
@@ -2972,9 +3000,10 @@ fn conveyed(
     in_bin: &dyn Fn(&Vector3<f64>) -> bool,
     on_table: &dyn Fn(&Vector3<f64>) -> bool,
 ) -> bool {
-    let along = |k: u32| eye + ray * (depth * (0.6 + 0.05 * f64::from(k)));
-    in_bin(&(eye + ray * depth))
-        || ((0..=16).any(|k| in_bin(&along(k))) && !(0..=16).any(|k| on_table(&along(k))))
+    let likeliest = eye + ray * depth;
+    in_bin(&likeliest)
+        || (!on_table(&likeliest)
+            && (0..=16).any(|k| in_bin(&(eye + ray * (depth * (0.6 + 0.05 * f64::from(k)))))))
 }
 
 /// Is `p` where an object standing on `table` may be: over its top, up to
@@ -3125,6 +3154,19 @@ mod tests {
     }
 
     #[test]
+    fn a_step_counts_the_devices_motion_in_cell_time_and_the_rest_as_it_took() {
+        // Jaws 120 mm at 100 mm/s in a step of 20 ms wall at scale 200: 1.2 s of motion
+        // (6 ms wall) and 14 ms of polls and replies — not 20 ms × 200 = 4 s.
+        let s = step_cell_s(Duration::from_millis(20), 1.2, 200.0);
+        assert!((s - 1.214).abs() < 1e-9, "{s}");
+        // At scale 1 a step takes what it took.
+        let s = step_cell_s(Duration::from_millis(1500), 1.2, 1.0);
+        assert!((s - 1.5).abs() < 1e-9, "{s}");
+        // A motion reported longer than the step (a status read late) is not cut.
+        assert!((step_cell_s(Duration::from_millis(1), 1.2, 200.0) - 1.2).abs() < 1e-9);
+    }
+
+    #[test]
     fn an_unread_mark_is_conveyed_only_when_it_cannot_be_on_the_table() {
         // The table at x 0.3–0.9, y ±0.225; a bin beside it at y 0.26–0.50.
         let table = Table {
@@ -3151,6 +3193,12 @@ mod tests {
         assert!(seen(
             Vector3::new(0.6, 0.0, 0.3),
             Vector3::new(0.45, 0.40, 0.05)
+        ));
+        // From over the table, likeliest just off it beside the bin, the ray passing over
+        // both on the way (random 10010: a column there blocked the way into the bin).
+        assert!(seen(
+            Vector3::new(0.6, 0.0, 0.3),
+            Vector3::new(0.262, 0.36, 0.03)
         ));
         // From over the table, a mark on it: not.
         assert!(!seen(
