@@ -561,6 +561,14 @@ impl Task<'_> {
                         _ => format!("{c:?}"),
                     }
                 }
+                // A sensor whose frames stopped for its timeout (a starved process on a
+                // loaded machine, random 10106): the arm was stopped, nothing was seen; the
+                // controller still watches it when the request goes again.
+                Outcome::Aborted {
+                    cause: Some(AbortCause::SensorSilent),
+                    sensor,
+                    ..
+                } => format!("sensor {sensor} fell silent"),
                 _ => return Ok(outcome),
             };
             if self.rec.recoveries.len() >= MAX_RECOVERIES {
