@@ -538,17 +538,10 @@ impl Task<'_> {
             let procs = &mut *self.procs;
             let outcome = self.link.execute(req, timeout, &mut ProcWatch(procs))?;
             self.note_collision(what);
-            let why = match &outcome {
-                Outcome::Fault(w) => w.clone(),
-                Outcome::Refused(w)
-                    if w.contains("stale") || w.contains("Fault") || w.contains("silent") =>
-                {
-                    w.clone()
-                }
-                Outcome::Aborted {
-                    cause: Some(c @ (AbortCause::ArmFault | AbortCause::GripperFault)),
-                    ..
-                } => {
+            let why = match recovery_of(&outcome) {
+                Recovery::None => return Ok(outcome),
+                Recovery::Now(why) => why,
+                Recovery::AfterFault(c) => {
                     // The abort event can come before the state that says why: wait for it.
                     let procs = &mut *self.procs;
                     let latched = self.link.wait_state(
@@ -561,15 +554,6 @@ impl Task<'_> {
                         _ => format!("{c:?}"),
                     }
                 }
-                // A sensor whose frames stopped for its timeout (a starved process on a
-                // loaded machine, random 10106): the arm was stopped, nothing was seen; the
-                // controller still watches it when the request goes again.
-                Outcome::Aborted {
-                    cause: Some(AbortCause::SensorSilent),
-                    sensor,
-                    ..
-                } => format!("sensor {sensor} fell silent"),
-                _ => return Ok(outcome),
             };
             if self.rec.recoveries.len() >= MAX_RECOVERIES {
                 return Ok(outcome);
@@ -2501,6 +2485,42 @@ fn step_cell_s(wall: Duration, moved_s: f64, time_scale: f64) -> f64 {
     moved_s + (wall.as_secs_f64() - moved_s / time_scale).max(0.0)
 }
 
+/// Whether a request's outcome is one [`Task::execute_recovering`] recovers from (and why):
+/// not the request's doing, nothing seen.
+#[derive(Debug, PartialEq)]
+enum Recovery {
+    /// The outcome stands (done, a trip, a refusal of the request itself, a timeout).
+    None,
+    /// A controller fault, a refusal while the arm's stream or a device was faulted, or an
+    /// approach aborted because a watched sensor fell silent (a starved process on a loaded
+    /// machine, random 10106: the arm was stopped, nothing was seen; the controller watches
+    /// it again when the request is sent again).
+    Now(String),
+    /// An abort for the arm's or the gripper's fault: why is in the fault state to come.
+    AfterFault(AbortCause),
+}
+
+fn recovery_of(outcome: &Outcome) -> Recovery {
+    match outcome {
+        Outcome::Fault(w) => Recovery::Now(w.clone()),
+        Outcome::Refused(w)
+            if w.contains("stale") || w.contains("Fault") || w.contains("silent") =>
+        {
+            Recovery::Now(w.clone())
+        }
+        Outcome::Aborted {
+            cause: Some(c @ (AbortCause::ArmFault | AbortCause::GripperFault)),
+            ..
+        } => Recovery::AfterFault(*c),
+        Outcome::Aborted {
+            cause: Some(AbortCause::SensorSilent),
+            sensor,
+            ..
+        } => Recovery::Now(format!("sensor {sensor} fell silent")),
+        _ => Recovery::None,
+    }
+}
+
 /// Speed of the gripper's jaws (m/s): asked for in every gripper request.
 const JAW_SPEED_M_S: f64 = 0.1;
 
@@ -3159,6 +3179,39 @@ mod tests {
         let mut s = spot(near);
         s.dir = (Vector3::new(0.57, 0.0, 0.06) - eye).normalize();
         assert!(!s.explained_by(&known));
+    }
+
+    #[test]
+    fn what_is_not_the_requests_doing_is_recovered_from_and_a_trip_is_not() {
+        let aborted = |cause| Outcome::Aborted {
+            cause: Some(cause),
+            sensor: 2,
+            distance_m: 0.01,
+            tcp: shm_schema::Pose::IDENTITY,
+        };
+        assert_eq!(
+            recovery_of(&aborted(AbortCause::SensorSilent)),
+            Recovery::Now("sensor 2 fell silent".into())
+        );
+        assert_eq!(recovery_of(&aborted(AbortCause::Proximity)), Recovery::None);
+        assert_eq!(
+            recovery_of(&aborted(AbortCause::SensorFault)),
+            Recovery::None
+        );
+        assert_eq!(
+            recovery_of(&aborted(AbortCause::ArmFault)),
+            Recovery::AfterFault(AbortCause::ArmFault)
+        );
+        assert_eq!(
+            recovery_of(&Outcome::Refused("arm stream stale".into())),
+            Recovery::Now("arm stream stale".into())
+        );
+        assert_eq!(
+            recovery_of(&Outcome::Refused("target outside the workspace".into())),
+            Recovery::None
+        );
+        assert_eq!(recovery_of(&Outcome::Done), Recovery::None);
+        assert_eq!(recovery_of(&Outcome::Timeout), Recovery::None);
     }
 
     #[test]
