@@ -317,6 +317,11 @@ impl CellProcesses for TrialCell {
 /// Runs the demo; returns the summary (the caller prints it and picks the exit code).
 pub fn run_demo(args: &DemoArgs) -> anyhow::Result<Summary> {
     validate(args)?;
+    // Found (or, run through `cargo run --bin cell`, built) before the clock starts: the
+    // wall time is the experiment's, not a build's.
+    for name in ["cell-sim", "cell-controller", "cell-perception"] {
+        sibling_binary(name)?;
+    }
     let wall = Instant::now();
     let instance = args
         .instance
