@@ -6,7 +6,7 @@
 //! parse one from TOML with [`super::scene_file::parse_scene`]. [`Scene::validate`] runs at
 //! the start of every [`super::plan`], so a scene built in code is bounded too.
 
-use nalgebra::{Matrix6, Vector3};
+use nalgebra::{Matrix6, Point3, Vector3};
 
 use super::config::{PlannerConfig, Workspace};
 use super::error::{SceneError, check_count, check_name, check_positive, check_range};
@@ -75,6 +75,16 @@ impl Table {
                 self.thickness_m / 2.0,
             ),
         }
+    }
+
+    /// Point `p` (robot frame) in the table frame, when it is over or under the top's
+    /// footprint.
+    pub fn over_footprint(&self, p: &Vector3<f64>) -> Option<Point3<f64>> {
+        let l = self
+            .robot_from_table
+            .inverse_transform_point(&Point3::from(*p));
+        ((0.0..=self.size_m[0]).contains(&l.x) && (0.0..=self.size_m[1]).contains(&l.y))
+            .then_some(l)
     }
 }
 

@@ -77,12 +77,7 @@ impl TaskConfig {
     /// beside it, and the margin round them reaches over its edge, where an unread mark of
     /// an object at the edge would be taken for something conveyed and never looked at.
     pub fn in_container(&self, p: &Vector3<f64>) -> bool {
-        let table = &self.table;
-        let local = table
-            .robot_from_table
-            .inverse_transform_point(&Point3::from(*p));
-        if (0.0..=table.size_m[0]).contains(&local.x) && (0.0..=table.size_m[1]).contains(&local.y)
-        {
+        if self.table.over_footprint(p).is_some() {
             return false;
         }
         let half = self.container_half_m + 0.03;
@@ -3037,12 +3032,9 @@ fn conveyed(
 /// Is `p` where an object standing on `table` may be: over its top, up to
 /// [`UNKNOWN_TOP_M`] above it?
 fn over_table(table: &Table, p: &Vector3<f64>) -> bool {
-    let l = table
-        .robot_from_table
-        .inverse_transform_point(&Point3::from(*p));
-    (0.0..=table.size_m[0]).contains(&l.x)
-        && (0.0..=table.size_m[1]).contains(&l.y)
-        && (0.0..=UNKNOWN_TOP_M).contains(&l.z)
+    table
+        .over_footprint(p)
+        .is_some_and(|l| (0.0..=UNKNOWN_TOP_M).contains(&l.z))
 }
 
 fn symmetric(c: &Matrix6<f64>) -> Matrix6<f64> {
