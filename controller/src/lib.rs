@@ -1,6 +1,6 @@
-//! The cell controller: the hard loop, motion and safety, planning, and the supervisor side
-//! of the bus. Binaries: `cell-controller` (the hard-looped process) and `cell` (the command
-//! line: supervisor, benchmarks).
+//! The cell controller: the hard loop, motion and safety, its configuration and benchmarks.
+//! Binary: `cell-controller` (the hard-looped process). It depends on `shm-schema` and
+//! `drivers` only: no perception, planning, images or simulator (`.ci/run` checks it).
 #![cfg_attr(
     not(test),
     deny(clippy::unwrap_used, clippy::expect_used, clippy::panic)
@@ -13,8 +13,6 @@ pub mod core;
 pub mod geometry;
 pub mod hard_loop;
 pub mod motion;
-pub mod planning;
 pub mod rt;
 pub mod rt_alloc;
 pub mod stats;
-pub mod supervisor;

@@ -253,7 +253,7 @@ fn killing_the_supervisor_mid_approach_stops_the_arm() {
 /// progress for the pacer's bound loses it (the controller stops the arm).
 #[test]
 fn a_busy_supervisor_keeps_its_heartbeat_and_a_hung_one_loses_it() {
-    use controller::supervisor::heartbeat::HeartbeatPacer;
+    use supervisor::heartbeat::HeartbeatPacer;
     let _wd = Watchdog::arm(
         "a_busy_supervisor_keeps_its_heartbeat_and_a_hung_one_loses_it",
         TEST_LIMIT,

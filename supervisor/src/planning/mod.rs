@@ -16,11 +16,6 @@
 //! [`Approach::approach_request`] turns a planned approach into a
 //! [`shm_schema::MotionRequest`].
 
-#![cfg_attr(
-    not(test),
-    deny(clippy::unwrap_used, clippy::expect_used, clippy::panic)
-)]
-
 pub mod bench_scenes;
 pub mod cli;
 pub mod config;

@@ -2,7 +2,7 @@
 //! binary does it, and `run_plan` reports bad files with the path and the field.
 
 use clap::{Parser, Subcommand};
-use controller::planning::cli::{BenchPlanArgs, PlanArgs, run_plan};
+use supervisor::planning::cli::{BenchPlanArgs, PlanArgs, run_plan};
 
 #[derive(Parser, Debug)]
 struct Cli {

@@ -1,10 +1,10 @@
 //! The scene file is untrusted input: every defect is refused with an error naming the
 //! field, and nothing panics.
 
-use controller::planning::scene::{MAX_CANDIDATES, MAX_OBJECTS};
-use controller::planning::scene_file::MAX_SCENE_BYTES;
-use controller::planning::{SceneError, parse_scene, plan};
 use proptest::prelude::*;
+use supervisor::planning::scene::{MAX_CANDIDATES, MAX_OBJECTS};
+use supervisor::planning::scene_file::MAX_SCENE_BYTES;
+use supervisor::planning::{SceneError, parse_scene, plan};
 
 const TABLE: &str = r#"
 [table]
@@ -65,8 +65,8 @@ fn shipped_scenes_parse_and_plan() {
 fn minimal_scene_uses_the_defaults() {
     let scene = parse_scene(&format!("{TABLE}{}", object("a", "", 1))).unwrap();
     assert_eq!(scene.name, "scene");
-    assert_eq!(scene.hand, controller::planning::HandModel::paper_like());
-    assert_eq!(scene.config, controller::planning::PlannerConfig::default());
+    assert_eq!(scene.hand, supervisor::planning::HandModel::paper_like());
+    assert_eq!(scene.config, supervisor::planning::PlannerConfig::default());
     assert!((scene.objects[0].shape.half_extents_m.z - 0.05).abs() < 1e-12);
     assert!((scene.objects[0].candidates[0].jaw_opening_m - 0.07).abs() < 1e-12);
 }

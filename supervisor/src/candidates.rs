@@ -14,7 +14,7 @@ pub(crate) const JAW_ROOM_M: f64 = 0.030;
 pub(crate) const JAW_ROOM_NARROW_M: f64 = 0.020;
 
 /// The box of a description's shape (object frame).
-pub(crate) fn box_of(shape: &perception::description::BoxShape) -> BoxShape {
+pub fn box_of(shape: &perception::description::BoxShape) -> BoxShape {
     let min = Vector3::from(shape.min);
     let max = Vector3::from(shape.max);
     BoxShape {
@@ -27,7 +27,7 @@ pub(crate) fn box_of(shape: &perception::description::BoxShape) -> BoxShape {
 /// a finger would meet a neighbour, each again at the narrow one (the planner keeps the
 /// user's order within a coverage class, so a narrow one is taken only where it is better
 /// covered or the roomy ones are refused).
-pub(crate) fn grasp_candidates(
+pub fn grasp_candidates(
     shape: &BoxShape,
     grasps: &[Transform],
     max_opening_m: f64,

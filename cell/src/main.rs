@@ -1,13 +1,16 @@
 //! `cell`: the command line of the markcell robot cell.
 
+mod demo;
+mod report;
+
 use clap::{Parser, Subcommand};
 use controller::bench::abort::{self, AbortBenchArgs, EchoPeerArgs};
 use controller::bench::loop_rate::{self, LoopBenchArgs};
-use controller::planning::cli::{self as plan_cli, BenchPlanArgs, PlanArgs};
 use perception::cli::{MarkMakeArgs, MarkReadArgs};
 use sim::bench_fusion::BenchFusionArgs;
 use sim::bench_perception::BenchPerceptionArgs;
 use sim::calibrate_stddev::CalibrateStddevArgs;
+use supervisor::planning::cli::{self as plan_cli, BenchPlanArgs, PlanArgs};
 
 #[derive(Parser, Debug)]
 #[command(
@@ -23,7 +26,7 @@ struct Cli {
 #[derive(Subcommand, Debug)]
 enum Command {
     /// The paper's experiment end to end on the virtual cell, as separate processes.
-    Demo(controller::supervisor::demo::DemoArgs),
+    Demo(crate::demo::DemoArgs),
     /// Plan a scene file: conveyance order, grasp choice, sensor coverage.
     Plan(PlanArgs),
     /// Printable marks: make them from an object description, read them from an image.
@@ -80,15 +83,13 @@ fn main() -> anyhow::Result<std::process::ExitCode> {
 }
 
 /// `cell demo`: exit code 0 only when every trial succeeded.
-fn run_demo(
-    args: &controller::supervisor::demo::DemoArgs,
-) -> anyhow::Result<std::process::ExitCode> {
+fn run_demo(args: &crate::demo::DemoArgs) -> anyhow::Result<std::process::ExitCode> {
     tracing_init(true);
-    let summary = controller::supervisor::demo::run_demo(args)?;
+    let summary = crate::demo::run_demo(args)?;
     if args.json {
         println!("{}", serde_json::to_string(&summary)?);
     } else {
-        controller::supervisor::demo::print_summary(&summary, &args.report);
+        crate::demo::print_summary(&summary, &args.report);
     }
     Ok(if summary.successes == summary.trials {
         std::process::ExitCode::SUCCESS
@@ -110,9 +111,9 @@ fn tracing_init(flight_recorder: bool) {
                 .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("warn")),
         );
     let recorder = flight_recorder.then(|| {
-        controller::supervisor::flight_log::FlightRecorder.with_filter(
+        supervisor::flight_log::FlightRecorder.with_filter(
             tracing_subscriber::filter::Targets::new()
-                .with_target("controller::supervisor", tracing::Level::DEBUG),
+                .with_target("supervisor", tracing::Level::DEBUG),
         )
     });
     let _ = tracing_subscriber::registry()

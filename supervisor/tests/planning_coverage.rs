@@ -2,8 +2,8 @@
 //! the coverage check catches, the preference for covered candidates, the slowed approach,
 //! and the motion request the supervisor sends.
 
-use controller::planning::{CoverageClass, HandPart, ObstacleRef, Plan, Scene, parse_scene, plan};
 use shm_schema::{MotionKind, Stamp};
+use supervisor::planning::{CoverageClass, HandPart, ObstacleRef, Plan, Scene, parse_scene, plan};
 
 fn scene(rest: &str) -> Scene {
     parse_scene(&format!(
@@ -44,7 +44,7 @@ jaw_opening_mm = 70
     s
 }
 
-fn object<'a>(plan: &'a Plan, name: &str) -> &'a controller::planning::ObjectPlan {
+fn object<'a>(plan: &'a Plan, name: &str) -> &'a supervisor::planning::ObjectPlan {
     plan.object(name).expect("object planned")
 }
 
@@ -79,7 +79,7 @@ fn when_no_candidate_is_covered_the_plan_says_so_and_slows_down() {
     assert_eq!(chosen.coverage_class, CoverageClass::NotCovered);
     assert!(chosen.slowed);
     assert_eq!(chosen.speed_m_s, s.config.slow_speed_m_s);
-    let text = controller::planning::explain(&plan);
+    let text = supervisor::planning::explain(&plan);
     assert!(text.contains("NOT fully covered"), "{text}");
     assert!(text.contains("approach slowed"), "{text}");
     assert!(text.contains("would see the table"), "{text}");

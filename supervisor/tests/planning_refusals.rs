@@ -1,7 +1,7 @@
 //! Grasp choice (§4.3): candidates refused by the table, by a neighbour, by the approach
 //! path, by uncertainty inflation, by the workspace; "no candidate free → next object".
 
-use controller::planning::{
+use supervisor::planning::{
     HandPart, ObstacleRef, PathPoint, Plan, RefusalReason, WorkspaceLimit, parse_scene, plan,
 };
 
@@ -240,7 +240,7 @@ fn no_free_candidate_means_the_next_object_is_taken() {
     );
     assert_eq!(plan.objects[0].retry_after, vec!["second".to_string()]);
     assert!(plan.search_again);
-    let text = controller::planning::explain(&plan);
+    let text = supervisor::planning::explain(&plan);
     assert!(text.contains("skipped for the next object"), "{text}");
     assert!(text.contains("plan again after second"), "{text}");
 }

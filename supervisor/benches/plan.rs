@@ -5,9 +5,9 @@
 
 use std::hint::black_box;
 
-use controller::planning::bench_scenes::random_scene;
-use controller::planning::plan;
 use criterion::{BenchmarkId, Criterion, criterion_group, criterion_main};
+use supervisor::planning::bench_scenes::random_scene;
+use supervisor::planning::plan;
 
 fn small_and_large(c: &mut Criterion) {
     let small: Vec<_> = (0..16).map(|i| random_scene(2003 + i, 3, 6)).collect();

@@ -1,16 +1,16 @@
 //! Property tests: frame helpers, inflation, and invariants of plans on seeded random
 //! scenes, including an independent re-check that chosen approaches are collision-free.
 
-use controller::planning::bench_scenes::random_scene;
-use controller::planning::frames::{
-    shm_pose_from_transform, transform_from_shm_pose, transform_from_translation_rpy,
-};
-use controller::planning::uncertainty::{box_inflation, diagonal_covariance};
-use controller::planning::{Approach, Scene, plan};
 use nalgebra::{Isometry3, Point3, Translation3, Vector3};
 use parry3d::query::intersection_test;
 use parry3d::shape::Cuboid;
 use proptest::prelude::*;
+use supervisor::planning::bench_scenes::random_scene;
+use supervisor::planning::frames::{
+    shm_pose_from_transform, transform_from_shm_pose, transform_from_translation_rpy,
+};
+use supervisor::planning::uncertainty::{box_inflation, diagonal_covariance};
+use supervisor::planning::{Approach, Scene, plan};
 
 fn config(cases: u32) -> ProptestConfig {
     ProptestConfig {
@@ -140,7 +140,7 @@ proptest! {
         sr in prop::array::uniform3(0.0f64..0.1),
         k in 0.0f64..5.0,
     ) {
-        let shape = controller::planning::BoxShape {
+        let shape = supervisor::planning::BoxShape {
             center_m: Vector3::new(0.0, 0.0, 0.05),
             half_extents_m: Vector3::new(0.02, 0.03, 0.05),
         };
@@ -195,7 +195,7 @@ proptest! {
                 prop_assert!(a.trip_distance_m <= scene.config.trip_distance_m + 1e-12);
                 prop_assert!(a.trip_distance_m >= scene.config.min_trip_distance_m - 1e-12);
                 prop_assert!((0.0..=1.0).contains(&a.coverage.covered_fraction));
-                prop_assert_eq!(a.slowed, a.coverage_class != controller::planning::CoverageClass::Covered);
+                prop_assert_eq!(a.slowed, a.coverage_class != supervisor::planning::CoverageClass::Covered);
                 if let Some(hit) = approach_hits(&scene, o.object, a) {
                     prop_assert!(false, "{} candidate {} planned free but {}", o.name, a.candidate_name, hit);
                 }
@@ -206,8 +206,8 @@ proptest! {
 
 #[test]
 fn estimate_pose_feeds_a_known_object() {
-    use controller::planning::scene::pose_from_estimate;
     use shm_schema::{MAX_MARKS_PER_OBJECT, Name, ObjectEstimate, RejectedMark, Stamp};
+    use supervisor::planning::scene::pose_from_estimate;
     let t = transform_from_translation_rpy([0.5, 0.1, 0.0], [0.0, 0.0, 0.3]);
     let mut covariance = [0.0; 36];
     covariance[0] = 4e-6;

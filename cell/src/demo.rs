@@ -15,11 +15,11 @@ use nalgebra::Vector3;
 use serde::Serialize;
 use sim::world::SceneSpec;
 
-use super::link::{SupervisorLink, Watch};
-use super::processes::{Managed, sibling_binary};
-use super::report;
-use super::task::{CellProcesses, TaskConfig, TrialRecord, run_trial};
-use crate::planning::{PlannerConfig, Table};
+use crate::report;
+use supervisor::link::{SupervisorLink, Watch};
+use supervisor::planning::{PlannerConfig, Table};
+use supervisor::processes::{Managed, sibling_binary};
+use supervisor::task::{CellProcesses, TaskConfig, TrialRecord, run_trial};
 
 /// Arguments of `cell demo`.
 #[derive(Debug, Clone, Args)]
@@ -345,7 +345,7 @@ pub fn run_demo(args: &DemoArgs) -> anyhow::Result<Summary> {
         let (spec, scene_args) = scene_of(args, k)?;
         let cfg = task_config(&spec, args)?;
         let trial_instance = format!("{instance}-{k}");
-        super::flight_log::start();
+        supervisor::flight_log::start();
         let record =
             match TrialCell::start(args, &trial_instance, &scene_args, k, &controller_config) {
                 Ok(mut cell) => {
@@ -360,7 +360,7 @@ pub fn run_demo(args: &DemoArgs) -> anyhow::Result<Summary> {
                 },
             };
         report::write_trial_svg(&args.report, k + 1, &spec, &record)?;
-        let log = super::flight_log::take();
+        let log = supervisor::flight_log::take();
         if record.failure.is_some() && !log.is_empty() {
             let path = args.report.join(format!("trial-{:02}.log", k + 1));
             std::fs::write(&path, log.join("\n") + "\n")
@@ -374,7 +374,7 @@ pub fn run_demo(args: &DemoArgs) -> anyhow::Result<Summary> {
         per_trial.push(record);
     }
     bar.finish_and_clear();
-    let worst = |f: fn(&super::task::EstimateRecord) -> f64| {
+    let worst = |f: fn(&supervisor::task::EstimateRecord) -> f64| {
         per_trial
             .iter()
             .flat_map(|t| t.estimates.iter().map(f))
@@ -493,7 +493,7 @@ mod tests {
     /// fewer candidates than it seems to (the bottle's diagonal side grasps did).
     #[test]
     fn every_shipped_grasp_fits_its_own_object_standing_alone_on_the_table() {
-        use crate::planning::{
+        use supervisor::planning::{
             HandModel, KnownObject, ObstacleRef, RefusalReason, Scene, Workspace, plan,
         };
         let cfg = paper_config();
@@ -508,7 +508,7 @@ mod tests {
                 continue;
             }
             for yaw_deg in [0.0_f64, 35.0, 90.0] {
-                let shape = super::super::candidates::box_of(&d.shape);
+                let shape = supervisor::candidates::box_of(&d.shape);
                 let object = KnownObject {
                     name: d.name.clone(),
                     storage: d.container.clone(),
@@ -520,7 +520,7 @@ mod tests {
                     covariance: nalgebra::Matrix6::from_diagonal(&nalgebra::Vector6::new(
                         1e-6, 1e-6, 1e-6, 1e-5, 1e-5, 1e-5,
                     )),
-                    candidates: super::super::candidates::grasp_candidates(
+                    candidates: supervisor::candidates::grasp_candidates(
                         &shape,
                         &d.grasps,
                         hand.max_opening_m,

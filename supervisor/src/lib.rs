@@ -1,29 +1,33 @@
-//! The supervisor: the task level of the cell, in the `cell` binary.
+//! The supervisor: the task level of the cell. It knows what a real cell knows (its cell
+//! file and what it measures) and never the simulator's truth; `cell run` and `cell demo`
+//! drive it.
 //!
 //! | module | what |
 //! | --- | --- |
+//! | [`planning`] | conveyance order, grasp choice with collision checks, sensor coverage (pure) |
 //! | [`flight_log`] | the supervisor's debug events of a trial, kept in memory for a failed trial's log |
 //! | [`heartbeat`] | the heartbeat, from its own thread while the task makes progress |
 //! | [`link`] | its ports on the bus and the blocking steps (move, approach, grip, capture) |
-//! | [`processes`] | starting, watching and restarting `cell-sim`, `cell-controller`, `cell-perception` |
-//! | [`task`] | the task sequence of one trial: search, centre, measure, fuse, plan, approach, grasp, convey, release |
+//! | [`processes`] | starting, watching and restarting the cell's processes |
+//! | [`task`] | the task sequence of one run: search, centre, measure, fuse, plan, approach, grasp, convey, release |
 //! | [`views`] | where the camera looks from: search, edge and place views, turned over the unseen |
 //! | [`clearance`] | is a hand pose, or a straight move, clear of the boxes the cell knows |
 //! | `candidates` | the planner's view of a described object: its box, its grasp candidates and their jaw openings |
 //! | `shown` | what the images of a trial showed of the table, and views that show what none did |
 //! | `drops` | where a held object can go in its container, clear of the walls and of what is there |
-//! | [`demo`] | `cell demo`: trials, tables, `summary.json` |
-//! | [`report`] | the SVG top view of a trial |
+#![cfg_attr(
+    not(test),
+    deny(clippy::unwrap_used, clippy::expect_used, clippy::panic)
+)]
 
-mod candidates;
+pub mod candidates;
 pub mod clearance;
-pub mod demo;
-mod drops;
+pub mod drops;
 pub mod flight_log;
 pub mod heartbeat;
 pub mod link;
+pub mod planning;
 pub mod processes;
-pub mod report;
-mod shown;
+pub mod shown;
 pub mod task;
 pub mod views;

@@ -1,9 +1,9 @@
 //! The paper's Fig. 8 arrangement: bottle first, then the juice pack; the flashlight,
 //! whose mark the juice pack hides, is planned only after a new search.
 
-use controller::planning::{ObstacleRef, OrderRule, RefusalReason, parse_scene, plan};
+use supervisor::planning::{ObstacleRef, OrderRule, RefusalReason, parse_scene, plan};
 
-fn scene(path: &str) -> controller::planning::Scene {
+fn scene(path: &str) -> supervisor::planning::Scene {
     let text = std::fs::read_to_string(format!("{}/scenes/{path}", env!("CARGO_MANIFEST_DIR")))
         .expect("scene file shipped with the crate");
     parse_scene(&text).expect("shipped scene parses")
@@ -70,7 +70,7 @@ fn fig8_flashlight_is_planned_after_the_new_search() {
 #[test]
 fn fig8_explanation_names_order_rule_and_refusals() {
     let plan = plan(&scene("paper-fig8.toml")).unwrap();
-    let text = controller::planning::explain(&plan);
+    let text = supervisor::planning::explain(&plan);
     assert!(text.contains("'bottle'"), "{text}");
     assert!(text.contains("its top is higher"), "{text}");
     assert!(text.contains("unseen space 'behind juice pack'"), "{text}");

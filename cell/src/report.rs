@@ -8,7 +8,7 @@ use std::path::Path;
 
 use sim::world::SceneSpec;
 
-use super::task::TrialRecord;
+use supervisor::task::TrialRecord;
 
 /// Pixels per metre of the top view.
 const SCALE: f64 = 900.0;
