@@ -4,6 +4,7 @@
 //!
 //! | module | what |
 //! | --- | --- |
+//! | [`cell_file`] | the cell file: everything the cell knows (layout, calibrations, devices, tuning) |
 //! | [`planning`] | conveyance order, grasp choice with collision checks, sensor coverage (pure) |
 //! | [`flight_log`] | the supervisor's debug events of a trial, kept in memory for a failed trial's log |
 //! | [`heartbeat`] | the heartbeat, from its own thread while the task makes progress |
@@ -21,6 +22,7 @@
 )]
 
 pub mod candidates;
+pub mod cell_file;
 pub mod clearance;
 pub mod drops;
 pub mod flight_log;
