@@ -1,25 +1,25 @@
-//! `cell demo`: the paper's experiment on the virtual cell, as separate processes over
-//! iceoryx2 — `cell-sim` (devices on CAN, serial and shared memory), `cell-controller`
-//! (the hard loop), `cell-perception` — sequenced by this supervisor, trial after trial.
-//! Prints a table per trial and writes a report folder (an SVG top view per trial and
+//! `cell demo`: the paper's experiment on the virtual cell, trial after trial. Each trial is
+//! a cell file (the base cell, `cells/paper.toml`, with the scene's layout and the trial's
+//! instance), `cell sim` for it, and `cell run`'s own code path ([`run_cell`]); the
+//! virtual cell's truth judges the result here alone ([`crate::judge`]). Prints a table per
+//! trial and writes a report folder (the trials' cell files, an SVG top view per trial,
 //! `summary.json`).
 
-use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 
 use anyhow::Context;
 use clap::Args;
 use indicatif::{ProgressBar, ProgressStyle};
-use nalgebra::Vector3;
 use serde::Serialize;
 use sim::world::SceneSpec;
-
-use crate::report;
-use supervisor::link::{SupervisorLink, Watch};
-use supervisor::planning::{PlannerConfig, Table};
+use supervisor::cell_file::{Cell, CellFileText, ContainerText, PoseText};
+use supervisor::planning::frames::Transform;
 use supervisor::processes::{Managed, sibling_binary};
-use supervisor::task::{CellProcesses, TaskConfig, TrialRecord, run_trial};
+use supervisor::run::{RunOptions, run_cell};
+
+use crate::judge::{DemoTrial, Judge, failure_of};
+use crate::report;
 
 /// Arguments of `cell demo`.
 #[derive(Debug, Clone, Args)]
@@ -57,24 +57,13 @@ pub struct DemoArgs {
     /// iceoryx2 instance; default: one of this process's own.
     #[arg(long)]
     pub instance: Option<String>,
+    /// The base cell file (devices, calibrations, tuning); default: `cells/paper.toml`.
+    #[arg(long)]
+    pub cell: Option<PathBuf>,
     /// Fault injection (tests): SIGKILL perception before this capture of every trial.
     #[arg(long, hide = true)]
     pub kill_perception_at: Option<u64>,
 }
-
-/// The controller configuration of the virtual cell (written into the report folder).
-const DEMO_CONTROLLER_CONFIG: &str = "# cell demo: the controller of the virtual cell\n\
-# Three processes share two cores here: a sensor counts as silent after 20 ms, not 5.\n\
-[sensors]\n\
-timeout_ms = 20.0\n\
-[gripper]\n\
-model = \"2f-140\"\n\
-default_speed_mm_s = 100.0\n\
-# An industrial arm's limits, within the emulated arm's (1 m/s, 4 m/s², 172°/s, 15 rad/s²):\n\
-# at 500 mm/s a turn accelerates at 2.5 m/s² × 150°/s / 500 mm/s = 13 rad/s².\n\
-[limits]\n\
-max_accel_mm_s2 = 2500.0\n\
-max_angular_speed_deg_s = 150.0\n";
 
 /// `summary.json`.
 #[derive(Debug, Clone, Serialize)]
@@ -88,7 +77,9 @@ pub struct Summary {
     pub scene: String,
     pub speed_mm_s: f64,
     pub time_scale: f64,
-    pub per_trial: Vec<TrialRecord>,
+    /// The base cell file the trials' cell files were made from.
+    pub cell: String,
+    pub per_trial: Vec<DemoTrial>,
 }
 
 fn validate(args: &DemoArgs) -> anyhow::Result<()> {
@@ -115,213 +106,167 @@ fn validate(args: &DemoArgs) -> anyhow::Result<()> {
     Ok(())
 }
 
-/// The scene of trial `k`.
-fn scene_of(args: &DemoArgs, k: usize) -> anyhow::Result<(SceneSpec, Vec<String>)> {
-    match args.scene.as_str() {
-        "paper" => Ok((SceneSpec::paper(), vec!["--scene".into(), "paper".into()])),
-        "random" => {
-            let s = args.seed.wrapping_mul(1000).wrapping_add(k as u64);
-            Ok((
-                SceneSpec::random(s),
-                vec![
-                    "--scene".into(),
-                    "random".into(),
-                    "--scene-seed".into(),
-                    s.to_string(),
-                ],
-            ))
-        }
-        random
-            if random
-                .strip_prefix("random:")
-                .is_some_and(|n| n.parse::<u64>().is_ok()) =>
-        {
-            let s = random.trim_start_matches("random:").to_owned();
-            let seed: u64 = s.parse()?;
-            Ok((
-                SceneSpec::random(seed),
-                vec!["--scene".into(), "random".into(), "--scene-seed".into(), s],
-            ))
-        }
-        path => {
-            let spec =
-                SceneSpec::from_file(Path::new(path)).with_context(|| format!("scene {path}"))?;
-            Ok((spec, vec!["--scene".into(), path.to_owned()]))
-        }
+/// The scene of trial `k`, and how `cell sim --scene` names it.
+fn scene_of(args: &DemoArgs, k: usize) -> anyhow::Result<(SceneSpec, String)> {
+    let name = match args.scene.as_str() {
+        "random" => format!(
+            "random:{}",
+            args.seed.wrapping_mul(1000).wrapping_add(k as u64)
+        ),
+        "paper" => "paper".to_owned(),
+        random if random.starts_with("random:") => random.to_owned(),
+        path => std::path::absolute(path)
+            .with_context(|| format!("scene {path}"))?
+            .display()
+            .to_string(),
+    };
+    Ok((crate::sim_cmd::scene_named(&name)?, name))
+}
+
+/// The base cell file: `--cell`, else `cells/paper.toml` here or in the source tree.
+fn base_cell_path(args: &DemoArgs) -> PathBuf {
+    if let Some(p) = &args.cell {
+        return p.clone();
+    }
+    let here = PathBuf::from("cells/paper.toml");
+    if here.is_file() {
+        return here;
+    }
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("../cells/paper.toml")
+}
+
+fn pose_text(p: &Transform) -> PoseText {
+    let (r, pitch, y) = p.rotation.euler_angles();
+    PoseText {
+        translation_mm: p.translation.vector.map(|v| v * 1e3).into(),
+        rpy_deg: [r, pitch, y].map(f64::to_degrees),
     }
 }
 
-/// The task's view of the cell configuration: table, containers, hand-eye, home.
-fn task_config(spec: &SceneSpec, args: &DemoArgs) -> anyhow::Result<TaskConfig> {
+/// Trial `k`'s cell file: the base cell with the scene's layout (the virtual cell has no
+/// calibration error: the cell states what stands there), the trial's own instance and
+/// gripper link, and the demo's speed, frames and time scale. Written into the report.
+fn trial_cell(
+    base: &Cell,
+    spec: &SceneSpec,
+    args: &DemoArgs,
+    instance: &str,
+    k: usize,
+) -> anyhow::Result<Cell> {
+    let mut text: CellFileText = base.text_with_absolute_paths();
+    text.name = format!("{}-trial-{:02}", base.name, k + 1);
+    text.robot.home = pose_text(&spec.robot_from_hand_home);
     let t = &spec.table;
-    let table = Table {
-        robot_from_table: t.robot_from_table,
-        size_m: t.size_m,
-        thickness_m: t.thickness_m,
-        sigma_m: 0.0005,
-    };
-    let containers: BTreeMap<String, Vector3<f64>> = spec
+    text.table.robot_from_table = pose_text(&t.robot_from_table);
+    text.table.size_mm = t.size_m.map(|v| v * 1e3);
+    text.table.thickness_mm = t.thickness_m * 1e3;
+    text.containers = spec
         .containers
         .iter()
-        .map(|c| {
-            let p = c.robot_from_container * nalgebra::Point3::new(0.0, 0.0, c.height_m);
-            (c.name.clone(), p.coords)
+        .map(|c| ContainerText {
+            name: c.name.clone(),
+            robot_from_container: pose_text(&c.robot_from_container),
+            inner_size_mm: c.inner_size_m.map(|v| v * 1e3),
+            height_mm: c.height_m * 1e3,
+            wall_mm: c.wall_m * 1e3,
         })
         .collect();
-    let planner = PlannerConfig {
-        approach_speed_m_s: 0.010,
-        slow_speed_m_s: 0.005,
-        standoff_m: 0.060,
-        ..PlannerConfig::default()
-    };
-    Ok(TaskConfig {
-        hand_from_camera: spec.hand_from_camera,
-        table,
-        containers,
-        container_depth_m: spec
-            .containers
-            .iter()
-            .map(|c| c.height_m)
-            .fold(f64::INFINITY, f64::min)
-            .min(1.0),
-        table_marks_m: t
-            .description
-            .iter()
-            .flat_map(|d| d.marks.iter())
-            .map(|m| (t.robot_from_table * m.object_from_mark).translation.vector)
-            .collect(),
-        container_wall_m: spec.containers.iter().map(|c| c.wall_m).fold(0.0, f64::max),
-        container_half_m: spec
-            .containers
-            .iter()
-            .map(|c| c.inner_size_m[0].max(c.inner_size_m[1]) / 2.0)
-            .fold(0.0, f64::max),
-        home: spec.robot_from_hand_home,
-        speed_m_s: args.speed / 1000.0,
-        planner,
-        frames_per_view: args.frames,
-        centre_distance_m: 0.30,
-        safe_z_m: 0.38,
-        camera: perception::Camera::from_toml_str(perception::cameras::HAND_CAMERA)?,
-        time_scale: args.time_scale,
-        frame_time_s: 0.1,
-        max_rounds: spec.objects.len() * 2 + 2,
-    })
+    text.camera.flange_from_camera = pose_text(&spec.hand_from_camera);
+    text.supervisor.speed_mm_s = args.speed;
+    text.perception.frames_per_view = args.frames;
+    let dir = args.report.join("cells");
+    std::fs::create_dir_all(&dir).with_context(|| format!("{}", dir.display()))?;
+    let path = dir.join(format!("trial-{:02}.toml", k + 1));
+    let mut cell = Cell::with_text(text, &path)?;
+    let gripper = std::path::absolute(args.report.join(format!("trial-{:02}.gripper", k + 1)))?;
+    cell.set_controller("bus", "instance", instance.into())?;
+    cell.set_controller(
+        "gripper",
+        "serial_port",
+        gripper.display().to_string().into(),
+    )?;
+    cell.set_controller("motion", "time_scale", args.time_scale.into())?;
+    let cell = Cell::with_text(cell.text.clone(), &path)?;
+    supervisor::files::write_atomic(&path, cell.to_toml().as_bytes())?;
+    Ok(cell)
 }
 
-/// The three processes of one trial.
-struct TrialCell {
-    instance: String,
-    verbose: bool,
-    perception_bin: PathBuf,
-    perception: Option<Managed>,
-    controller: Managed,
-    sim: Managed,
-    kill_at: Option<u64>,
-}
-
-impl TrialCell {
-    fn start(
-        args: &DemoArgs,
-        instance: &str,
-        scene_args: &[String],
-        trial: usize,
-        controller_config: &Path,
-    ) -> anyhow::Result<Self> {
-        let sim_bin = sibling_binary("cell-sim")?;
-        let ctl_bin = sibling_binary("cell-controller")?;
-        let perception_bin = sibling_binary("cell-perception")?;
-        let k = args.time_scale.to_string();
-        let mut sim_args = vec![
-            "--instance".into(),
-            instance.into(),
-            "--time-scale".into(),
-            k.clone(),
+/// `cell sim` for a trial's cell file; returns once its devices are up.
+fn start_sim(cell: &Cell, scene: &str, seed: u64, verbose: bool) -> anyhow::Result<Managed> {
+    let exe = std::env::current_exe().context("where is this executable")?;
+    let mut sim = Managed::spawn(
+        "cell sim",
+        &exe,
+        &[
+            "sim".into(),
+            "--config".into(),
+            cell.path.display().to_string(),
+            "--scene".into(),
+            scene.to_owned(),
             "--seed".into(),
-            (args.seed.wrapping_mul(7919) + trial as u64).to_string(),
-        ];
-        sim_args.extend_from_slice(scene_args);
-        let mut sim = Managed::spawn("cell-sim", &sim_bin, &sim_args, args.verbose)?;
-        let port = sim.wait_for_line("gripper_port=", Duration::from_secs(20))?;
-        let controller = Managed::spawn(
-            "cell-controller",
-            &ctl_bin,
-            &[
-                "--config".into(),
-                controller_config.display().to_string(),
-                "--instance".into(),
-                instance.into(),
-                "--gripper-serial".into(),
-                port,
-                "--time-scale".into(),
-                k,
-                "--sensors".into(),
-                "6".into(),
-                "--wait".into(),
-                "sleep".into(),
-                "--realtime-priority".into(),
-                "0".into(),
-            ],
-            args.verbose,
-        )?;
-        let mut cell = Self {
-            instance: instance.into(),
-            verbose: args.verbose,
-            perception_bin,
-            perception: None,
-            controller,
-            sim,
-            kill_at: args.kill_perception_at,
-        };
-        cell.restart_perception()?;
-        Ok(cell)
-    }
+            seed.to_string(),
+        ],
+        verbose,
+    )?;
+    sim.wait_for_line("gripper_port=", Duration::from_secs(20))?;
+    Ok(sim)
 }
 
-impl Watch for TrialCell {
-    fn check(&mut self) -> Option<String> {
-        if let Some(e) = self.sim.exited() {
-            return Some(e);
+/// One trial: its cell file, `cell sim`, `cell run`'s path, the judgement.
+fn run_one(
+    base: &Cell,
+    args: &DemoArgs,
+    instance: &str,
+    k: usize,
+    stop: &'static std::sync::atomic::AtomicBool,
+) -> anyhow::Result<(SceneSpec, DemoTrial)> {
+    let (spec, scene_name) = scene_of(args, k)?;
+    let cell = trial_cell(base, &spec, args, instance, k)?;
+    let noise_seed = args.seed.wrapping_mul(7919) + k as u64;
+    let trial = match start_sim(&cell, &scene_name, noise_seed, args.verbose) {
+        Ok(sim) => {
+            let mut judge = Judge::open(instance)?;
+            let opts = RunOptions {
+                attach: false,
+                dry_run: false,
+                folder: args.report.join("run"),
+                verbose: args.verbose,
+                kill_perception_at: args.kill_perception_at,
+            };
+            match run_cell(&cell, &opts, stop, &mut judge, vec![sim]) {
+                Ok(run) => {
+                    let judged = judge.judge(&run);
+                    DemoTrial { run, judged }
+                }
+                Err(e) => failed(format!("the cell did not start: {e:#}")),
+            }
         }
-        if let Some(e) = self.controller.exited() {
-            return Some(e);
-        }
-        self.perception.as_mut().and_then(|p| p.exited())
-    }
+        Err(e) => failed(format!("the virtual cell did not start: {e:#}")),
+    };
+    Ok((spec, trial))
 }
 
-impl CellProcesses for TrialCell {
-    fn restart_perception(&mut self) -> anyhow::Result<()> {
-        if let Some(mut p) = self.perception.take() {
-            p.stop(Duration::from_millis(200));
-        }
-        self.perception = Some(Managed::spawn(
-            "cell-perception",
-            &self.perception_bin,
-            &["--instance".into(), self.instance.clone()],
-            self.verbose,
-        )?);
-        Ok(())
-    }
-
-    fn maybe_kill_perception(&mut self, capture_index: u64) {
-        if self.kill_at == Some(capture_index)
-            && let Some(p) = self.perception.as_mut()
-        {
-            p.kill();
-            self.kill_at = None;
-        }
+fn failed(why: String) -> DemoTrial {
+    DemoTrial {
+        run: supervisor::task::TrialRecord {
+            failure: Some(why),
+            ..Default::default()
+        },
+        ..Default::default()
     }
 }
 
 /// Runs the demo; returns the summary (the caller prints it and picks the exit code).
 pub fn run_demo(args: &DemoArgs) -> anyhow::Result<Summary> {
     validate(args)?;
+    let base_path = base_cell_path(args);
+    let base = Cell::load(&base_path)?;
     // Found (or, run through `cargo run --bin cell`, built) before the clock starts: the
     // wall time is the experiment's, not a build's.
-    for name in ["cell-sim", "cell-controller", "cell-perception"] {
+    for name in ["cell-controller", "cell-perception"] {
         sibling_binary(name)?;
     }
+    let stop = shm_schema::process::stop_on_signals();
     let wall = Instant::now();
     let instance = args
         .instance
@@ -329,9 +274,6 @@ pub fn run_demo(args: &DemoArgs) -> anyhow::Result<Summary> {
         .unwrap_or_else(|| format!("demo-{}", std::process::id()));
     std::fs::create_dir_all(&args.report)
         .with_context(|| format!("report folder {}", args.report.display()))?;
-    // The virtual cell's gripper is the 140 mm model (the hand opens to 100 mm).
-    let controller_config = args.report.join("controller.toml");
-    std::fs::write(&controller_config, DEMO_CONTROLLER_CONFIG)?;
     let bar = ProgressBar::new(args.trials as u64);
     bar.set_style(
         ProgressStyle::with_template("{spinner} trial {pos}/{len} [{elapsed_precise}] {msg}")
@@ -342,60 +284,55 @@ pub fn run_demo(args: &DemoArgs) -> anyhow::Result<Summary> {
     }
     let mut per_trial = Vec::new();
     for k in 0..args.trials {
-        let (spec, scene_args) = scene_of(args, k)?;
-        let cfg = task_config(&spec, args)?;
         let trial_instance = format!("{instance}-{k}");
         supervisor::flight_log::start();
-        let record =
-            match TrialCell::start(args, &trial_instance, &scene_args, k, &controller_config) {
-                Ok(mut cell) => {
-                    let mut link = SupervisorLink::open(&trial_instance)?;
-                    let rec = run_trial(&mut link, &mut cell, &cfg);
-                    drop(cell);
-                    rec
-                }
-                Err(e) => TrialRecord {
-                    failure: Some(format!("the cell did not start: {e:#}")),
-                    ..TrialRecord::default()
-                },
-            };
-        report::write_trial_svg(&args.report, k + 1, &spec, &record)?;
+        let (spec, trial) = run_one(&base, args, &trial_instance, k, stop)?;
+        report::write_trial_svg(&args.report, k + 1, &spec, &trial)?;
         let log = supervisor::flight_log::take();
-        if record.failure.is_some() && !log.is_empty() {
+        let failure = failure_of(&trial);
+        if failure.is_some() && !log.is_empty() {
             let path = args.report.join(format!("trial-{:02}.log", k + 1));
-            std::fs::write(&path, log.join("\n") + "\n")
-                .with_context(|| format!("cannot write {}", path.display()))?;
+            supervisor::files::write_atomic(&path, (log.join("\n") + "\n").as_bytes())?;
         }
-        bar.set_message(match &record.failure {
+        bar.set_message(match &failure {
             None => format!("trial {} ok", k + 1),
             Some(f) => format!("trial {} failed: {f}", k + 1),
         });
         bar.inc(1);
-        per_trial.push(record);
+        per_trial.push(trial);
+        if stop.load(std::sync::atomic::Ordering::Relaxed) {
+            break;
+        }
     }
     bar.finish_and_clear();
-    let worst = |f: fn(&supervisor::task::EstimateRecord) -> f64| {
+    let worst = |f: fn(&supervisor::task::EstimateJudgement) -> f64| {
         per_trial
             .iter()
-            .flat_map(|t| t.estimates.iter().map(f))
+            .flat_map(|t| {
+                t.run
+                    .estimates
+                    .iter()
+                    .filter_map(|e| e.judged.as_ref().map(f))
+            })
             .fold(0.0, f64::max)
     };
-    let successes = per_trial.iter().filter(|t| t.success).count();
+    let successes = per_trial.iter().filter(|t| t.judged.success).count();
     let summary = Summary {
         trials: per_trial.len(),
         successes,
         worst_translation_error_mm: worst(|e| e.translation_error_mm),
         worst_rotation_error_deg: worst(|e| e.rotation_error_deg),
-        mean_work_time_s: per_trial.iter().map(|t| t.cell_time_s).sum::<f64>()
+        mean_work_time_s: per_trial.iter().map(|t| t.run.cell_time_s).sum::<f64>()
             / per_trial.len().max(1) as f64,
         wall_time_s: wall.elapsed().as_secs_f64(),
         scene: args.scene.clone(),
         speed_mm_s: args.speed,
         time_scale: args.time_scale,
+        cell: base_path.display().to_string(),
         per_trial,
     };
     let json = serde_json::to_string_pretty(&summary)?;
-    std::fs::write(args.report.join("summary.json"), &json)?;
+    supervisor::files::write_atomic(&args.report.join("summary.json"), json.as_bytes())?;
     Ok(summary)
 }
 
@@ -414,21 +351,15 @@ pub fn print_summary(summary: &Summary, report_dir: &Path) {
         "plan s",
         "wall s"
     );
-    for (k, t) in summary.per_trial.iter().enumerate() {
-        let mm = t
-            .estimates
-            .iter()
-            .map(|e| e.translation_error_mm)
-            .fold(0.0, f64::max);
-        let deg = t
-            .estimates
-            .iter()
-            .map(|e| e.rotation_error_deg)
-            .fold(0.0, f64::max);
+    for (k, trial) in summary.per_trial.iter().enumerate() {
+        let t = &trial.run;
+        let judged = || t.estimates.iter().filter_map(|e| e.judged);
+        let mm = judged().map(|e| e.translation_error_mm).fold(0.0, f64::max);
+        let deg = judged().map(|e| e.rotation_error_deg).fold(0.0, f64::max);
         println!(
             "{:>5}  {:<7}  {:>8.2}  {:>7.2}  {:>9.1}  {:>9.1}  {:>8.2}  {:>7.1}  {:>8.3}  {:>7.1}  {}",
             k + 1,
-            if t.success { "ok" } else { "FAILED" },
+            if trial.judged.success { "ok" } else { "FAILED" },
             mm,
             deg,
             t.cell_time_s,
@@ -437,18 +368,19 @@ pub fn print_summary(summary: &Summary, report_dir: &Path) {
             t.time.motion_s,
             t.time.planning_s,
             t.wall_time_s,
-            t.failure.as_deref().unwrap_or("")
+            failure_of(trial).unwrap_or_default()
         );
     }
     println!();
     for (k, t) in summary.per_trial.iter().enumerate() {
-        for e in &t.estimates {
+        for e in &t.run.estimates {
+            let Some(j) = e.judged else { continue };
             println!(
                 "  trial {:>2}  {:<14} error {:>6.2} mm {:>5.2}°  marks used {} rejected {}",
                 k + 1,
                 e.object,
-                e.translation_error_mm,
-                e.rotation_error_deg,
+                j.translation_error_mm,
+                j.rotation_error_deg,
                 e.marks_used,
                 e.marks_rejected
             );
@@ -470,112 +402,4 @@ pub fn print_summary(summary: &Summary, report_dir: &Path) {
         "report: {} (trial-NN.svg top views, trial-NN.log of a failed trial, summary.json)",
         report_dir.display()
     );
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-    use clap::Parser;
-
-    #[derive(Parser)]
-    struct Cli {
-        #[command(flatten)]
-        demo: DemoArgs,
-    }
-
-    fn paper_config() -> TaskConfig {
-        let args = Cli::try_parse_from(["demo"]).unwrap().demo;
-        task_config(&SceneSpec::paper(), &args).unwrap()
-    }
-
-    /// A grasp the object's own box forbids (too wide for the jaw, or a finger in the box at
-    /// the grasp pose) is refused in every scene: a description shipped with one offers
-    /// fewer candidates than it seems to (the bottle's diagonal side grasps did).
-    #[test]
-    fn every_shipped_grasp_fits_its_own_object_standing_alone_on_the_table() {
-        use supervisor::planning::{
-            HandModel, KnownObject, ObstacleRef, RefusalReason, Scene, Workspace, plan,
-        };
-        let cfg = paper_config();
-        let t = cfg.table;
-        let centre =
-            t.robot_from_table * nalgebra::Point3::new(t.size_m[0] / 2.0, t.size_m[1] / 2.0, 0.0);
-        let hand = HandModel::paper_like();
-        let mut checked = 0;
-        for (file, text) in perception::objects::ALL {
-            let d = perception::ObjectDescription::from_toml_str(text).unwrap();
-            if d.kind != perception::description::Kind::Object {
-                continue;
-            }
-            for yaw_deg in [0.0_f64, 35.0, 90.0] {
-                let shape = supervisor::candidates::box_of(&d.shape);
-                let object = KnownObject {
-                    name: d.name.clone(),
-                    storage: d.container.clone(),
-                    shape,
-                    robot_from_object: nalgebra::Isometry3::from_parts(
-                        nalgebra::Translation3::from(centre.coords),
-                        nalgebra::UnitQuaternion::from_euler_angles(0.0, 0.0, yaw_deg.to_radians()),
-                    ),
-                    covariance: nalgebra::Matrix6::from_diagonal(&nalgebra::Vector6::new(
-                        1e-6, 1e-6, 1e-6, 1e-5, 1e-5, 1e-5,
-                    )),
-                    candidates: supervisor::candidates::grasp_candidates(
-                        &shape,
-                        &d.grasps,
-                        hand.max_opening_m,
-                    ),
-                };
-                let scene = Scene {
-                    name: file.into(),
-                    table: t,
-                    objects: vec![object],
-                    unseen: Vec::new(),
-                    hand: hand.clone(),
-                    workspace: Workspace::default(),
-                    config: cfg.planner,
-                };
-                let p = plan(&scene).unwrap();
-                for r in &p.objects[0].refused {
-                    let own = match &r.reason {
-                        RefusalReason::JawOpening { .. } => true,
-                        RefusalReason::Collision { obstacle, .. } => {
-                            *obstacle == ObstacleRef::Target
-                        }
-                        _ => false,
-                    };
-                    assert!(
-                        !own,
-                        "{file} at yaw {yaw_deg}°: {} refused: {:?}",
-                        r.candidate_name, r.reason
-                    );
-                }
-                checked += d.grasps.len();
-            }
-        }
-        assert!(checked >= 3 * 3 * 4, "{checked} grasps checked");
-    }
-
-    #[test]
-    fn the_space_over_a_container_is_in_it_but_not_over_the_table_beside_it() {
-        let mut cfg = paper_config();
-        let t = cfg.table;
-        // A container standing close beside the table's +y edge: its margin reaches over it.
-        let edge = (t.robot_from_table * nalgebra::Point3::new(0.2, t.size_m[1], 0.0)).coords;
-        let rim = edge + Vector3::new(0.0, cfg.container_half_m + 0.01, 0.1);
-        cfg.containers = BTreeMap::from([("near".to_owned(), rim)]);
-        assert!(cfg.in_container(&rim));
-        assert!(cfg.in_container(&(rim + Vector3::new(0.0, 0.0, 0.1))));
-        assert!(
-            !cfg.in_container(&(rim + Vector3::new(0.0, 0.0, 0.4))),
-            "far above"
-        );
-        let beside = edge + Vector3::new(0.0, 0.005, 0.05);
-        assert!(cfg.in_container(&beside), "in the margin, off the table");
-        let on_table = edge + Vector3::new(0.0, -0.005, 0.05);
-        assert!(
-            !cfg.in_container(&on_table),
-            "in the margin, but over the table"
-        );
-    }
 }

@@ -1,7 +1,10 @@
 //! `cell`: the command line of the markcell robot cell.
 
 mod demo;
+mod judge;
 mod report;
+mod run_cmd;
+mod sim_cmd;
 
 use clap::{Parser, Subcommand};
 use controller::bench::abort::{self, AbortBenchArgs, EchoPeerArgs};
@@ -27,6 +30,10 @@ struct Cli {
 enum Command {
     /// The paper's experiment end to end on the virtual cell, as separate processes.
     Demo(crate::demo::DemoArgs),
+    /// Run the cell from its cell file until the table is clear.
+    Run(crate::run_cmd::RunArgs),
+    /// The virtual cell for a cell file: its devices on the buses the file names.
+    Sim(crate::sim_cmd::SimArgs),
     /// Plan a scene file: conveyance order, grasp choice, sensor coverage.
     Plan(PlanArgs),
     /// Printable marks: make them from an object description, read them from an image.
@@ -75,8 +82,13 @@ enum Bench {
 
 fn main() -> anyhow::Result<std::process::ExitCode> {
     let cli = Cli::parse();
-    if let Command::Demo(args) = &cli.command {
-        return run_demo(args);
+    match &cli.command {
+        Command::Demo(args) => return run_demo(args),
+        Command::Run(args) => {
+            tracing_init(false);
+            return crate::run_cmd::run(args);
+        }
+        _ => {}
     }
     tracing_init(false);
     run(cli.command).map(|()| std::process::ExitCode::SUCCESS)
@@ -124,7 +136,8 @@ fn tracing_init(flight_recorder: bool) {
 
 fn run(command: Command) -> anyhow::Result<()> {
     match command {
-        Command::Demo(_) => Ok(()),
+        Command::Demo(_) | Command::Run(_) => Ok(()),
+        Command::Sim(args) => crate::sim_cmd::run_sim(&args),
         Command::Bench(Bench::Abort(args)) => abort::run(&args),
         Command::Bench(Bench::EchoPeer(args)) => abort::echo_peer(&args),
         Command::Bench(Bench::Loop(args)) => loop_rate::run(&args),

@@ -8,7 +8,7 @@ use std::path::Path;
 
 use sim::world::SceneSpec;
 
-use supervisor::task::TrialRecord;
+use crate::judge::{DemoTrial, failure_of};
 
 /// Pixels per metre of the top view.
 const SCALE: f64 = 900.0;
@@ -18,11 +18,10 @@ pub fn write_trial_svg(
     dir: &Path,
     trial: usize,
     spec: &SceneSpec,
-    rec: &TrialRecord,
+    trial_record: &DemoTrial,
 ) -> anyhow::Result<()> {
-    let svg = trial_svg(trial, spec, rec);
-    std::fs::write(dir.join(format!("trial-{trial:02}.svg")), svg)?;
-    Ok(())
+    let svg = trial_svg(trial, spec, trial_record);
+    supervisor::files::write_atomic(&dir.join(format!("trial-{trial:02}.svg")), svg.as_bytes())
 }
 
 /// Robot x (away from the robot) is drawn upwards, robot y to the left.
@@ -59,7 +58,8 @@ fn footprint(x: f64, y: f64, yaw_deg: f64, c: [f64; 3], h: [f64; 3]) -> Vec<(f64
 }
 
 /// The SVG text of one trial.
-pub fn trial_svg(trial: usize, spec: &SceneSpec, rec: &TrialRecord) -> String {
+pub fn trial_svg(trial: usize, spec: &SceneSpec, trial_record: &DemoTrial) -> String {
+    let rec = &trial_record.run;
     let t = &spec.table;
     let corner = t.robot_from_table.translation.vector;
     let far = t.robot_from_table * nalgebra::Point3::new(t.size_m[0], t.size_m[1], 0.0);
@@ -153,14 +153,18 @@ pub fn trial_svg(trial: usize, spec: &SceneSpec, rec: &TrialRecord) -> String {
             out,
             r##"<ellipse cx="{cx:.1}" cy="{cy:.1}" rx="{r1:.1}" ry="{r2:.1}" transform="rotate({rot:.1} {cx:.1} {cy:.1})" fill="#1f5fbf" fill-opacity="0.25"/>"##
         );
+        let error = e.judged.map_or(String::new(), |j| {
+            format!(
+                " {:.2} mm {:.2}°",
+                j.translation_error_mm, j.rotation_error_deg
+            )
+        });
         let _ = writeln!(
             out,
-            r##"<text x="{:.0}" y="{:.0}" fill="#1f5fbf">{} {:.2} mm {:.2}°</text>"##,
+            r##"<text x="{:.0}" y="{:.0}" fill="#1f5fbf">{}{error}</text>"##,
             cx + 8.0,
             cy - 8.0,
             e.object,
-            e.translation_error_mm,
-            e.rotation_error_deg
         );
     }
     // Approaches: line from standoff to grasp; trips as a cross.
@@ -183,7 +187,7 @@ pub fn trial_svg(trial: usize, spec: &SceneSpec, rec: &TrialRecord) -> String {
             );
         }
     }
-    let verdict = match &rec.failure {
+    let verdict = match &failure_of(trial_record) {
         None => "succeeded".to_owned(),
         Some(f) => format!("failed: {f}"),
     };

@@ -10,7 +10,11 @@
 //! | [`heartbeat`] | the heartbeat, from its own thread while the task makes progress |
 //! | [`link`] | its ports on the bus and the blocking steps (move, approach, grip, capture) |
 //! | [`processes`] | starting, watching and restarting the cell's processes |
+//! | [`run`] | `cell run`: devices checked, processes started, the task run until the table is clear |
+//! | [`camera_source`] | the camera source process a cell file names |
+//! | [`files`] | files written whole or not at all |
 //! | [`task`] | the task sequence of one run: search, centre, measure, fuse, plan, approach, grasp, convey, release |
+//! | [`task_config`] | the task's settings, from the cell file |
 //! | [`views`] | where the camera looks from: search, edge and place views, turned over the unseen |
 //! | [`clearance`] | is a hand pose, or a straight move, clear of the boxes the cell knows |
 //! | `candidates` | the planner's view of a described object: its box, its grasp candidates and their jaw openings |
@@ -21,15 +25,19 @@
     deny(clippy::unwrap_used, clippy::expect_used, clippy::panic)
 )]
 
+pub mod camera_source;
 pub mod candidates;
 pub mod cell_file;
 pub mod clearance;
 pub mod drops;
+pub mod files;
 pub mod flight_log;
 pub mod heartbeat;
 pub mod link;
 pub mod planning;
 pub mod processes;
+pub mod run;
 pub mod shown;
 pub mod task;
+pub mod task_config;
 pub mod views;

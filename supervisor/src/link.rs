@@ -17,7 +17,7 @@ use shm_schema::{
     AbortCause, AbortEvent, ArmFaultCause, CaptureRequest, CellBus, ControllerMode,
     ControllerState, FrameReport, GripperFaultCause, GripperObjectStatus, MarkObservation,
     MotionKind, MotionRequest, Name, ObjectEstimate, PerceptionCommand, PerceptionCommandKind,
-    Pose, SimTruth, Stamp, catalogue,
+    Pose, Stamp, catalogue,
 };
 
 /// What a controller in mode `Fault` says about why: the arm's cause (with the arm's own
@@ -134,13 +134,10 @@ pub struct SupervisorLink {
     reports: Subscriber<ipc::Service, FrameReport, ()>,
     marks: Subscriber<ipc::Service, MarkObservation, ()>,
     objects: Subscriber<ipc::Service, ObjectEstimate, ()>,
-    truth: Subscriber<ipc::Service, SimTruth, ()>,
     seq: u64,
     next_id: u64,
     /// The newest controller state.
     pub last_state: Option<ControllerState>,
-    /// The newest truth of the virtual cell.
-    pub last_truth: Option<SimTruth>,
     /// Cell time the arm has moved for in the requests executed so far, as the controller's
     /// motion generator ran them ([`ControllerState::motion_elapsed_s`]).
     pub moved_cell_s: f64,
@@ -171,13 +168,11 @@ impl SupervisorLink {
             reports: bus.subscriber(&catalogue::FRAME_REPORTS)?,
             marks: bus.subscriber(&catalogue::MARK_OBSERVATIONS)?,
             objects: bus.subscriber(&catalogue::OBJECT_ESTIMATES)?,
-            truth: bus.subscriber(&catalogue::SIM_TRUTH)?,
             _bus: bus,
             seq: 0,
             next_id: 1,
             last_state: None,
             moved_cell_s: 0.0,
-            last_truth: None,
             mark_inbox: Vec::new(),
             object_inbox: Vec::new(),
         })
@@ -192,7 +187,7 @@ impl SupervisorLink {
     }
 
     /// Marks the task's progress (the heartbeat thread beats while it is recent), and
-    /// drains the state, marks, objects and truth.
+    /// drains the state, marks and objects.
     pub fn tick(&mut self) -> Result<(), WaitError> {
         if let Some(e) = self.heartbeat.failure() {
             return Err(WaitError::Bus(e));
@@ -200,9 +195,6 @@ impl SupervisorLink {
         self.heartbeat.progress();
         while let Some(s) = self.state.receive().map_err(bus_err)? {
             self.last_state = Some(*s);
-        }
-        while let Some(s) = self.truth.receive().map_err(bus_err)? {
-            self.last_truth = Some(*s);
         }
         while let Some(m) = self.marks.receive().map_err(bus_err)? {
             self.mark_inbox.push(*m);

@@ -63,7 +63,7 @@ impl Managed {
         let mut command = Command::new(binary);
         let supervisor = std::process::id();
         // SAFETY: the closure runs in the child between fork and exec and makes only
-        // async-signal-safe calls (prctl, getppid), allocating nothing.
+        // async-signal-safe calls (prctl, getppid, setpgid), allocating nothing.
         unsafe {
             command.pre_exec(move || {
                 // The child gets SIGTERM when the supervisor dies, however it dies (each
@@ -75,6 +75,11 @@ impl Managed {
                 // It died before the prctl took effect.
                 if libc::getppid() as u32 != supervisor {
                     return Err(std::io::Error::from_raw_os_error(libc::ESRCH));
+                }
+                // A process group of its own: a Ctrl-C in the terminal reaches the
+                // supervisor alone, which stops the arm first and then its children.
+                if libc::setpgid(0, 0) != 0 {
+                    return Err(std::io::Error::last_os_error());
                 }
                 Ok(())
             });

@@ -15,7 +15,7 @@ use nalgebra::{Matrix6, Point3, UnitQuaternion, Vector3};
 use serde::Serialize;
 use shm_schema::{
     AbortCause, ControllerMode, FrameReport, GripperObjectStatus, MotionKind, ObjectEstimate,
-    PerceptionCommandKind, SimTruth, TruthState,
+    PerceptionCommandKind,
 };
 
 use perception::geometry::look_at;
@@ -28,67 +28,9 @@ use super::views::{
 };
 use super::{candidates, clearance, shown};
 use crate::planning::frames::{Transform, shm_pose_from_transform, transform_from_shm_pose};
-use crate::planning::{
-    Approach, BoxShape, HandModel, KnownObject, PlannerConfig, Scene, Table, Workspace,
-};
+use crate::planning::{Approach, BoxShape, HandModel, KnownObject, Scene, Table, Workspace};
 
-/// Fixed settings of the task (the cell's configuration, not the scene's truth).
-#[derive(Debug, Clone)]
-pub struct TaskConfig {
-    /// The hand-eye calibration `T_hand_camera`.
-    pub hand_from_camera: Transform,
-    /// The table (from its configuration; its marks could refine it).
-    pub table: Table,
-    /// Containers: name → centre of the rim (robot frame).
-    pub containers: BTreeMap<String, Vector3<f64>>,
-    /// Depth of the containers, rim to floor (m).
-    pub container_depth_m: f64,
-    /// Half of the containers' inner width (m).
-    pub container_half_m: f64,
-    /// Thickness of the containers' walls (m).
-    pub container_wall_m: f64,
-    /// Centres of the table's own marks (robot frame), from its description.
-    pub table_marks_m: Vec<Vector3<f64>>,
-    /// Where the hand starts and ends.
-    pub home: Transform,
-    /// Free-motion speed (m/s).
-    pub speed_m_s: f64,
-    /// Planner tunables (approach speeds).
-    pub planner: PlannerConfig,
-    /// Frames per measurement (paper §3.2).
-    pub frames_per_view: u32,
-    /// Distance of the camera from a mark when centred on it (m).
-    pub centre_distance_m: f64,
-    /// Height of every transit between poses (m).
-    pub safe_z_m: f64,
-    /// The camera model (to turn an unread mark's pixel into a direction).
-    pub camera: perception::Camera,
-    /// Cell time per wall time.
-    pub time_scale: f64,
-    /// Exposure and transfer time charged per frame in cell time (s).
-    pub frame_time_s: f64,
-    /// Most search rounds (search → pick) before the trial gives up.
-    pub max_rounds: usize,
-}
-
-impl TaskConfig {
-    /// Is `p` in the space over one of the containers (with a margin), up to where what
-    /// stands in it could reach? Not over the table's footprint: the containers stand
-    /// beside it, and the margin round them reaches over its edge, where an unread mark of
-    /// an object at the edge would be taken for something conveyed and never looked at.
-    pub fn in_container(&self, p: &Vector3<f64>) -> bool {
-        if self.table.over_footprint(p).is_some() {
-            return false;
-        }
-        let half = self.container_half_m + 0.03;
-        self.containers.values().any(|c| {
-            (p.x - c.x).abs() < half
-                && (p.y - c.y).abs() < half
-                && p.z > c.z - self.container_depth_m - 0.02
-                && p.z < c.z + 0.25
-        })
-    }
-}
+pub use crate::task_config::TaskConfig;
 
 /// Where cell time went, in the paper's Fig. 12 categories (seconds of cell time).
 #[derive(Debug, Clone, Copy, Default, Serialize)]
@@ -124,23 +66,34 @@ pub struct EstimateRecord {
     pub object: String,
     pub estimated_m: [f64; 3],
     pub estimated_yaw_deg: f64,
+    /// The estimated orientation as a unit quaternion (x, y, z, w).
+    pub estimated_rotation_xyzw: [f64; 4],
     /// 2x2 covariance of x, y (m²).
     pub covariance_xy_m2: [[f64; 2]; 2],
-    pub true_m: [f64; 3],
-    pub true_yaw_deg: f64,
-    pub translation_error_mm: f64,
-    pub rotation_error_deg: f64,
     pub marks_used: usize,
     pub marks_rejected: usize,
     /// Box half extents and centre in the object frame (for drawing).
     pub half_extents_m: [f64; 3],
     pub box_centre_m: [f64; 3],
+    /// The estimate judged against the truth, where a virtual cell has one (the demo fills
+    /// it in; the task never reads it).
+    #[serde(flatten, skip_serializing_if = "Option::is_none")]
+    pub judged: Option<EstimateJudgement>,
+}
+
+/// An estimate against the virtual cell's truth at the time it was recorded.
+#[derive(Debug, Clone, Copy, Serialize)]
+pub struct EstimateJudgement {
+    pub true_m: [f64; 3],
+    pub true_yaw_deg: f64,
+    pub translation_error_mm: f64,
+    pub rotation_error_deg: f64,
 }
 
 /// One trial's account.
 #[derive(Debug, Clone, Default, Serialize)]
 pub struct TrialRecord {
-    pub success: bool,
+    /// Why the run ended before the table was clear; `None`: the task found nothing left.
     pub failure: Option<String>,
     pub picked: Vec<String>,
     pub estimates: Vec<EstimateRecord>,
@@ -154,19 +107,31 @@ pub struct TrialRecord {
     /// The controller's mode when each perception restart began (the arm held still).
     pub arm_during_perception_restart: Vec<String>,
     pub rounds: usize,
-    /// Objects' true final state: name → "in bin_a", "on table", …
-    pub final_state: BTreeMap<String, String>,
-    pub collisions: u32,
-    pub first_collision: Option<String>,
-    /// The step during which the simulator first reported a collision (for the report only:
-    /// the task never reads the simulator's truth).
-    pub collision_during: Option<String>,
     /// Marks still seen but never read when the table was declared empty (robot frame, mm).
     pub unread_marks_at_end: Vec<[f64; 3]>,
     /// Controller faults not of the request's doing (watchdogs on a starved machine) that
     /// were acknowledged and the request sent again.
     pub recoveries: Vec<String>,
+    /// A dry run's plan, as `cell plan` explains it.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub plan: Option<String>,
 }
+
+/// What a run tells whoever drives it, as it goes: `cell run` prints a line per step, the
+/// demo judges each estimate against the virtual cell's truth. Nothing flows back into
+/// the task.
+pub trait TaskObserver {
+    /// A step ended (`what` says which).
+    fn step(&mut self, _what: &str) {}
+    /// The estimate of an object about to be picked was recorded.
+    fn estimate(&mut self, _record: &mut EstimateRecord) {}
+}
+
+/// An observer that looks at nothing.
+#[derive(Debug, Default)]
+pub struct NoObserver;
+
+impl TaskObserver for NoObserver {}
 
 /// The processes the task depends on, as the task sees them.
 pub trait CellProcesses: Watch {
@@ -174,6 +139,11 @@ pub trait CellProcesses: Watch {
     fn restart_perception(&mut self) -> anyhow::Result<()>;
     /// Fault injection: SIGKILL perception at the next opportunity if armed.
     fn maybe_kill_perception(&mut self, capture_index: u64);
+    /// Why the task cannot go on whatever it does (a user's stop, the controller or the
+    /// virtual cell gone), if so: restarting perception would not help.
+    fn fatal(&mut self) -> Option<String> {
+        None
+    }
 }
 
 /// Why the trial stopped early.
@@ -202,12 +172,14 @@ struct Described {
 pub fn run_trial(
     link: &mut SupervisorLink,
     procs: &mut dyn CellProcesses,
+    observer: &mut dyn TaskObserver,
     cfg: &TaskConfig,
 ) -> TrialRecord {
     let wall = Instant::now();
     let mut task = Task {
         link,
         procs,
+        observer,
         cfg,
         rec: TrialRecord::default(),
         described: BTreeMap::new(),
@@ -237,47 +209,15 @@ pub fn run_trial(
     let _ = task
         .link
         .idle(Duration::from_millis(50), &mut super::link::NoWatch);
-    if let Some(truth) = task.link.last_truth {
-        judge(&mut rec, &truth, cfg);
-    }
     rec.wall_time_s = wall.elapsed().as_secs_f64();
     rec.cell_time_s = rec.time.total_s();
     rec
 }
 
-/// Success: every object in the container its description names, no collision.
-fn judge(rec: &mut TrialRecord, truth: &SimTruth, _cfg: &TaskConfig) {
-    rec.collisions = truth.collisions;
-    if truth.collisions > 0 {
-        rec.first_collision = Some(truth.first_collision.as_str().to_owned());
-    }
-    let mut all_in = truth.objects_len > 0;
-    for o in truth.objects.iter().take(truth.objects_len as usize) {
-        let state = match TruthState::from_raw(o.state) {
-            Some(TruthState::InContainer) => format!("in {}", o.container.as_str()),
-            Some(TruthState::OnTable) => "on the table".into(),
-            Some(TruthState::Grasped) => "in the hand".into(),
-            Some(TruthState::Elsewhere) | None => "dropped elsewhere".into(),
-        };
-        if TruthState::from_raw(o.state) != Some(TruthState::InContainer) {
-            all_in = false;
-        }
-        rec.final_state.insert(o.name.as_str().to_owned(), state);
-    }
-    // The right container: the one the payload named (recorded at the pick).
-    rec.success = rec.failure.is_none() && all_in && truth.collisions == 0;
-    if rec.failure.is_none() && !rec.success {
-        rec.failure = Some(if truth.collisions > 0 {
-            format!("collision: {}", truth.first_collision.as_str())
-        } else {
-            "not every object ended in a container".into()
-        });
-    }
-}
-
 struct Task<'a> {
     link: &'a mut SupervisorLink,
     procs: &'a mut dyn CellProcesses,
+    observer: &'a mut dyn TaskObserver,
     cfg: &'a TaskConfig,
     rec: TrialRecord,
     described: BTreeMap<String, Described>,
@@ -336,8 +276,10 @@ impl Task<'_> {
         self.wait_ready()?;
         self.link
             .perception_command(PerceptionCommandKind::Reset, "")?;
-        let open = HandModel::paper_like().max_opening_m;
-        self.gripper(open, "open the gripper")?;
+        if !self.cfg.dry_run {
+            let open = HandModel::paper_like().max_opening_m;
+            self.gripper(open, "open the gripper")?;
+        }
         // Nothing could be picked of what is known: search once more (measuring again from
         // closer views may free a candidate) before giving up.
         let mut stuck = false;
@@ -364,6 +306,9 @@ impl Task<'_> {
                         .map(|p| [p.x * 1e3, p.y * 1e3, p.z * 1e3])
                         .collect();
                 }
+                if self.cfg.dry_run {
+                    self.rec.plan = Some("nothing known on the table: nothing to pick".into());
+                }
                 self.go_home()?;
                 return Ok(());
             }
@@ -372,6 +317,11 @@ impl Task<'_> {
             let plan =
                 crate::planning::plan(&scene).map_err(|e| Failure(format!("planning: {e}")))?;
             self.rec.time.planning_s += t.elapsed().as_secs_f64();
+            if self.cfg.dry_run {
+                self.rec.plan = Some(crate::planning::explain::explain(&plan));
+                self.go_home()?;
+                return Ok(());
+            }
             if plan.pick_sequence.is_empty() {
                 // Why, per object: the refusal of its first candidate (the others are in the
                 // plan's explanation; one line each keeps the trial table readable).
@@ -532,7 +482,7 @@ impl Task<'_> {
         loop {
             let procs = &mut *self.procs;
             let outcome = self.link.execute(req, timeout, &mut ProcWatch(procs))?;
-            self.note_collision(what);
+            self.observer.step(what);
             let why = match recovery_of(&outcome) {
                 Recovery::None => return Ok(outcome),
                 Recovery::Now(why) => why,
@@ -593,15 +543,6 @@ impl Task<'_> {
                 }
                 last = here;
             }
-        }
-    }
-
-    /// For the report: the first step the simulator saw a collision in.
-    fn note_collision(&mut self, what: &str) {
-        if self.rec.collision_during.is_none()
-            && self.link.last_truth.is_some_and(|t| t.collisions > 0)
-        {
-            self.rec.collision_during = Some(what.to_owned());
         }
     }
 
@@ -1143,6 +1084,10 @@ impl Task<'_> {
     }
 
     fn recover_perception(&mut self, why: &str) -> Step<()> {
+        if let Some(fatal) = self.procs.fatal() {
+            self.link.stop()?;
+            return Err(Failure(fatal));
+        }
         tracing::warn!("{why}: restarting perception");
         self.link.stop()?;
         // Nothing moves while perception is down: wait for the arm to hold still, and
@@ -1883,44 +1828,32 @@ impl Task<'_> {
 
     fn record_estimate(&mut self, name: &str) {
         self.rec.estimates.retain(|e| e.object != name);
-        let (Some(e), Some(truth)) = (self.estimates.get(name), self.link.last_truth) else {
+        let Some(e) = self.estimates.get(name) else {
             return;
         };
-        let Some(t) = truth
-            .objects
-            .iter()
-            .take(truth.objects_len as usize)
-            .find(|o| o.name.as_str() == name)
-        else {
-            return;
-        };
-        let (Some(est), Some(tru)) = (
-            transform_from_shm_pose(&e.robot_from_object),
-            transform_from_shm_pose(&t.robot_from_object),
-        ) else {
+        let Some(est) = transform_from_shm_pose(&e.robot_from_object) else {
             return;
         };
         let d = self.described.get(name);
         let c = Matrix6::from_row_slice(&e.covariance);
-        let yaw = |p: &Transform| p.rotation.euler_angles().2.to_degrees();
         let (half, centre) = d.map_or(([0.02; 3], [0.0; 3]), |d| {
             let b = candidates::box_of(&d.shape);
             (b.half_extents_m.into(), b.center_m.into())
         });
-        self.rec.estimates.push(EstimateRecord {
+        let mut record = EstimateRecord {
             object: name.to_owned(),
             estimated_m: arr(&est.translation.vector),
-            estimated_yaw_deg: yaw(&est),
+            estimated_yaw_deg: est.rotation.euler_angles().2.to_degrees(),
+            estimated_rotation_xyzw: est.rotation.coords.into(),
             covariance_xy_m2: [[c[(0, 0)], c[(0, 1)]], [c[(1, 0)], c[(1, 1)]]],
-            true_m: arr(&tru.translation.vector),
-            true_yaw_deg: yaw(&tru),
-            translation_error_mm: (est.translation.vector - tru.translation.vector).norm() * 1e3,
-            rotation_error_deg: est.rotation.angle_to(&tru.rotation).to_degrees(),
             marks_used: e.marks_used_len as usize,
             marks_rejected: e.marks_rejected_len as usize,
             half_extents_m: half,
             box_centre_m: centre,
-        });
+            judged: None,
+        };
+        self.observer.estimate(&mut record);
+        self.rec.estimates.push(record);
     }
 
     /// Rises to the safe height first when the jaw is to change while the hand is low
@@ -2161,7 +2094,7 @@ impl Task<'_> {
             loop {
                 let procs = &mut *self.procs;
                 outcome = self.link.execute(req, timeout, &mut ProcWatch(procs))?;
-                self.note_collision("approach");
+                self.observer.step("approach");
                 // A sensor or the arm's stream late for a moment on a starved machine: the
                 // controller refuses to start; wait a little and ask again.
                 match &outcome {

@@ -18,7 +18,10 @@ fn paper_text() -> String {
 fn edited(from: &str, to: &str) -> Result<Cell, CellFileError> {
     let text = paper_text();
     assert!(text.contains(from), "paper.toml has no {from:?}");
-    Cell::parse(&text.replacen(from, to, 1), &cells_dir().join("edited.toml"))
+    Cell::parse(
+        &text.replacen(from, to, 1),
+        &cells_dir().join("edited.toml"),
+    )
 }
 
 fn refusal(from: &str, to: &str) -> String {

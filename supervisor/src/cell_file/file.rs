@@ -6,8 +6,8 @@ use controller::config::ControllerConfig;
 use serde::{Deserialize, Serialize};
 
 use super::{
-    CameraSection, CameraSource, Cell, CellFileError, Container, PerceptionSection, Tuning,
-    layout, read_bounded,
+    CameraSection, CameraSource, Cell, CellFileError, Container, PerceptionSection, Tuning, layout,
+    read_bounded,
 };
 use crate::planning::Table;
 use crate::planning::frames::{Transform, transform_from_translation_rpy};
@@ -142,7 +142,11 @@ struct Check<'a> {
 }
 
 impl Check<'_> {
-    fn fail<T>(&self, field: impl Into<String>, reason: impl Into<String>) -> Result<T, CellFileError> {
+    fn fail<T>(
+        &self,
+        field: impl Into<String>,
+        reason: impl Into<String>,
+    ) -> Result<T, CellFileError> {
         Err(CellFileError::Field {
             path: self.path.display().to_string(),
             field: field.into(),
@@ -150,7 +154,14 @@ impl Check<'_> {
         })
     }
 
-    fn range(&self, field: &str, v: f64, lo: f64, hi: f64, unit: &str) -> Result<f64, CellFileError> {
+    fn range(
+        &self,
+        field: &str,
+        v: f64,
+        lo: f64,
+        hi: f64,
+        unit: &str,
+    ) -> Result<f64, CellFileError> {
         if !v.is_finite() || v < lo || v > hi {
             return self.fail(field, format!("{v} {unit} is outside {lo}..={hi} {unit}"));
         }
@@ -195,16 +206,42 @@ impl Check<'_> {
         if p.is_absolute() {
             p.to_path_buf()
         } else {
-            self.path
-                .parent()
-                .unwrap_or_else(|| Path::new("."))
-                .join(p)
+            self.path.parent().unwrap_or_else(|| Path::new(".")).join(p)
         }
     }
 }
 
+/// `text` with its paths (relative to `path`'s folder) made absolute.
+pub(super) fn absolute_paths(text: &CellFileText, path: &Path) -> CellFileText {
+    let c = Check { path };
+    let abs = |name: &str| {
+        let p = c.path_of(name);
+        std::path::absolute(&p).unwrap_or(p).display().to_string()
+    };
+    let mut t = text.clone();
+    t.camera.intrinsics = abs(&t.camera.intrinsics);
+    t.perception.stddev_maps = abs(&t.perception.stddev_maps);
+    if !is_shipped_description(&t.table.description) {
+        t.table.description = abs(&t.table.description);
+    }
+    if let ControllerText::File(f) = &t.devices.controller {
+        t.devices.controller = ControllerText::File(abs(f));
+    }
+    if let Some(dir) = t.camera.source.strip_prefix("folder:") {
+        t.camera.source = format!("folder:{}", abs(dir));
+    }
+    t
+}
+
+fn is_shipped_description(name: &str) -> bool {
+    perception::objects::ALL
+        .iter()
+        .any(|(file, _)| file.strip_suffix(".toml") == Some(name))
+}
+
 pub(super) fn resolve(file: CellFileText, path: &Path) -> Result<Cell, CellFileError> {
     let c = Check { path };
+    let text = file.clone();
     if file.name.is_empty() || file.name.len() > 64 {
         return c.fail("name", "must be 1 to 64 characters");
     }
@@ -257,11 +294,12 @@ pub(super) fn resolve(file: CellFileText, path: &Path) -> Result<Cell, CellFileE
 
     let cam = &file.camera;
     let intrinsics_path = c.path_of(&cam.intrinsics);
-    let intrinsics = perception::Camera::load(&intrinsics_path).map_err(|e| CellFileError::Field {
-        path: path.display().to_string(),
-        field: "camera.intrinsics".into(),
-        reason: e.to_string(),
-    })?;
+    let intrinsics =
+        perception::Camera::load(&intrinsics_path).map_err(|e| CellFileError::Field {
+            path: path.display().to_string(),
+            field: "camera.intrinsics".into(),
+            reason: e.to_string(),
+        })?;
     let mut sigma = [0.0; 6];
     for i in 0..3 {
         sigma[i] = c.positive(
@@ -392,6 +430,7 @@ pub(super) fn resolve(file: CellFileText, path: &Path) -> Result<Cell, CellFileE
     Ok(Cell {
         name: file.name,
         path: path.to_path_buf(),
+        text,
         table,
         table_description,
         table_description_ref,

@@ -34,10 +34,11 @@ fn overlap_m(a: &Footprint, b: &Footprint) -> f64 {
             let e = poly[(i + 1) % 4] - poly[i];
             let n = Vector2::new(-e.y, e.x).normalize();
             let span = |p: &Footprint| {
-                p.iter().map(|q| q.coords.dot(&n)).fold(
-                    (f64::INFINITY, f64::NEG_INFINITY),
-                    |(lo, hi), v| (lo.min(v), hi.max(v)),
-                )
+                p.iter()
+                    .map(|q| q.coords.dot(&n))
+                    .fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), v| {
+                        (lo.min(v), hi.max(v))
+                    })
             };
             let (a0, a1) = span(a);
             let (b0, b1) = span(b);
@@ -57,7 +58,10 @@ fn container_footprint(c: &Container) -> Footprint {
 
 /// The first container whose outside overlaps the table's top or an earlier container,
 /// with why.
-pub(super) fn container_overlap(table: &Table, containers: &[Container]) -> Option<(usize, String)> {
+pub(super) fn container_overlap(
+    table: &Table,
+    containers: &[Container],
+) -> Option<(usize, String)> {
     let top = footprint(&table.robot_from_table, [0.0, 0.0], table.size_m);
     for (k, c) in containers.iter().enumerate() {
         let f = container_footprint(c);
@@ -86,7 +90,10 @@ pub(super) fn container_overlap(table: &Table, containers: &[Container]) -> Opti
 }
 
 /// Why the home pose is outside the controller's workspace, if it is.
-pub(super) fn home_outside_workspace(home: &Transform, controller: &ControllerConfig) -> Option<String> {
+pub(super) fn home_outside_workspace(
+    home: &Transform,
+    controller: &ControllerConfig,
+) -> Option<String> {
     let p = home.translation.vector * 1e3;
     let (lo, hi) = (
         controller.limits.workspace_min_mm,

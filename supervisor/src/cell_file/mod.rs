@@ -21,7 +21,9 @@ use perception::ObjectDescription;
 use crate::planning::Table;
 use crate::planning::frames::Transform;
 
-pub use file::CellFileText;
+pub use file::{
+    CameraText, CellFileText, ContainerText, ControllerText, PoseText, RobotText, TableText,
+};
 
 /// Largest cell file (and file it references) read, bytes.
 pub const MAX_FILE_BYTES: u64 = 1 << 20;
@@ -45,11 +47,11 @@ pub enum CellFileError {
 #[derive(Debug, Clone, PartialEq)]
 pub struct Container {
     pub name: String,
-    /// `T_robot_container`: origin at the centre of its floor's underside, z up.
+    /// `T_robot_container`: origin at the centre of its floor's top (inner) surface, z up.
     pub robot_from_container: Transform,
     /// Inside size along its x and y (m).
     pub inner_size_m: [f64; 2],
-    /// Height of the walls from the floor's underside to the rim (m).
+    /// Height of the walls above the floor's top, to the rim (m).
     pub height_m: f64,
     /// Thickness of the walls and the floor (m).
     pub wall_m: f64,
@@ -137,6 +139,8 @@ pub struct Cell {
     pub name: String,
     /// The file it came from.
     pub path: PathBuf,
+    /// The file as written (to write a changed copy: [`Cell::with_text`]).
+    pub text: CellFileText,
     pub table: Table,
     /// The table's description (its marks define its frame).
     pub table_description: ObjectDescription,
@@ -171,6 +175,23 @@ impl Cell {
         file::resolve(file, path)
     }
 
+    /// A cell from file text already parsed (a changed copy of a cell file, to be written
+    /// at `path`: its relative paths are taken from there), validated as a file is.
+    pub fn with_text(text: CellFileText, path: &Path) -> Result<Cell, CellFileError> {
+        file::resolve(text, path)
+    }
+
+    /// The file text with every path in it made absolute (from this file's folder), so
+    /// that a copy written elsewhere names the same files.
+    pub fn text_with_absolute_paths(&self) -> CellFileText {
+        file::absolute_paths(&self.text, &self.path)
+    }
+
+    /// The cell file's text (TOML).
+    pub fn to_toml(&self) -> String {
+        toml::to_string(&self.text).unwrap_or_default()
+    }
+
     /// The controller's configuration as file text.
     pub fn controller_toml(&self) -> String {
         toml::to_string(&self.controller_table).unwrap_or_default()
@@ -191,7 +212,11 @@ impl Cell {
         self.table_description
             .marks
             .iter()
-            .map(|m| (self.table.robot_from_table * m.object_from_mark).translation.vector)
+            .map(|m| {
+                (self.table.robot_from_table * m.object_from_mark)
+                    .translation
+                    .vector
+            })
             .collect()
     }
 
@@ -216,6 +241,7 @@ impl Cell {
         t.insert(key.to_owned(), value);
         self.controller = ControllerConfig::parse(&self.controller_toml(), "devices.controller")
             .map_err(|e| self.field_error("devices.controller".into(), e.to_string()))?;
+        self.text.devices.controller = file::ControllerText::Inline(self.controller_table.clone());
         Ok(())
     }
 
