@@ -103,7 +103,7 @@ pub fn run_sim(args: &SimArgs) -> anyhow::Result<()> {
         time_scale: cell.time_scale(),
         sensor_bus: cell.controller.bus.sensor_bus.clone(),
         arm_bus: cell.controller.bus.arm_bus.clone(),
-        camera: cell.camera.intrinsics.clone(),
+        camera: cell.camera.intrinsics,
         gripper: cell.controller.gripper.model.spec(),
     })?;
     let link = link_gripper_port(&cell, vcell.gripper_port())?;

@@ -29,7 +29,8 @@ use drivers::protocol::proximity::{ProximityReading, SensorStatus};
 use nalgebra::Isometry3;
 use shm_schema::{
     AbortCause, AbortEvent, ArmFaultCause, ControllerMode, GripperFaultCause, GripperRequestState,
-    GripperState, MAX_SENSORS, MotionKind, MotionRequest, Pose, Reason, SensorReading, Stamp,
+    GripperState, MAX_SENSORS, MotionKind, MotionRequest, Pose, Reason, RefusalCode, SensorReading,
+    Stamp,
 };
 
 /// Marker for "no sensor involved" in an abort.
@@ -156,11 +157,25 @@ pub struct ControllerCore {
     active_request_id: u64,
     completed_request_id: u64,
     refused_request_id: u64,
+    refusal_code: RefusalCode,
     refusal: Reason,
     aborts: u64,
     /// `None` when no gripper is configured.
     gripper: Option<GripperSlot>,
     outbox: Outbox,
+}
+
+/// A refused request: why, as a code and as text.
+struct Refusal {
+    code: RefusalCode,
+    reason: Reason,
+}
+
+fn refused(code: RefusalCode, text: core::fmt::Arguments<'_>) -> Refusal {
+    Refusal {
+        code,
+        reason: refusal(text),
+    }
 }
 
 fn refusal(text: core::fmt::Arguments<'_>) -> Reason {
@@ -171,6 +186,15 @@ fn refusal(text: core::fmt::Arguments<'_>) -> Reason {
 }
 
 impl ControllerCore {
+    /// A request the mode does not allow: `Faulted` in `Fault` (reset first), else `Busy`.
+    fn mode_refusal_code(&self) -> RefusalCode {
+        if self.mode == ControllerMode::Fault {
+            RefusalCode::Faulted
+        } else {
+            RefusalCode::Busy
+        }
+    }
+
     /// A controller that comes up stopped: mode `Holding`, a halt queued for the arm, and an
     /// activation queued for the gripper if one is configured.
     pub fn new(cfg: Resolved) -> Self {
@@ -192,6 +216,7 @@ impl ControllerCore {
             active_request_id: 0,
             completed_request_id: 0,
             refused_request_id: 0,
+            refusal_code: RefusalCode::Invalid,
             refusal: Reason::EMPTY,
             aborts: 0,
             gripper,
@@ -297,19 +322,26 @@ impl ControllerCore {
 
     /// A motion request arrived; it is started or refused (with the reason in the state).
     pub fn on_request(&mut self, req: &MotionRequest, now_ns: u64) {
-        if let Err(reason) = self.try_request(req, now_ns) {
+        if let Err(r) = self.try_request(req, now_ns) {
             self.refused_request_id = req.request_id;
-            self.refusal = reason;
+            self.refusal_code = r.code;
+            self.refusal = r.reason;
             self.outbox.request_done = true;
         }
     }
 
-    fn try_request(&mut self, req: &MotionRequest, now_ns: u64) -> Result<(), Reason> {
+    fn try_request(&mut self, req: &MotionRequest, now_ns: u64) -> Result<(), Refusal> {
         if req.request_id == 0 {
-            return Err(refusal(format_args!("request id 0 is reserved")));
+            return Err(refused(
+                RefusalCode::Invalid,
+                format_args!("request id 0 is reserved"),
+            ));
         }
         let Some(kind) = MotionKind::from_raw(req.kind) else {
-            return Err(refusal(format_args!("unknown motion kind {}", req.kind)));
+            return Err(refused(
+                RefusalCode::Invalid,
+                format_args!("unknown motion kind {}", req.kind),
+            ));
         };
         match kind {
             MotionKind::Stop => {
@@ -326,21 +358,30 @@ impl ControllerCore {
             }
             MotionKind::Reset => {
                 if !self.heartbeat_alive(now_ns) {
-                    return Err(refusal(format_args!("no supervisor heartbeat")));
+                    return Err(refused(
+                        RefusalCode::NoHeartbeat,
+                        format_args!("no supervisor heartbeat"),
+                    ));
                 }
                 if self.is_moving() {
-                    return Err(refusal(format_args!("cannot reset while moving")));
+                    return Err(refused(
+                        RefusalCode::Busy,
+                        format_args!("cannot reset while moving"),
+                    ));
                 }
                 if self.arm_state == Some(ArmState::Stopping) {
-                    return Err(refusal(format_args!("arm still decelerating")));
+                    return Err(refused(
+                        RefusalCode::Busy,
+                        format_args!("arm still decelerating"),
+                    ));
                 }
                 if let Some(g) = self.gripper.as_ref()
                     && let Some(e) = g.executing
                 {
-                    return Err(refusal(format_args!(
-                        "gripper request {} is executing: stop first",
-                        e.request_id
-                    )));
+                    return Err(refused(
+                        RefusalCode::Busy,
+                        format_args!("gripper request {} is executing: stop first", e.request_id),
+                    ));
                 }
                 if let Some(g) = self.gripper.as_mut()
                     && g.fault_cause != GripperFaultCause::None
@@ -370,36 +411,45 @@ impl ControllerCore {
         }
     }
 
-    fn start_gripper(&mut self, req: &MotionRequest, now_ns: u64) -> Result<(), Reason> {
+    fn start_gripper(&mut self, req: &MotionRequest, now_ns: u64) -> Result<(), Refusal> {
         let (Some(g), Some(gcfg)) = (self.gripper, self.cfg.gripper.as_ref()) else {
-            return Err(refusal(format_args!(
-                "no gripper configured (gripper.serial_port)"
-            )));
+            return Err(refused(
+                RefusalCode::GripperNotReady,
+                format_args!("no gripper configured (gripper.serial_port)"),
+            ));
         };
         if !self.heartbeat_alive(now_ns) {
-            return Err(refusal(format_args!("no supervisor heartbeat")));
+            return Err(refused(
+                RefusalCode::NoHeartbeat,
+                format_args!("no supervisor heartbeat"),
+            ));
         }
         if self.mode != ControllerMode::Holding || self.is_moving() {
-            return Err(refusal(format_args!(
-                "the arm must hold still for the gripper: mode {:?}",
-                self.mode
-            )));
+            return Err(refused(
+                self.mode_refusal_code(),
+                format_args!(
+                    "the arm must hold still for the gripper: mode {:?}",
+                    self.mode
+                ),
+            ));
         }
         if let Some(e) = g.executing {
-            return Err(refusal(format_args!(
-                "gripper request {} is still executing",
-                e.request_id
-            )));
+            return Err(refused(
+                RefusalCode::Busy,
+                format_args!("gripper request {} is still executing", e.request_id),
+            ));
         }
         if g.activating {
-            return Err(refusal(format_args!(
-                "gripper not ready: activation in progress"
-            )));
+            return Err(refused(
+                RefusalCode::GripperNotReady,
+                format_args!("gripper not ready: activation in progress"),
+            ));
         }
         if !g.ready() {
-            return Err(refusal(format_args!(
-                "gripper not ready (not activated or faulted)"
-            )));
+            return Err(refused(
+                RefusalCode::GripperNotReady,
+                format_args!("gripper not ready (not activated or faulted)"),
+            ));
         }
         let (opening_m, speed_m_s, force_n) = gripper_values(req, gcfg)?;
         let spec = gcfg.driver.spec;
@@ -431,48 +481,68 @@ impl ControllerCore {
         req: &MotionRequest,
         kind: MotionKind,
         now_ns: u64,
-    ) -> Result<(), Reason> {
+    ) -> Result<(), Refusal> {
         if self.mode != ControllerMode::Holding {
-            return Err(refusal(format_args!(
-                "busy in mode {:?}: stop or reset first",
-                self.mode
-            )));
+            return Err(refused(
+                self.mode_refusal_code(),
+                format_args!("busy in mode {:?}: stop or reset first", self.mode),
+            ));
         }
         if !self.heartbeat_alive(now_ns) {
-            return Err(refusal(format_args!("no supervisor heartbeat")));
+            return Err(refused(
+                RefusalCode::NoHeartbeat,
+                format_args!("no supervisor heartbeat"),
+            ));
         }
         if let Some(g) = self.gripper.as_ref()
             && let Some(e) = g.executing
         {
-            return Err(refusal(format_args!(
-                "gripper request {} is still executing",
-                e.request_id
-            )));
+            return Err(refused(
+                RefusalCode::Busy,
+                format_args!("gripper request {} is still executing", e.request_id),
+            ));
         }
         let Some(measured) = self.measured else {
-            return Err(refusal(format_args!("no arm feedback yet")));
+            return Err(refused(
+                RefusalCode::ArmFeedbackStale,
+                format_args!("no arm feedback yet"),
+            ));
         };
         if !self.arm_fresh(now_ns) {
-            return Err(refusal(format_args!("arm feedback is stale")));
+            return Err(refused(
+                RefusalCode::ArmFeedbackStale,
+                format_args!("arm feedback is stale"),
+            ));
         }
         if matches!(self.arm_state, Some(ArmState::Fault | ArmState::Stopping)) {
-            return Err(refusal(format_args!("arm is {:?}", self.arm_state)));
+            return Err(refused(
+                if self.arm_state == Some(ArmState::Fault) {
+                    RefusalCode::Faulted
+                } else {
+                    RefusalCode::Busy
+                },
+                format_args!("arm is {:?}", self.arm_state),
+            ));
         }
         if !req.target.is_valid() {
-            return Err(refusal(format_args!(
-                "target pose is not finite or not a unit quaternion"
-            )));
+            return Err(refused(
+                RefusalCode::Invalid,
+                format_args!("target pose is not finite or not a unit quaternion"),
+            ));
         }
         for axis in 0..3 {
             let v = req.target.translation_m[axis];
             if v < self.cfg.workspace_min_m[axis] || v > self.cfg.workspace_max_m[axis] {
-                return Err(refusal(format_args!(
-                    "target {} = {:.1} mm is outside the workspace [{:.0}, {:.0}] mm",
-                    ["x", "y", "z"][axis],
-                    v * 1e3,
-                    self.cfg.workspace_min_m[axis] * 1e3,
-                    self.cfg.workspace_max_m[axis] * 1e3
-                )));
+                return Err(refused(
+                    RefusalCode::OutOfLimits,
+                    format_args!(
+                        "target {} = {:.1} mm is outside the workspace [{:.0}, {:.0}] mm",
+                        ["x", "y", "z"][axis],
+                        v * 1e3,
+                        self.cfg.workspace_min_m[axis] * 1e3,
+                        self.cfg.workspace_max_m[axis] * 1e3
+                    ),
+                ));
             }
         }
         let limit = match kind {
@@ -480,17 +550,20 @@ impl ControllerCore {
             _ => self.cfg.max_speed_m_s,
         };
         if !req.speed_m_s.is_finite() || req.speed_m_s < 0.0 {
-            return Err(refusal(format_args!(
-                "speed {} is not a speed",
-                req.speed_m_s
-            )));
+            return Err(refused(
+                RefusalCode::Invalid,
+                format_args!("speed {} is not a speed", req.speed_m_s),
+            ));
         }
         if req.speed_m_s > limit + 1e-12 {
-            return Err(refusal(format_args!(
-                "speed {:.1} mm/s exceeds the limit {:.1} mm/s",
-                req.speed_m_s * 1e3,
-                limit * 1e3
-            )));
+            return Err(refused(
+                RefusalCode::OutOfLimits,
+                format_args!(
+                    "speed {:.1} mm/s exceeds the limit {:.1} mm/s",
+                    req.speed_m_s * 1e3,
+                    limit * 1e3
+                ),
+            ));
         }
         let speed = if req.speed_m_s == 0.0 {
             limit
@@ -535,27 +608,34 @@ impl ControllerCore {
         Ok(())
     }
 
-    fn check_approach_sensors(&self, req: &MotionRequest, now_ns: u64) -> Result<(), Reason> {
+    fn check_approach_sensors(&self, req: &MotionRequest, now_ns: u64) -> Result<(), Refusal> {
         let count = self.cfg.sensor_count as u32;
         let all = (1u32 << count) - 1;
         if req.watched_sensors == 0 {
-            return Err(refusal(format_args!(
-                "an approach must watch at least one sensor"
-            )));
+            return Err(refused(
+                RefusalCode::Invalid,
+                format_args!("an approach must watch at least one sensor"),
+            ));
         }
         if req.watched_sensors & !all != 0 {
-            return Err(refusal(format_args!(
-                "watched sensor mask {:#x} names sensors beyond the {} configured",
-                req.watched_sensors, count
-            )));
+            return Err(refused(
+                RefusalCode::Invalid,
+                format_args!(
+                    "watched sensor mask {:#x} names sensors beyond the {} configured",
+                    req.watched_sensors, count
+                ),
+            ));
         }
         let trip = req.trip_distance_m;
         if !trip.is_finite() || trip <= 0.0 || trip > self.cfg.max_trip_distance_m {
-            return Err(refusal(format_args!(
-                "trip distance {:.1} mm is not in (0, {:.0}] mm",
-                trip * 1e3,
-                self.cfg.max_trip_distance_m * 1e3
-            )));
+            return Err(refused(
+                RefusalCode::Invalid,
+                format_args!(
+                    "trip distance {:.1} mm is not in (0, {:.0}] mm",
+                    trip * 1e3,
+                    self.cfg.max_trip_distance_m * 1e3
+                ),
+            ));
         }
         for i in 0..count as usize {
             if req.watched_sensors & (1 << i) == 0 {
@@ -563,22 +643,31 @@ impl ControllerCore {
             }
             let slot = &self.sensors[i];
             let Some(last) = slot.last else {
-                return Err(refusal(format_args!("sensor {i} has sent nothing")));
+                return Err(refused(
+                    RefusalCode::SensorSilent,
+                    format_args!("sensor {i} has sent nothing"),
+                ));
             };
             if now_ns.saturating_sub(slot.received_ns) > self.cfg.sensor_timeout_ns {
-                return Err(refusal(format_args!("sensor {i} is silent")));
+                return Err(refused(
+                    RefusalCode::SensorSilent,
+                    format_args!("sensor {i} is silent"),
+                ));
             }
             if !last.status.is_trustworthy() {
-                return Err(refusal(format_args!(
-                    "sensor {i} reports {:?}",
-                    last.status
-                )));
+                return Err(refused(
+                    RefusalCode::SensorStatus,
+                    format_args!("sensor {i} reports {:?}", last.status),
+                ));
             }
             if (last.distance_m as f64) < trip {
-                return Err(refusal(format_args!(
-                    "sensor {i} already reads {:.1} mm, under the trip distance",
-                    last.distance_m * 1e3
-                )));
+                return Err(refused(
+                    RefusalCode::SensorUnderTrip,
+                    format_args!(
+                        "sensor {i} already reads {:.1} mm, under the trip distance",
+                        last.distance_m * 1e3
+                    ),
+                ));
             }
         }
         Ok(())
@@ -682,6 +771,7 @@ impl ControllerCore {
         };
         g.request_state = GripperRequestState::Failed;
         self.refused_request_id = e.request_id;
+        self.refusal_code = RefusalCode::GripperFailed;
         self.refusal = reason;
         self.outbox.request_done = true;
     }
@@ -869,6 +959,11 @@ impl ControllerCore {
         state.completed_request_id = self.completed_request_id;
         state.refused_request_id = self.refused_request_id;
         state.refusal = self.refusal;
+        state.refusal_code = if self.refused_request_id == 0 {
+            0
+        } else {
+            self.refusal_code as u32
+        };
         state.commanded_tcp = from_isometry(&self.commanded);
         state.measured_tcp = self.measured.map(|m| from_isometry(&m)).unwrap_or_default();
         state.commanded_speed_m_s = self.motion.map(|m| m.segment.speed_m_s()).unwrap_or(0.0);
@@ -920,7 +1015,7 @@ impl ControllerCore {
 
 /// The values of a Gripper request checked against the model's ranges (0 speed or force =
 /// the configured default), as the driver takes them.
-fn gripper_values(req: &MotionRequest, cfg: &GripperResolved) -> Result<(f32, f32, f32), Reason> {
+fn gripper_values(req: &MotionRequest, cfg: &GripperResolved) -> Result<(f32, f32, f32), Refusal> {
     let spec = cfg.driver.spec;
     let pick = |v: f64, default: f64| -> f32 {
         let chosen = if v == 0.0 { default } else { v };
@@ -932,6 +1027,6 @@ fn gripper_values(req: &MotionRequest, cfg: &GripperResolved) -> Result<(f32, f3
     spec.opening_to_raw(opening)
         .and_then(|_| spec.speed_to_raw(speed))
         .and_then(|_| spec.force_to_raw(force))
-        .map_err(|e| refusal(format_args!("gripper: {e}")))?;
+        .map_err(|e| refused(RefusalCode::Invalid, format_args!("gripper: {e}")))?;
     Ok((opening, speed, force))
 }

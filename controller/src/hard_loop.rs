@@ -507,6 +507,7 @@ impl<B: CanBus, S: SerialLink> HardLoop<B, S> {
             active_request_id: 0,
             completed_request_id: 0,
             refused_request_id: 0,
+            refusal_code: 0,
             refusal: Default::default(),
             commanded_tcp: Default::default(),
             measured_tcp: Default::default(),

@@ -492,6 +492,8 @@ pub struct ControllerState {
     pub completed_request_id: u64,
     /// Last refused request and why (empty reason = none refused).
     pub refused_request_id: u64,
+    /// A [`RefusalCode`] as `u32` (0 = none refused).
+    pub refusal_code: u32,
     pub refusal: Reason,
     /// The setpoint last sent to the arm, `T_robot_hand`.
     pub commanded_tcp: Pose,
@@ -543,6 +545,57 @@ impl ArmFaultCause {
             2 => Some(Self::FeedbackLost),
             _ => None,
         }
+    }
+}
+
+/// Why the controller refused a request (the `refusal_code` of [`ControllerState`]), so that
+/// the supervisor tells refusals apart without reading their text.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[repr(u32)]
+pub enum RefusalCode {
+    /// Malformed: id 0, unknown kind, a pose that is not one, a speed, mask or trip
+    /// distance out of range.
+    Invalid = 1,
+    /// No supervisor heartbeat.
+    NoHeartbeat = 2,
+    /// Another motion or gripper request is running, or the mode does not allow it.
+    Busy = 3,
+    /// The controller is in `Fault` (or the arm is faulted or still stopping): reset first.
+    Faulted = 4,
+    /// No arm feedback yet, or it is older than its timeout.
+    ArmFeedbackStale = 5,
+    /// The target is outside the workspace or the speed over the limit.
+    OutOfLimits = 6,
+    /// A watched sensor has sent nothing for longer than its timeout.
+    SensorSilent = 7,
+    /// A watched sensor reports a bad status.
+    SensorStatus = 8,
+    /// A watched sensor already reads under the trip distance.
+    SensorUnderTrip = 9,
+    /// No gripper, or it is not ready (not activated, activating, faulted).
+    GripperNotReady = 10,
+    /// The gripper failed the running request.
+    GripperFailed = 11,
+}
+
+impl RefusalCode {
+    pub fn from_raw(raw: u32) -> Option<Self> {
+        use RefusalCode::*;
+        [
+            Invalid,
+            NoHeartbeat,
+            Busy,
+            Faulted,
+            ArmFeedbackStale,
+            OutOfLimits,
+            SensorSilent,
+            SensorStatus,
+            SensorUnderTrip,
+            GripperNotReady,
+            GripperFailed,
+        ]
+        .into_iter()
+        .find(|c| *c as u32 == raw)
     }
 }
 

@@ -107,4 +107,75 @@ mod tests {
         assert!((c[0].jaw_opening_m - 0.07).abs() < 1e-9);
         assert!((c[2].jaw_opening_m - 0.06).abs() < 1e-9);
     }
+
+    /// A grasp the object's own box forbids (too wide for the jaw, or a finger in the box at
+    /// the grasp pose) is refused in every scene: a description shipped with one offers
+    /// fewer candidates than it seems to (the bottle's diagonal side grasps did).
+    #[test]
+    fn every_shipped_grasp_fits_its_own_object_standing_alone_on_the_table() {
+        use crate::planning::{
+            HandModel, KnownObject, ObstacleRef, RefusalReason, Scene, Workspace, plan,
+        };
+        let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../cells/paper.toml");
+        let cfg = crate::task_config::TaskConfig::from_cell(
+            &crate::cell_file::Cell::load(&path).expect("cells/paper.toml"),
+        );
+        let t = cfg.table;
+        let centre =
+            t.robot_from_table * nalgebra::Point3::new(t.size_m[0] / 2.0, t.size_m[1] / 2.0, 0.0);
+        let hand = HandModel::paper_like();
+        let mut checked = 0;
+        for (file, text) in perception::objects::ALL {
+            let d = perception::ObjectDescription::from_toml_str(text).unwrap();
+            if d.kind != perception::description::Kind::Object {
+                continue;
+            }
+            for yaw_deg in [0.0_f64, 35.0, 90.0] {
+                let shape = super::super::candidates::box_of(&d.shape);
+                let object = KnownObject {
+                    name: d.name.clone(),
+                    storage: d.container.clone(),
+                    shape,
+                    robot_from_object: nalgebra::Isometry3::from_parts(
+                        nalgebra::Translation3::from(centre.coords),
+                        nalgebra::UnitQuaternion::from_euler_angles(0.0, 0.0, yaw_deg.to_radians()),
+                    ),
+                    covariance: nalgebra::Matrix6::from_diagonal(&nalgebra::Vector6::new(
+                        1e-6, 1e-6, 1e-6, 1e-5, 1e-5, 1e-5,
+                    )),
+                    candidates: super::super::candidates::grasp_candidates(
+                        &shape,
+                        &d.grasps,
+                        hand.max_opening_m,
+                    ),
+                };
+                let scene = Scene {
+                    name: file.into(),
+                    table: t,
+                    objects: vec![object],
+                    unseen: Vec::new(),
+                    hand: hand.clone(),
+                    workspace: Workspace::default(),
+                    config: cfg.planner,
+                };
+                let p = plan(&scene).unwrap();
+                for r in &p.objects[0].refused {
+                    let own = match &r.reason {
+                        RefusalReason::JawOpening { .. } => true,
+                        RefusalReason::Collision { obstacle, .. } => {
+                            *obstacle == ObstacleRef::Target
+                        }
+                        _ => false,
+                    };
+                    assert!(
+                        !own,
+                        "{file} at yaw {yaw_deg}°: {} refused: {:?}",
+                        r.candidate_name, r.reason
+                    );
+                }
+                checked += d.grasps.len();
+            }
+        }
+        assert!(checked >= 3 * 3 * 4, "{checked} grasps checked");
+    }
 }

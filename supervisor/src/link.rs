@@ -17,7 +17,7 @@ use shm_schema::{
     AbortCause, AbortEvent, ArmFaultCause, CaptureRequest, CellBus, ControllerMode,
     ControllerState, FrameReport, GripperFaultCause, GripperObjectStatus, MarkObservation,
     MotionKind, MotionRequest, Name, ObjectEstimate, PerceptionCommand, PerceptionCommandKind,
-    Pose, Stamp, catalogue,
+    Pose, RefusalCode, Stamp, catalogue,
 };
 
 /// What a controller in mode `Fault` says about why: the arm's cause (with the arm's own
@@ -74,12 +74,40 @@ fn arm_is_at_setpoint(s: &ControllerState) -> bool {
 /// Poll interval of every wait.
 const POLL: Duration = Duration::from_micros(500);
 
+/// A controller's refusal: its code (what the supervisor decides by) and its text (what a
+/// person reads). `code` is `None` for a code this build does not know.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Refusal {
+    pub code: Option<RefusalCode>,
+    pub why: String,
+}
+
+impl Refusal {
+    pub fn new(code: RefusalCode, why: impl Into<String>) -> Self {
+        Refusal {
+            code: Some(code),
+            why: why.into(),
+        }
+    }
+
+    /// One of these codes.
+    pub fn is(&self, codes: &[RefusalCode]) -> bool {
+        self.code.is_some_and(|c| codes.contains(&c))
+    }
+}
+
+impl std::fmt::Display for Refusal {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(&self.why)
+    }
+}
+
 /// How a motion (or gripper) request ended.
 #[derive(Debug, Clone, PartialEq)]
 pub enum Outcome {
     Done,
     /// The controller refused it, with its reason.
-    Refused(String),
+    Refused(Refusal),
     /// An approach aborted: which sensor tripped at what distance (or another cause).
     Aborted {
         cause: Option<AbortCause>,
@@ -322,7 +350,10 @@ impl SupervisorLink {
                     return Ok(Outcome::Done);
                 }
                 if s.refused_request_id == id {
-                    return Ok(Outcome::Refused(s.refusal.as_str().to_owned()));
+                    return Ok(Outcome::Refused(Refusal {
+                        code: RefusalCode::from_raw(s.refusal_code),
+                        why: s.refusal.as_str().to_owned(),
+                    }));
                 }
                 match ControllerMode::from_raw(s.mode) {
                     Some(ControllerMode::Fault) => {

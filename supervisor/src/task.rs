@@ -15,7 +15,7 @@ use nalgebra::{Matrix6, Point3, UnitQuaternion, Vector3};
 use serde::Serialize;
 use shm_schema::{
     AbortCause, ControllerMode, FrameReport, GripperObjectStatus, MotionKind, ObjectEstimate,
-    PerceptionCommandKind,
+    PerceptionCommandKind, RefusalCode,
 };
 
 use perception::geometry::look_at;
@@ -2099,7 +2099,11 @@ impl Task<'_> {
                 // controller refuses to start; wait a little and ask again.
                 match &outcome {
                     Outcome::Refused(w)
-                        if tries < 3 && (w.contains("silent") || w.contains("stale")) =>
+                        if tries < 3
+                            && w.is(&[
+                                RefusalCode::SensorSilent,
+                                RefusalCode::ArmFeedbackStale,
+                            ]) =>
                     {
                         tries += 1;
                         self.rec.recoveries.push(format!("approach: {w}"));
@@ -2432,9 +2436,13 @@ fn recovery_of(outcome: &Outcome) -> Recovery {
     match outcome {
         Outcome::Fault(w) => Recovery::Now(w.clone()),
         Outcome::Refused(w)
-            if w.contains("stale") || w.contains("Fault") || w.contains("silent") =>
+            if w.is(&[
+                RefusalCode::ArmFeedbackStale,
+                RefusalCode::Faulted,
+                RefusalCode::SensorSilent,
+            ]) =>
         {
-            Recovery::Now(w.clone())
+            Recovery::Now(w.to_string())
         }
         Outcome::Aborted {
             cause: Some(c @ (AbortCause::ArmFault | AbortCause::GripperFault)),
@@ -2977,6 +2985,7 @@ fn symmetric(c: &Matrix6<f64>) -> Matrix6<f64> {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::link::Refusal;
     use nalgebra::{Translation3, UnitQuaternion};
 
     #[test]
@@ -3128,11 +3137,32 @@ mod tests {
             Recovery::AfterFault(AbortCause::ArmFault)
         );
         assert_eq!(
-            recovery_of(&Outcome::Refused("arm stream stale".into())),
-            Recovery::Now("arm stream stale".into())
+            recovery_of(&Outcome::Refused(Refusal::new(
+                RefusalCode::ArmFeedbackStale,
+                "arm feedback is stale"
+            ))),
+            Recovery::Now("arm feedback is stale".into())
         );
         assert_eq!(
-            recovery_of(&Outcome::Refused("target outside the workspace".into())),
+            recovery_of(&Outcome::Refused(Refusal::new(
+                RefusalCode::SensorSilent,
+                "sensor 3 is silent"
+            ))),
+            Recovery::Now("sensor 3 is silent".into())
+        );
+        assert_eq!(
+            recovery_of(&Outcome::Refused(Refusal::new(
+                RefusalCode::OutOfLimits,
+                "target outside the workspace"
+            ))),
+            Recovery::None
+        );
+        // What is decided is the code, never the text.
+        assert_eq!(
+            recovery_of(&Outcome::Refused(Refusal::new(
+                RefusalCode::Invalid,
+                "the word stale in a reason"
+            ))),
             Recovery::None
         );
         assert_eq!(recovery_of(&Outcome::Done), Recovery::None);

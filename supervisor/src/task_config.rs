@@ -82,7 +82,7 @@ impl TaskConfig {
             frames_per_view: cell.perception.frames_per_view,
             centre_distance_m: t.centre_distance_m,
             safe_z_m: t.safe_height_m,
-            camera: cell.camera.intrinsics.clone(),
+            camera: cell.camera.intrinsics,
             time_scale: cell.time_scale(),
             frame_time_s: t.frame_time_s,
             max_rounds: t.max_rounds,
