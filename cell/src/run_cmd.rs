@@ -76,6 +76,7 @@ pub fn run(args: &RunArgs) -> anyhow::Result<ExitCode> {
     );
     let mut progress = ProgressLines::default();
     let record = run_cell(&cell, &opts, stop, &mut progress, Vec::new())?;
+    progress.flush();
     let json = serde_json::to_string_pretty(&record)?;
     supervisor::files::write_atomic(&args.report.join("run.json"), json.as_bytes())?;
     if args.json {

@@ -263,29 +263,54 @@ pub fn run_cell(
     Ok(record)
 }
 
-/// Progress lines for a person: one per step, with the wall time since the start.
+/// Progress lines for a person: one per step, with the wall time since the start; a step
+/// repeated (the camera moved through several views) is one line with its count.
 #[derive(Debug)]
 pub struct ProgressLines {
     start: Instant,
+    last: Option<(String, usize)>,
 }
 
 impl Default for ProgressLines {
     fn default() -> Self {
         Self {
             start: Instant::now(),
+            last: None,
+        }
+    }
+}
+
+impl ProgressLines {
+    fn line(&self, text: &str) {
+        println!("[{:>7.1} s] {text}", self.start.elapsed().as_secs_f64());
+    }
+
+    /// Prints the step held back to count its repeats.
+    pub fn flush(&mut self) {
+        if let Some((what, n)) = self.last.take()
+            && n > 1
+        {
+            self.line(&format!("{what} (x{n})"));
         }
     }
 }
 
 impl TaskObserver for ProgressLines {
     fn step(&mut self, what: &str) {
-        println!("[{:>7.1} s] {what}", self.start.elapsed().as_secs_f64());
+        match &mut self.last {
+            Some((last, n)) if last == what => *n += 1,
+            _ => {
+                self.flush();
+                self.line(what);
+                self.last = Some((what.to_owned(), 1));
+            }
+        }
     }
 
     fn estimate(&mut self, r: &mut crate::task::EstimateRecord) {
-        println!(
-            "[{:>7.1} s] {} at ({:.1}, {:.1}, {:.1}) mm, yaw {:.1}°, from {} marks ({} rejected)",
-            self.start.elapsed().as_secs_f64(),
+        self.flush();
+        self.line(&format!(
+            "{} at ({:.1}, {:.1}, {:.1}) mm, yaw {:.1}°, from {} marks ({} rejected)",
             r.object,
             r.estimated_m[0] * 1e3,
             r.estimated_m[1] * 1e3,
@@ -293,6 +318,6 @@ impl TaskObserver for ProgressLines {
             r.estimated_yaw_deg,
             r.marks_used,
             r.marks_rejected
-        );
+        ));
     }
 }
