@@ -1,11 +1,15 @@
-//! Starting and watching the cell's other processes: `cell-sim`, `cell-controller`,
-//! `cell-perception`. Each is a child of the supervisor, killed when its handle drops; the
-//! binaries are looked up next to the running `cell` executable.
+//! Starting and watching the cell's other processes: `cell-controller`, `cell-perception`,
+//! the camera source, `cell sim`. Each is a child of the supervisor, killed when its handle
+//! drops; the binaries are looked up next to the running `cell` executable. A child's last
+//! lines on stderr are kept, so that a process that fails says why in the supervisor's
+//! error, not only on a terminal nobody watches.
 
+use std::collections::VecDeque;
 use std::io::{BufRead, BufReader};
 use std::os::unix::process::CommandExt;
 use std::path::PathBuf;
 use std::process::{Child, Command, Stdio};
+use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
 use anyhow::Context;
@@ -45,15 +49,20 @@ pub fn sibling_binary(name: &str) -> anyhow::Result<PathBuf> {
     )
 }
 
+/// Lines of a child's stderr kept for its error message.
+const KEPT_STDERR_LINES: usize = 6;
+
 /// One child process.
 #[derive(Debug)]
 pub struct Managed {
     pub name: &'static str,
     child: Child,
+    /// Its last lines on stderr.
+    last_stderr: Arc<Mutex<VecDeque<String>>>,
 }
 
 impl Managed {
-    /// Starts `binary args…`, stderr passed through when `verbose`, else discarded.
+    /// Starts `binary args…`, stderr passed through when `verbose`, its last lines kept.
     pub fn spawn(
         name: &'static str,
         binary: &std::path::Path,
@@ -84,18 +93,51 @@ impl Managed {
                 Ok(())
             });
         }
-        let child = command
+        let mut child = command
             .args(args)
             .stdin(Stdio::null())
             .stdout(Stdio::piped())
-            .stderr(if verbose {
-                Stdio::inherit()
-            } else {
-                Stdio::null()
-            })
+            .stderr(Stdio::piped())
             .spawn()
             .with_context(|| format!("cannot start {}", binary.display()))?;
-        Ok(Self { name, child })
+        let last_stderr = Arc::new(Mutex::new(VecDeque::new()));
+        if let Some(err) = child.stderr.take() {
+            let kept = Arc::clone(&last_stderr);
+            std::thread::spawn(move || {
+                for line in BufReader::new(err).lines().map_while(Result::ok) {
+                    if verbose {
+                        eprintln!("{line}");
+                    }
+                    if let Ok(mut k) = kept.lock() {
+                        if k.len() == KEPT_STDERR_LINES {
+                            k.pop_front();
+                        }
+                        k.push_back(line);
+                    }
+                }
+            });
+        }
+        Ok(Self {
+            name,
+            child,
+            last_stderr,
+        })
+    }
+
+    /// Why it said it stopped: its last lines on stderr, if any (after a short wait for
+    /// the reader thread to take what it wrote before exiting).
+    fn said(&self) -> String {
+        std::thread::sleep(Duration::from_millis(20));
+        let lines: Vec<String> = self
+            .last_stderr
+            .lock()
+            .map(|k| k.iter().cloned().collect())
+            .unwrap_or_default();
+        if lines.is_empty() {
+            String::new()
+        } else {
+            format!(": {}", lines.join(" / "))
+        }
     }
 
     /// Reads stdout until a line starts with `prefix`; returns the rest of that line.
@@ -120,7 +162,11 @@ impl Managed {
                 return Ok(line);
             }
             if let Some(status) = self.child.try_wait()? {
-                anyhow::bail!("{} exited ({status}) before it was ready", self.name);
+                anyhow::bail!(
+                    "{} exited ({status}) before it was ready{}",
+                    self.name,
+                    self.said()
+                );
             }
             if Instant::now() >= end {
                 anyhow::bail!("{} did not get ready within {timeout:?}", self.name);
@@ -131,7 +177,7 @@ impl Managed {
     /// `Some(description)` once the process has exited.
     pub fn exited(&mut self) -> Option<String> {
         match self.child.try_wait() {
-            Ok(Some(status)) => Some(format!("{} exited ({status})", self.name)),
+            Ok(Some(status)) => Some(format!("{} exited ({status}){}", self.name, self.said())),
             Ok(None) => None,
             Err(e) => Some(format!("{}: {e}", self.name)),
         }
@@ -180,6 +226,26 @@ mod tests {
 
     /// The death signal is tied to the thread that forked; one that exits stands in for a
     /// supervisor killed before it could stop its children.
+    #[test]
+    fn a_child_that_fails_says_why_in_the_error() {
+        let mut m = Managed::spawn(
+            "sh",
+            std::path::Path::new("/bin/sh"),
+            &[
+                "-c".into(),
+                "echo 'camera.source: /dev/video7 is not a camera' >&2; exit 3".into(),
+            ],
+            false,
+        )
+        .expect("spawn sh");
+        let e = m
+            .wait_for_line("ready=", Duration::from_secs(10))
+            .expect_err("it exits");
+        let e = format!("{e:#}");
+        assert!(e.contains("exited"), "{e}");
+        assert!(e.contains("/dev/video7 is not a camera"), "{e}");
+    }
+
     #[test]
     fn a_child_gets_sigterm_when_whoever_started_it_dies() {
         let pid = std::thread::spawn(|| {
