@@ -1,7 +1,9 @@
 #!/bin/busybox sh
 # /init of the throw-away QEMU guest built by tests/hil/qemu-runner.sh (busybox ash, PID 1).
 #
-# 1. loads the kernel modules listed in /modules/order (dependency order, from the runner)
+# 1. loads the kernel modules listed in /modules/order (dependency order, from the runner),
+#    each with its parameters from /modules/params (`NAME.ko PARAM=VALUE ...` lines), vivid
+#    among them: /dev/video0 appears when the chroot's devtmpfs is mounted
 # 2. creates vcan0 and vcan1
 # 3. mounts the host's / (9p, read-only) under a tmpfs overlay and prepares a chroot with
 #    fresh /proc /sys /dev /dev/shm /dev/pts /tmp /run
@@ -60,7 +62,12 @@ fail() {
 say "loading modules"
 while read -r mod; do
     [ -n "$mod" ] || continue
-    insmod "/modules/$mod" || fail "insmod $mod failed"
+    params=
+    if [ -r /modules/params ]; then
+        params=$(sed -n "s/^$mod //p" /modules/params)
+    fi
+    # shellcheck disable=SC2086 # the parameters are separate words
+    insmod "/modules/$mod" $params || fail "insmod $mod $params failed"
 done < /modules/order
 
 ip link set lo up || fail "cannot bring up lo"

@@ -1,9 +1,14 @@
 #!/usr/bin/env bash
-# Installs what the QEMU vcan runner (tests/hil/qemu-runner.sh) needs on Debian 12.
-# Idempotent: installs nothing when every tool is already there.
+# Installs what the QEMU vcan runner (tests/hil/qemu-runner.sh) and the HIL test build need on
+# Debian 12. Idempotent: installs nothing when every tool is already there.
 #   qemu-system-x86  the emulator (TCG; no KVM needed)
 #   busybox-static   the guest's init, shell, insmod, ip, mount, cpio (static: no host libs in the initramfs)
 #   xz-utils         xz, to unpack vmlinux out of vmlinuz and .ko.xz modules
+#   libclang1, libclang-common-N-dev
+#                    libclang and its compiler headers, for bindgen: the `v4l` crate (the camera's
+#                    V4L2 bindings, built into the HIL tests) generates them from linux/videodev2.h
+#                    (linux-libc-dev, which libc6-dev brings). N is the version libclang1 depends on
+#                    (14 on Debian 12); `libclang-dev` works too but pulls ~240 MB more.
 #   coreutils (timeout), dpkg (dpkg-deb), apt (apt-get download) are part of every Debian base system.
 # Usage: tests/hil/install-deps.sh [--check]   (--check: report what is missing, install nothing)
 set -euo pipefail
@@ -29,6 +34,16 @@ for pkg in qemu-system-x86 busybox-static xz-utils; do
         missing+=("$pkg")
     fi
 done
+# libclang for bindgen: the shared library and the compiler's own headers (stddef.h).
+if ! compgen -G '/usr/lib/llvm-*/lib/libclang*.so*' >/dev/null \
+        || ! compgen -G '/usr/lib/llvm-*/lib/clang/*/include/stddef.h' >/dev/null; then
+    if [[ -n "${LIBCLANG_PATH:-}" ]]; then
+        : # the caller points bindgen at a libclang of its own
+    else
+        clang_ver=$(apt-cache depends libclang1 2>/dev/null | sed -n 's/.*Depends: libclang1-\([0-9][0-9]*\).*/\1/p' | head -n1)
+        missing+=(libclang1 "libclang-common-${clang_ver:-14}-dev")
+    fi
+fi
 for tool in apt-get dpkg-deb timeout; do
     command -v "$tool" >/dev/null || { echo "install-deps: '$tool' is missing; this script expects a Debian base system" >&2; exit 1; }
 done
@@ -39,7 +54,7 @@ lists_missing=0
 compgen -G '/var/lib/apt/lists/*_Packages*' >/dev/null || lists_missing=1
 
 if ((${#missing[@]} == 0 && lists_missing == 0)); then
-    echo "install-deps: qemu-system-x86, busybox-static, xz-utils already installed"
+    echo "install-deps: qemu-system-x86, busybox-static, xz-utils, libclang already installed"
     exit 0
 fi
 if ((check_only)); then

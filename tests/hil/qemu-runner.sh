@@ -1,14 +1,16 @@
 #!/usr/bin/env bash
 # Runs one test binary inside a throw-away QEMU guest (Debian's own kernel, TCG) that has
-# SocketCAN with vcan0 and vcan1 up, and returns the binary's exit status.
+# SocketCAN with vcan0 and vcan1 up and the V4L2 test driver vivid loaded (/dev/video0), and
+# returns the binary's exit status.
 #
 #   tests/hil/qemu-runner.sh BINARY [ARGS...]
 #   CARGO_TARGET_X86_64_UNKNOWN_LINUX_GNU_RUNNER=tests/hil/qemu-runner.sh cargo test -p markcell-tests --test hil
 #
 # The guest sees the host's / read-only over 9p under a tmpfs overlay, chroots into it and runs
 # BINARY at its own path with ARGS, the current directory and the environment (see
-# hil_env_denied below), plus MARKCELL_HIL_GUEST=1 and MARKCELL_HIL_REQUIRED=1. Writes vanish when the guest ends; the
-# guest has loopback, vcan0 and vcan1 only. Output (stdout and stderr merged) appears on stdout.
+# hil_env_denied below), plus MARKCELL_HIL_GUEST=1, MARKCELL_HIL_REQUIRED=1 and (vivid loaded)
+# MARKCELL_HIL_VIVID=1. Writes vanish when the guest ends; the guest has loopback, vcan0, vcan1
+# and /dev/video0 only. Output (stdout and stderr merged) appears on stdout.
 #
 # Exit status: the binary's; 124 when the watchdog killed the guest; 125 when the guest could
 # not be set up or reported nothing; 2 for a usage or host-side setup error.
@@ -51,8 +53,15 @@ smp=${MARKCELL_HIL_SMP:-1}
 [[ "$smp" =~ ^[1-9][0-9]*$ ]] || die "MARKCELL_HIL_SMP must be a positive integer, got '$smp'"
 
 # Kernel modules wanted in the guest; their dependencies are added from each .ko's modinfo.
+# vivid is the kernel's V4L2 test camera (with videodev, videobuf2, v4l2-tpg, cec, mc).
 modules_wanted=(can-dev can can-raw can-bcm can-gw can-isotp vcan vxcan
-    virtio_pci 9pnet_virtio 9p overlay)
+    virtio_pci 9pnet_virtio 9p overlay vivid)
+# Parameters insmod passes (packed into the initramfs as modules/params): one vivid instance
+# with a video capture node only (the default also makes output, VBI, radio, SDR, touch and
+# metadata nodes), so its capture device is /dev/video0.
+declare -A module_params=([vivid]="n_devs=1 node_types=0x1 vid_cap_nr=0")
+# The kernel cache holds the modules of this list; another list rebuilds it.
+wanted_key="${modules_wanted[*]}"
 
 mkdir -p -- "$cache" || die "cannot create the cache folder $cache (set MARKCELL_HIL_CACHE)"
 exec 9>"$cache/lock" || die "cannot write to the cache folder $cache (set MARKCELL_HIL_CACHE)"
@@ -154,7 +163,7 @@ build_kernel_cache() {
         if apt-get update -qq >/dev/null 2>&1 && kv=$(lookup_kernel); then
             read -r kpkg kver <<< "$kv"
             kdir="$cache/${kpkg}_${kver}"
-            [[ -f "$kdir/ready" ]] && return 0
+            kernel_cache_current && return 0
         fi
         download || true
     fi
@@ -222,6 +231,7 @@ build_kernel_cache() {
     rm -rf -- "$final"
     mkdir -p -- "$final"
     mv -- "$tmp/vmlinux" "$tmp/release" "$mdir" "$final/"
+    echo "$wanted_key" > "$final/wanted"
     touch -- "$final/ready"
     # Older kernels are of no further use.
     local old
@@ -245,6 +255,10 @@ build_initramfs() { # out
     cp -- "$here/guest-init.sh" "$tmp/init"
     chmod 0755 "$tmp/init"
     cp -- "$kdir"/modules/* "$tmp/modules/"
+    local m
+    for m in "${!module_params[@]}"; do
+        echo "${m//-/_}.ko ${module_params[$m]}"
+    done > "$tmp/modules/params"
     tmp_paths+=("$out.tmp")
     (cd -- "$tmp" && find . -mindepth 1 | LC_ALL=C sort | "$busybox" cpio -o -H newc -R 0:0 2>/dev/null) > "$out.tmp" \
         || die "cannot build the initramfs"
@@ -253,11 +267,22 @@ build_initramfs() { # out
 }
 
 initramfs_key() {
-    { sha256sum -- "$here/guest-init.sh" "$kdir/modules/order"; stat -c '%s %Y' -- "$busybox"; } | sha256sum | cut -c1-16
+    local m
+    {
+        sha256sum -- "$here/guest-init.sh" "$kdir/modules/order"
+        stat -c '%s %Y' -- "$busybox"
+        for m in "${!module_params[@]}"; do echo "$m ${module_params[$m]}"; done | LC_ALL=C sort
+    } | sha256sum | cut -c1-16
+}
+
+# The kernel cache is there and holds the modules wanted now.
+kernel_cache_current() {
+    [[ -f "$kdir/ready" && "$(cat -- "$kdir/wanted" 2>/dev/null)" == "$wanted_key" ]]
 }
 
 flock 9
-if [[ ! -f "$kdir/ready" ]]; then
+if ! kernel_cache_current; then
+    [[ -f "$kdir/ready" ]] && note "the cached kernel lacks modules now wanted ($wanted_key): building its cache again"
     build_kernel_cache
 fi
 initrd="$kdir/initramfs-$(initramfs_key).cpio"
@@ -296,13 +321,16 @@ envargs=()
 while IFS= read -r -d '' kv; do
     name=${kv%%=*}
     [[ "$name" =~ ^[A-Za-z_][A-Za-z0-9_]*$ ]] || continue
-    [[ "$name" == MARKCELL_HIL_GUEST || "$name" == MARKCELL_HIL_REQUIRED || "$name" == MARKCELL_HIL_HOST_CWD ]] && continue
+    [[ "$name" == MARKCELL_HIL_GUEST || "$name" == MARKCELL_HIL_REQUIRED || "$name" == MARKCELL_HIL_HOST_CWD || "$name" == MARKCELL_HIL_VIVID ]] && continue
     hil_env_denied "$name" && continue
     envargs+=("$(q "$kv")")
 done < <(env -0)
 # The guest always has vcan0 and vcan1: a test that finds them missing must fail, not skip.
 # MARKCELL_HIL_HOST_CWD lets a test check that it runs where it was started.
 envargs+=("$(q MARKCELL_HIL_GUEST=1)" "$(q MARKCELL_HIL_REQUIRED=1)" "$(q "MARKCELL_HIL_HOST_CWD=$cwd")")
+# The guest loads vivid when the kernel cache has it (an older cached kernel, used offline,
+# may not): the camera tests fail without it only when this says it is there.
+if grep -qx 'vivid.ko' -- "$kdir/modules/order"; then envargs+=("$(q MARKCELL_HIL_VIVID=1)"); fi
 
 argv=("$(q "$bin")")
 for a in "$@"; do argv+=("$(q "$a")"); done

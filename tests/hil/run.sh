@@ -1,5 +1,6 @@
 #!/usr/bin/env bash
-# One command for the hardware-in-loop tests on SocketCAN vcan0/vcan1:
+# One command for the hardware-in-loop tests on SocketCAN vcan0/vcan1 (and the V4L2 camera
+# tests on the kernel's vivid driver, which the QEMU guest loads):
 #
 #   tests/hil/run.sh [ARGS FOR cargo test...]      e.g. tests/hil/run.sh -- --nocapture
 #

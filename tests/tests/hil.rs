@@ -11,6 +11,10 @@
 //!   of this binary never share the buses with each other: each test owns all traffic on them.
 //! - Open sockets with `hil::open(...)` (or the project's own `drivers::can::SocketCanBus`).
 //! - Every wait is bounded by a deadline (`hil::DEADLINE`); no test asserts on timing.
+//!
+//! The camera tests at the end use the guest's V4L2 test driver vivid (`/dev/video0`)
+//! instead of the buses: they start with `vivid::device(...)`, which skips them where vivid
+//! is not loaded and fails them where the runner loaded it (`MARKCELL_HIL_VIVID=1`).
 
 use std::io;
 use std::time::Instant;
@@ -783,4 +787,311 @@ fn an_error_frame_with_the_extended_flag_never_reaches_a_socket() {
     let got = recv_on(&mut rx, deadline());
     assert_eq!(got, marker, "the socket received {got:?} before the marker");
     assert_eq!(rx.malformed_frames(), 0);
+}
+
+// ---- the camera on vivid, the kernel's V4L2 test driver ------------------------------------
+
+/// The V4L2 capture device of the guest's vivid driver, and exclusive use of it.
+mod vivid {
+    use std::path::PathBuf;
+    use std::sync::{Mutex, MutexGuard};
+
+    use camera::v4l2::device::Device;
+
+    static DEVICE: Mutex<()> = Mutex::new(());
+
+    /// The camera file written for vivid's 640x480.
+    pub fn camera_file() -> PathBuf {
+        PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("hil/vivid_camera.toml")
+    }
+
+    /// The first `/dev/video*` whose driver is vivid, held for the test (one process streams
+    /// a device at a time). `None`: skip (printed); a failure when the runner loaded vivid
+    /// (`MARKCELL_HIL_VIVID=1`) and it is not there.
+    pub fn device(test: &str) -> Option<(PathBuf, MutexGuard<'static, ()>)> {
+        let guard = DEVICE.lock().unwrap_or_else(|p| p.into_inner());
+        let mut seen = Vec::new();
+        for i in 0..16 {
+            let path = PathBuf::from(format!("/dev/video{i}"));
+            match Device::open(&path).and_then(|d| d.capabilities()) {
+                Ok(c) if c.driver == "vivid" && c.can_capture() => return Some((path, guard)),
+                Ok(c) => seen.push(format!("{}: {} ({})", path.display(), c.card, c.driver)),
+                Err(_) => {}
+            }
+        }
+        let msg = format!(
+            "{test}: no vivid capture device (found: {}); load it with `modprobe vivid n_devs=1 \
+             node_types=0x1` or run tests/hil/run.sh",
+            if seen.is_empty() {
+                "none".to_owned()
+            } else {
+                seen.join(", ")
+            }
+        );
+        assert!(
+            std::env::var("MARKCELL_HIL_VIVID").as_deref() != Ok("1"),
+            "the runner loaded vivid, but {msg}"
+        );
+        println!("SKIPPED: {msg}");
+        None
+    }
+}
+
+/// The camera service on a V4L2 source, on its own thread; the test plays the controller
+/// (the arm standing still) and the supervisor.
+struct CameraRig {
+    stop: std::sync::Arc<std::sync::atomic::AtomicBool>,
+    service: Option<std::thread::JoinHandle<camera::CameraStats>>,
+    controller: Option<std::thread::JoinHandle<()>>,
+}
+
+impl CameraRig {
+    fn start(
+        instance: &str,
+        source: camera::V4l2Source,
+        robot_from_flange: nalgebra::Isometry3<f64>,
+        flange_from_camera: nalgebra::Isometry3<f64>,
+    ) -> Self {
+        use std::sync::atomic::Ordering;
+        let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+        let mut config = camera::ServiceConfig::new(instance);
+        config.flange_from_camera = Some(flange_from_camera);
+        // The arm stands still, and the emulated guest may starve the controller thread for
+        // a while: a generous bound costs nothing here.
+        config.max_pose_age = std::time::Duration::from_secs(2);
+        config.capture_timeout = std::time::Duration::from_secs(30);
+        let (ready_tx, ready_rx) = std::sync::mpsc::channel();
+        let flag = stop.clone();
+        let service = std::thread::spawn(move || {
+            let mut service = camera::CameraService::open(source, config).expect("camera ports");
+            ready_tx.send(()).expect("ready");
+            while !flag.load(Ordering::Relaxed) {
+                service
+                    .step()
+                    .unwrap_or_else(|e| panic!("camera service: {e}"));
+            }
+            service.stats()
+        });
+        ready_rx
+            .recv_timeout(hil::DEADLINE)
+            .expect("the camera service opened its ports");
+        let flag = stop.clone();
+        let inst = instance.to_owned();
+        let controller = std::thread::spawn(move || {
+            let bus = shm_schema::CellBus::open(&inst, "hil-controller").expect("controller bus");
+            let states = bus
+                .publisher::<shm_schema::ControllerState>(&shm_schema::catalogue::CONTROLLER_STATE)
+                .expect("state publisher");
+            let mut seq = 0;
+            while !flag.load(Ordering::Relaxed) {
+                seq += 1;
+                let now = shm_schema::time::monotonic_ns();
+                let _ = states.send_copy(shm_schema::ControllerState {
+                    stamp: shm_schema::Stamp { tov_ns: now, seq },
+                    arm_report_ns: now,
+                    measured_tcp: perception::reliability::fuser::to_shm_pose(&robot_from_flange),
+                    ..Default::default()
+                });
+                std::thread::sleep(std::time::Duration::from_millis(2));
+            }
+        });
+        Self {
+            stop,
+            service: Some(service),
+            controller: Some(controller),
+        }
+    }
+
+    fn stop(mut self) -> camera::CameraStats {
+        self.stop.store(true, std::sync::atomic::Ordering::Relaxed);
+        if let Some(c) = self.controller.take() {
+            c.join().expect("controller thread");
+        }
+        self.service
+            .take()
+            .expect("running")
+            .join()
+            .expect("camera service thread")
+    }
+}
+
+impl Drop for CameraRig {
+    fn drop(&mut self) {
+        self.stop.store(true, std::sync::atomic::Ordering::Relaxed);
+    }
+}
+
+/// vivid's frames through the project's V4L2 source (real ioctls, mmap streaming, buffer
+/// stamps) arrive on `camera/frames` as the virtual cell's do: headers with the capture, the
+/// exposure after the request, the arm's pose × the hand-eye transform; pixels that are a
+/// picture (vivid's colour bars), in RGB from YUYV and in grey from GREY; and perception
+/// accepts every frame (its validation against the calibration, then its reader).
+#[test]
+fn vivid_frames_reach_perception_on_camera_frames_through_the_v4l2_source() {
+    use camera::v4l2::{FormatChoice, Layout, V4l2Options};
+    use perception::reliability::fuser::from_shm_pose;
+    use shm_schema::PixelFormat;
+
+    let test = "vivid_frames_reach_perception_on_camera_frames_through_the_v4l2_source";
+    let Some((device, _held)) = vivid::device(test) else {
+        return;
+    };
+    let _watchdog = Watchdog::arm(test, TEST_LIMIT);
+    let cam = perception::Camera::load(&vivid::camera_file()).expect("vivid camera file");
+    let robot_from_flange = nalgebra::Isometry3::new(
+        nalgebra::Vector3::new(0.35, 0.0, 0.45),
+        nalgebra::Vector3::new(std::f64::consts::PI, 0.0, 0.0),
+    );
+    let flange_from_camera = nalgebra::Isometry3::translation(0.06, 0.0, -0.12);
+    for (round, (layout, format)) in [
+        (Layout::Yuyv, PixelFormat::Rgb8),
+        (Layout::Grey, PixelFormat::Gray8),
+    ]
+    .into_iter()
+    .enumerate()
+    {
+        let started = Instant::now();
+        let inst = instance_name("hilcam", &format!("{round}"));
+        let options = V4l2Options {
+            format: FormatChoice::Only(layout),
+            ..V4l2Options::default()
+        };
+        let source = camera::V4l2Source::open(&device, &cam, options)
+            .unwrap_or_else(|e| panic!("{layout:?}: {e}"));
+        println!("{layout:?}: {}", camera::FrameSource::describe(&source));
+        let rig = CameraRig::start(&inst, source, robot_from_flange, flange_from_camera);
+        // Perception on the same bus, as cell-perception runs it.
+        let reliability = perception::reliability::ReliabilityConfig::default();
+        let mut perception =
+            perception::service::PerceptionNode::open(perception::service::PerceptionSetup {
+                instance: inst.clone(),
+                camera: cam,
+                reader: perception::ReaderConfig::default(),
+                maps: reliability.load_maps().expect("shipped StdDev maps"),
+                reliability,
+            })
+            .expect("perception");
+        let bus = shm_schema::CellBus::open(&inst, "hil-supervisor").expect("bus");
+        let frames = bus.frame_subscriber().expect("frame subscriber");
+        let reports = bus
+            .subscriber::<shm_schema::FrameReport>(&shm_schema::catalogue::FRAME_REPORTS)
+            .expect("report subscriber");
+        let requests = bus
+            .publisher::<shm_schema::CaptureRequest>(&shm_schema::catalogue::CAPTURE_REQUESTS)
+            .expect("request publisher");
+        let asked = shm_schema::time::monotonic_ns();
+        requests
+            .send_copy(shm_schema::CaptureRequest {
+                stamp: shm_schema::Stamp {
+                    tov_ns: asked,
+                    seq: 1,
+                },
+                capture_id: 42,
+                frames: 3,
+                reserved: 0,
+                zoom: 1.0,
+            })
+            .expect("capture request");
+
+        let end = Instant::now() + hil::DEADLINE;
+        let (mut got, mut read) = (Vec::new(), Vec::new());
+        while read.len() < 3 {
+            assert!(
+                Instant::now() < end,
+                "{layout:?}: {} frames, {} reports before the deadline; perception {:?}",
+                got.len(),
+                read.len(),
+                perception.stats()
+            );
+            // The test's subscriber sees each frame before perception reads it.
+            while let Some(s) = frames.receive().expect("frames") {
+                got.push((*s.user_header(), s.payload().to_vec()));
+            }
+            perception.spin_once().expect("perception");
+            while let Some(r) = reports.receive().expect("reports") {
+                read.push(*r);
+            }
+            std::thread::sleep(std::time::Duration::from_millis(2));
+        }
+        let now = shm_schema::time::monotonic_ns();
+        println!(
+            "{layout:?}: 3 frames captured and read in {:?}",
+            started.elapsed()
+        );
+        let stats = rig.stop();
+        assert_eq!(got.len(), 3, "{layout:?}: frames {stats:?}");
+        let want_pose = robot_from_flange * flange_from_camera;
+        for (i, (h, pixels)) in got.iter().enumerate() {
+            assert_eq!(
+                (h.capture_id, h.frame_index, h.frames_in_capture),
+                (42, i as u32, 3)
+            );
+            assert_eq!((h.width_px, h.height_px, h.zoom), (640, 480, 1.0));
+            assert_eq!(PixelFormat::from_raw(h.pixel_format), Some(format));
+            assert_eq!(h.stride_bytes, 640 * format.bytes_per_pixel());
+            assert_eq!(pixels.len(), 640 * 480 * format.bytes_per_pixel() as usize);
+            assert!(
+                h.stamp.tov_ns > asked && h.stamp.tov_ns < now,
+                "{layout:?}: exposure {} outside request {asked}..{now}",
+                h.stamp.tov_ns
+            );
+            let pose = from_shm_pose(&h.robot_from_camera).expect("a valid camera pose");
+            assert!(
+                (pose.translation.vector - want_pose.translation.vector).norm() < 1e-9
+                    && pose.rotation.angle_to(&want_pose.rotation) < 1e-9,
+                "{layout:?}: robot_from_camera {pose} != {want_pose}"
+            );
+            let (lo, hi) = pixels
+                .iter()
+                .fold((u8::MAX, 0), |(lo, hi), &p| (lo.min(p), hi.max(p)));
+            assert!(
+                hi - lo > 100,
+                "{layout:?} frame {i}: pixels {lo}..{hi}: not a picture"
+            );
+        }
+        assert!(got.windows(2).all(|w| w[1].0.stamp.seq > w[0].0.stamp.seq));
+        let p = perception.stats();
+        assert_eq!(
+            (p.frames, p.frames_refused),
+            (3, 0),
+            "{layout:?}: perception {p:?}"
+        );
+        for (i, r) in read.iter().enumerate() {
+            assert_eq!(
+                (r.capture_id, r.frame_index, r.frames_in_capture),
+                (42, i as u32, 3)
+            );
+        }
+        assert_eq!(
+            (
+                stats.frames_sent,
+                stats.refused_pose,
+                stats.refused_buffer,
+                stats.captures_short
+            ),
+            (3, 0, 0, 0),
+            "{layout:?}: {stats:?}"
+        );
+    }
+}
+
+/// A camera file whose size vivid cannot deliver is refused at open, naming the device, the
+/// sizes it offers and the size the file states.
+#[test]
+fn a_camera_file_of_a_size_vivid_cannot_deliver_is_refused() {
+    let test = "a_camera_file_of_a_size_vivid_cannot_deliver_is_refused";
+    let Some((device, _held)) = vivid::device(test) else {
+        return;
+    };
+    let cam = perception::Camera::pinhole(1000, 700, 800.0);
+    let e = camera::V4l2Source::open(&device, &cam, camera::V4l2Options::default())
+        .expect_err("vivid has no 1000x700")
+        .to_string();
+    println!("{e}");
+    assert!(
+        e.contains(&device.display().to_string())
+            && e.contains("1000x700")
+            && e.contains("640x480"),
+        "{e}"
+    );
 }
