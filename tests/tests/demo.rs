@@ -49,7 +49,7 @@ fn trial(summary: &Value) -> &Value {
 /// What every trial must show, whatever else happens in it: measured objects within the
 /// issue's error bound, and the juice pack (unhidden, the first it can take) conveyed to
 /// the container its payload names, with its marks fused. (Not yet every trial conveys all
-/// three objects: see the README's demo section.)
+/// three objects: see docs/task-sequence.md.)
 fn assert_juice_pack_conveyed(summary: &Value) {
     for key in [
         "trials",

@@ -27,7 +27,7 @@
 //!
 //! Outside the grid a look-up clamps to the edge and sets a flag; the caller decides whether
 //! a clamped σ is acceptable. The file format (TOML, units in the field names) is described
-//! in the README (section "Reliability of mark poses and fusion"); the file is untrusted
+//! in docs/reliability.md; the file is untrusted
 //! input and validated field by field.
 
 use super::propagation::Cov6;
@@ -128,7 +128,7 @@ pub struct AngleMapFile {
     pub samples: Option<Vec<Vec<u32>>>,
 }
 
-/// A maps file as written on disk (see the README).
+/// A maps file as written on disk (see docs/reliability.md).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct StdDevMapsFile {
