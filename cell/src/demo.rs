@@ -13,8 +13,7 @@ use clap::Args;
 use indicatif::{ProgressBar, ProgressStyle};
 use serde::Serialize;
 use sim::world::SceneSpec;
-use supervisor::cell_file::{Cell, CellFileText, ContainerText, PoseText};
-use supervisor::planning::frames::Transform;
+use supervisor::cell_file::{Cell, CellFileText};
 use supervisor::processes::{Managed, sibling_binary};
 use supervisor::run::{RunOptions, run_cell};
 
@@ -106,9 +105,9 @@ fn validate(args: &DemoArgs) -> anyhow::Result<()> {
     Ok(())
 }
 
-/// The scene of trial `k`, and how `cell sim --scene` names it.
-fn scene_of(args: &DemoArgs, k: usize) -> anyhow::Result<(SceneSpec, String)> {
-    let name = match args.scene.as_str() {
+/// How `cell sim --scene` names the scene of trial `k`.
+fn scene_name(args: &DemoArgs, k: usize) -> anyhow::Result<String> {
+    Ok(match args.scene.as_str() {
         "random" => format!(
             "random:{}",
             args.seed.wrapping_mul(1000).wrapping_add(k as u64)
@@ -119,8 +118,7 @@ fn scene_of(args: &DemoArgs, k: usize) -> anyhow::Result<(SceneSpec, String)> {
             .with_context(|| format!("scene {path}"))?
             .display()
             .to_string(),
-    };
-    Ok((crate::sim_cmd::scene_named(&name)?, name))
+    })
 }
 
 /// The base cell file: `--cell`, else `cells/paper.toml` here or in the source tree.
@@ -135,43 +133,12 @@ fn base_cell_path(args: &DemoArgs) -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("../cells/paper.toml")
 }
 
-fn pose_text(p: &Transform) -> PoseText {
-    let (r, pitch, y) = p.rotation.euler_angles();
-    PoseText {
-        translation_mm: p.translation.vector.map(|v| v * 1e3).into(),
-        rpy_deg: [r, pitch, y].map(f64::to_degrees),
-    }
-}
-
-/// Trial `k`'s cell file: the base cell with the scene's layout (the virtual cell has no
-/// calibration error: the cell states what stands there), the trial's own instance and
-/// gripper link, and the demo's speed, frames and time scale. Written into the report.
-fn trial_cell(
-    base: &Cell,
-    spec: &SceneSpec,
-    args: &DemoArgs,
-    instance: &str,
-    k: usize,
-) -> anyhow::Result<Cell> {
+/// Trial `k`'s cell file: the base cell (the virtual cell has no calibration error: the
+/// cell states what stands there) with the trial's own instance and gripper link, and the
+/// demo's speed, frames and time scale. Written into the report.
+fn trial_cell(base: &Cell, args: &DemoArgs, instance: &str, k: usize) -> anyhow::Result<Cell> {
     let mut text: CellFileText = base.text_with_absolute_paths();
     text.name = format!("{}-trial-{:02}", base.name, k + 1);
-    text.robot.home = pose_text(&spec.robot_from_hand_home);
-    let t = &spec.table;
-    text.table.robot_from_table = pose_text(&t.robot_from_table);
-    text.table.size_mm = t.size_m.map(|v| v * 1e3);
-    text.table.thickness_mm = t.thickness_m * 1e3;
-    text.containers = spec
-        .containers
-        .iter()
-        .map(|c| ContainerText {
-            name: c.name.clone(),
-            robot_from_container: pose_text(&c.robot_from_container),
-            inner_size_mm: c.inner_size_m.map(|v| v * 1e3),
-            height_mm: c.height_m * 1e3,
-            wall_mm: c.wall_m * 1e3,
-        })
-        .collect();
-    text.camera.flange_from_camera = pose_text(&spec.hand_from_camera);
     text.supervisor.speed_mm_s = args.speed;
     text.perception.frames_per_view = args.frames;
     let dir = args.report.join("cells");
@@ -220,8 +187,9 @@ fn run_one(
     k: usize,
     stop: &'static std::sync::atomic::AtomicBool,
 ) -> anyhow::Result<(SceneSpec, DemoTrial)> {
-    let (spec, scene_name) = scene_of(args, k)?;
-    let cell = trial_cell(base, &spec, args, instance, k)?;
+    let scene_name = scene_name(args, k)?;
+    let spec = crate::sim_cmd::scene_named(&scene_name, base)?;
+    let cell = trial_cell(base, args, instance, k)?;
     let noise_seed = args.seed.wrapping_mul(7919) + k as u64;
     let trial = match start_sim(&cell, &scene_name, noise_seed, args.verbose) {
         Ok(sim) => {

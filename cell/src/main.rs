@@ -2,6 +2,7 @@
 
 mod demo;
 mod judge;
+mod plan_cmd;
 mod report;
 mod run_cmd;
 mod sim_cmd;
@@ -13,7 +14,7 @@ use perception::cli::{MarkMakeArgs, MarkReadArgs};
 use sim::bench_fusion::BenchFusionArgs;
 use sim::bench_perception::BenchPerceptionArgs;
 use sim::calibrate_stddev::CalibrateStddevArgs;
-use supervisor::planning::cli::{self as plan_cli, BenchPlanArgs, PlanArgs};
+use supervisor::planning::cli::{self as plan_cli, BenchPlanArgs};
 
 #[derive(Parser, Debug)]
 #[command(
@@ -34,8 +35,8 @@ enum Command {
     Run(crate::run_cmd::RunArgs),
     /// The virtual cell for a cell file: its devices on the buses the file names.
     Sim(crate::sim_cmd::SimArgs),
-    /// Plan a scene file: conveyance order, grasp choice, sensor coverage.
-    Plan(PlanArgs),
+    /// Plan a scene on a cell: conveyance order, grasp choice, sensor coverage.
+    Plan(crate::plan_cmd::PlanArgs),
     /// Printable marks: make them from an object description, read them from an image.
     #[command(subcommand)]
     Mark(Mark),
@@ -142,7 +143,7 @@ fn run(command: Command) -> anyhow::Result<()> {
         Command::Bench(Bench::EchoPeer(args)) => abort::echo_peer(&args),
         Command::Bench(Bench::Loop(args)) => loop_rate::run(&args),
         Command::Bench(Bench::Plan(args)) => plan_cli::run_bench_plan(&args),
-        Command::Plan(args) => plan_cli::run_plan(&args),
+        Command::Plan(args) => crate::plan_cmd::run_plan(&args),
         Command::Bench(Bench::Perception(args)) => {
             sim::bench_perception::run_bench_perception(args)
         }

@@ -27,18 +27,23 @@ pub struct SimArgs {
     pub seed: u64,
 }
 
-/// The scene named on the command line (its objects; its layout is the cell file's).
-pub fn scene_named(name: &str) -> anyhow::Result<SceneSpec> {
+/// The virtual cell's truth for the scene named on the command line: `paper`, `random:N`
+/// (both drawn for the paper cell's table) or a scene file, its objects on `cell`'s layout
+/// (and checked there: none inside the table, a container or another object).
+pub fn scene_named(name: &str, cell: &Cell) -> anyhow::Result<SceneSpec> {
     if name == "paper" {
-        return Ok(SceneSpec::paper());
+        return Ok(truth_of(cell, &SceneSpec::paper()));
     }
     if let Some(n) = name.strip_prefix("random:") {
         let seed: u64 = n
             .parse()
             .with_context(|| format!("--scene {name}: {n:?} is not a scene number"))?;
-        return Ok(SceneSpec::random(seed));
+        return Ok(truth_of(cell, &SceneSpec::random(seed)));
     }
-    SceneSpec::from_file(Path::new(name)).with_context(|| format!("scene {name}"))
+    let layout = truth_of(cell, &SceneSpec::empty(&cell.name));
+    sim::world::file::SceneFile::load(Path::new(name))
+        .and_then(|f| f.on(&layout))
+        .with_context(|| format!("scene {name}"))
 }
 
 /// The virtual cell's truth: the cell file's layout, the scene's objects. (A virtual cell
@@ -93,9 +98,9 @@ fn link_gripper_port(cell: &Cell, pty: &str) -> anyhow::Result<Option<PathBuf>> 
 /// Runs the virtual cell until SIGINT or SIGTERM.
 pub fn run_sim(args: &SimArgs) -> anyhow::Result<()> {
     let cell = Cell::load(&args.config)?;
-    let scene = scene_named(&args.scene)?;
-    let truth = truth_of(&cell, &scene);
+    let truth = scene_named(&args.scene, &cell)?;
     let stop = shm_schema::process::stop_on_signals();
+    let objects = truth.objects.len();
     let mut vcell = VirtualCell::open(CellOptions {
         instance: cell.instance().to_owned(),
         scene: truth,
@@ -113,7 +118,7 @@ pub fn run_sim(args: &SimArgs) -> anyhow::Result<()> {
         "virtual cell {:?} on instance {:?}: {} objects ({}), gripper on {}",
         cell.name,
         cell.instance(),
-        scene.objects.len(),
+        objects,
         args.scene,
         link.as_ref()
             .map_or(vcell.gripper_port().to_owned(), |l| l.display().to_string())

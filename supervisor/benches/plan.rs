@@ -1,7 +1,7 @@
 //! Criterion benchmark of the planner on seeded random scenes (the same generator as
 //! `cell bench plan`): 3 objects x 6 candidates, 50 x 24, and the scaling curve.
 //!
-//! Run: `cargo bench -p controller --bench plan` (add `-- --quick` for a short run).
+//! Run: `cargo bench -p supervisor --bench plan` (add `-- --quick` for a short run).
 
 use std::hint::black_box;
 

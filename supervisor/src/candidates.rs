@@ -7,7 +7,8 @@ use crate::planning::frames::Transform;
 use crate::planning::{BoxShape, GraspCandidate};
 
 /// Jaw opening beyond the object's width for a grasp (m): 15 mm each side, room for the
-/// fingers to pass the object's edges however it was estimated.
+/// fingers to pass the object's edges however it was estimated. Not in the cell file: `cell
+/// plan` builds its candidates with these too, and a plan must be the one a run makes.
 pub(crate) const JAW_ROOM_M: f64 = 0.030;
 /// The narrow opening beyond the object's width (m), for a grasp between close neighbours:
 /// 10 mm each side, still many times the worst position error of the demo runs (≈ 1 mm).

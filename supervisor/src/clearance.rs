@@ -279,6 +279,10 @@ pub struct RouteSpec {
     pub sideways: bool,
 }
 
+// The search pattern of `plan_route`: not a cell's tuning but the resolution of the search.
+// A way that finds none tries every turning point at every crossing height (3 × (5 + 3 × 5 ×
+// 16) points, each a few checked legs), which is what takes its time; the distances grow so
+// that close neighbours are passed near and far ones are gone round.
 /// Extra heights over `safe_z_m` tried for the move across (m).
 const CROSS_EXTRA_M: [f64; 3] = [0.0, 0.08, 0.16];
 /// Distances of the turning points from the target (m).

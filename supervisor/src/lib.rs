@@ -13,8 +13,8 @@
 //! | [`run`] | `cell run`: devices checked, processes started, the task run until the table is clear |
 //! | [`camera_source`] | the camera source process a cell file names |
 //! | [`files`] | files written whole or not at all |
-//! | [`task`] | the task sequence of one run: search, centre, measure, fuse, plan, approach, grasp, convey, release |
-//! | [`task_config`] | the task's settings, from the cell file |
+//! | [`task`] | the task sequence of one run: search, centre, measure, fuse, plan, approach, grasp, convey, release (a module per job: routing, belief, sightings, search, looking, picking, steps, record, tour) |
+//! | [`task_config`] | the task's settings, from the cell file (its layout, calibrations and `[supervisor]` tuning) |
 //! | [`views`] | where the camera looks from: search, edge and place views, turned over the unseen |
 //! | [`clearance`] | is a hand pose, or a straight move, clear of the boxes the cell knows |
 //! | `candidates` | the planner's view of a described object: its box, its grasp candidates and their jaw openings |

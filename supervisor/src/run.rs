@@ -116,7 +116,9 @@ impl RunProcesses {
         std::fs::create_dir_all(&opts.folder)
             .with_context(|| format!("run folder {}", opts.folder.display()))?;
         let perception_config = opts.folder.join("perception.toml");
-        crate::files::write_atomic(&perception_config, perception_toml(cell).as_bytes())?;
+        if !opts.attach {
+            crate::files::write_atomic(&perception_config, perception_toml(cell).as_bytes())?;
+        }
         let perception_args = vec![
             "--instance".into(),
             instance.clone(),

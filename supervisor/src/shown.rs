@@ -35,7 +35,8 @@ pub struct Facing {
     pub normal: Vector3<f64>,
 }
 
-/// Spacing of the places on the table a mark may be at (m).
+/// Spacing of the places on the table a mark may be at (m): about a mark's size (30–55 mm),
+/// so that a mark anywhere is near one; finer multiplies the work of every choice of views.
 const GRID_M: f64 = 0.05;
 /// How far in from the table's edges the places start (m): a mark's centre is on an
 /// object, and an object stands wholly on the table.
@@ -45,19 +46,23 @@ const INSET_M: f64 = 0.03;
 const MARK_HEIGHT_M: f64 = 0.06;
 /// Ways a side mark may face: this many azimuths, evenly spaced.
 const AZIMUTHS: usize = 12;
-/// A mark is seen within this angle of head-on (degrees), and then looked at closely and
-/// from around (a mark on a curved surface, a bottle's side, reads only within about 45°,
-/// elevation and azimuth together; its band is found much farther round).
-const READ_CONE_DEG: f64 = 65.0;
-/// A mark reads up to this far from the camera at zoom 1 (m; farther in proportion to the
-/// zoom), and no nearer than the closest the camera focuses.
-const READ_RANGE_M: (f64, f64) = (0.15, 0.45);
-/// A mark reads only when wholly in the image: its centre this far in from the image's
-/// edges (px at zoom 1: half a 55 mm mark at 300 mm).
-const IMAGE_BORDER_PX: f64 = 40.0;
+
+/// When an image shows a mark well enough for it to be seen, and then looked at closely.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Seeing {
+    /// Within this angle of head-on (degrees): a mark on a curved surface, a bottle's side,
+    /// reads only within about 45°, elevation and azimuth together, but its band is found
+    /// much farther round, and then it is looked at closely and from around.
+    pub cone_deg: f64,
+    /// From the camera, at zoom 1, no nearer than the first (the closest the camera
+    /// focuses) and no farther than the second (farther in proportion to the zoom) (m).
+    pub range_m: (f64, f64),
+    /// Wholly in the image: its centre this far in from the image's edges (px at zoom 1).
+    pub border_px: f64,
+}
 
 /// The marks that may be on `table`: on a grid over its top, each facing every
-/// [`AZIMUTHS`]-th azimuth sideways and one facing up.
+/// `AZIMUTHS`-th azimuth sideways and one facing up.
 pub fn facings(table: &Table) -> Vec<Facing> {
     let [depth, width] = table.size_m;
     let steps = |len: f64| ((len - 2.0 * INSET_M) / GRID_M).floor().max(0.0) as usize;
@@ -87,15 +92,22 @@ pub fn facings(table: &Table) -> Vec<Facing> {
 }
 
 /// Would an image from `robot_from_camera` at `zoom` show a mark at `f` (nothing standing in
-/// between) well enough to be seen, and then looked at closely?
-pub fn shows(camera: &Camera, robot_from_camera: &Transform, zoom: f64, f: &Facing) -> bool {
-    shows_within(camera, robot_from_camera, zoom, f, 0.0)
+/// between) well enough to be seen ([`Seeing`]), and then looked at closely?
+pub fn shows(
+    camera: &Camera,
+    seeing: &Seeing,
+    robot_from_camera: &Transform,
+    zoom: f64,
+    f: &Facing,
+) -> bool {
+    shows_within(camera, seeing, robot_from_camera, zoom, f, 0.0)
 }
 
 /// [`shows`] by `margin` (0 to 1) of its limits: the angle from head-on, the border: a view
 /// chosen for the marks on a grid shows the marks between its points too.
 fn shows_within(
     camera: &Camera,
+    seeing: &Seeing,
     robot_from_camera: &Transform,
     zoom: f64,
     f: &Facing,
@@ -104,10 +116,10 @@ fn shows_within(
     let eye = robot_from_camera.translation.vector;
     let to_eye = eye - f.point;
     let d = to_eye.norm();
-    if d < READ_RANGE_M.0 || d > READ_RANGE_M.1 * zoom.max(1.0) {
+    if d < seeing.range_m.0 || d > seeing.range_m.1 * zoom.max(1.0) {
         return false;
     }
-    if to_eye.dot(&f.normal) < d * (READ_CONE_DEG * (1.0 - margin)).to_radians().cos() {
+    if to_eye.dot(&f.normal) < d * (seeing.cone_deg * (1.0 - margin)).to_radians().cos() {
         return false;
     }
     let in_camera = robot_from_camera.inverse_transform_point(&Point3::from(f.point));
@@ -118,7 +130,7 @@ fn shows_within(
         camera.cx_px + zoom * (px.x - camera.cx_px),
         camera.cy_px + zoom * (px.y - camera.cy_px),
     );
-    camera.in_image(&zoomed, IMAGE_BORDER_PX * zoom * (1.0 + 3.0 * margin))
+    camera.in_image(&zoomed, seeing.border_px * zoom * (1.0 + 3.0 * margin))
 }
 
 /// Does the segment from `a` to `b` pass through `known` (or start in it)? A ray cast on
@@ -146,6 +158,7 @@ pub fn within(known: &KnownBox, p: &Vector3<f64>, grow_m: f64) -> bool {
 /// picked) and those still `standing`.
 pub fn unshown(
     camera: &Camera,
+    seeing: &Seeing,
     all: &[Facing],
     sights: &[Sight],
     picked: &[KnownBox],
@@ -155,7 +168,7 @@ pub fn unshown(
         .filter(|f| {
             !sights.iter().any(|s| {
                 let eye = s.robot_from_camera.translation.vector;
-                shows(camera, &s.robot_from_camera, s.zoom, f)
+                shows(camera, seeing, &s.robot_from_camera, s.zoom, f)
                     && !(picked.iter().skip(s.picks_before))
                         .chain(standing)
                         .any(|b| crosses(&f.point, &eye, b))
@@ -165,17 +178,20 @@ pub fn unshown(
         .collect()
 }
 
-/// Distance of the views that would show unshown marks from the point they look at (m).
-const VIEW_DISTANCE_M: f64 = 0.34;
-/// How steeply those views look down (degrees).
-const VIEW_ELEVATIONS_DEG: [f64; 3] = [35.0, 45.0, 55.0];
-/// Spacing of the points they look at (m).
+/// Spacing of the points the candidate views look at (m): a grid coarser than the marks'
+/// ([`GRID_M`]), each view showing many of them; finer only multiplies the candidates.
 const VIEW_GRID_M: f64 = 0.10;
 
-/// Camera poses to choose views from: looking at points on a coarse grid over `table`, at
-/// mark height, from every azimuth and a few elevations, as looked at or turned
-/// [`fingers_up`] — the first of the two that `free` accepts (the hand where it may go).
-pub fn candidate_views(table: &Table, free: &dyn Fn(&Transform) -> bool) -> Vec<Transform> {
+/// Camera poses to choose views from: looking from `distance_m` at points on a coarse grid
+/// over `table`, at mark height, from every azimuth and each of `elevations_deg` (down), as
+/// looked at or turned [`fingers_up`] — the first of the two that `free` accepts (the hand
+/// where it may go).
+pub fn candidate_views(
+    table: &Table,
+    distance_m: f64,
+    elevations_deg: &[f64],
+    free: &dyn Fn(&Transform) -> bool,
+) -> Vec<Transform> {
     let [depth, width] = table.size_m;
     let steps = |len: f64| ((len - 2.0 * INSET_M) / VIEW_GRID_M).round().max(0.0) as usize;
     let (ni, nj) = (steps(depth), steps(width));
@@ -190,9 +206,9 @@ pub fn candidate_views(table: &Table, free: &dyn Fn(&Transform) -> bool) -> Vec<
             let c = (table.robot_from_table * local).coords;
             for k in 0..AZIMUTHS {
                 let a = std::f64::consts::TAU * k as f64 / AZIMUTHS as f64;
-                for e in VIEW_ELEVATIONS_DEG.map(f64::to_radians) {
+                for e in elevations_deg.iter().map(|e| e.to_radians()) {
                     let dir = Vector3::new(a.cos() * e.cos(), a.sin() * e.cos(), e.sin());
-                    let plain = look_at(&(c + dir * VIEW_DISTANCE_M), &c);
+                    let plain = look_at(&(c + dir * distance_m), &c);
                     if let Some(v) = [plain, fingers_up(&plain)].into_iter().find(|v| free(v)) {
                         out.push(v);
                         break;
@@ -207,10 +223,11 @@ pub fn candidate_views(table: &Table, free: &dyn Fn(&Transform) -> bool) -> Vec<
 /// A chosen view shows the marks it is chosen for by this margin ([`shows_within`]).
 const CHOICE_MARGIN: f64 = 0.25;
 
-/// Up to `max` of `candidates`, chosen greedily, each showing (by [`CHOICE_MARGIN`]) the
+/// Up to `max` of `candidates`, chosen greedily, each showing (by `CHOICE_MARGIN`) the
 /// most of `unshown` not shown by those chosen before it and at least `min_gain` of them.
 pub fn covering_views(
     camera: &Camera,
+    seeing: &Seeing,
     unshown: &[Facing],
     candidates: &[Transform],
     max: usize,
@@ -220,7 +237,7 @@ pub fn covering_views(
         .iter()
         .map(|v| {
             (0..unshown.len())
-                .filter(|&k| shows_within(camera, v, 1.0, &unshown[k], CHOICE_MARGIN))
+                .filter(|&k| shows_within(camera, seeing, v, 1.0, &unshown[k], CHOICE_MARGIN))
                 .collect()
         })
         .collect();
@@ -257,6 +274,13 @@ mod tests {
         t
     }
 
+    /// The paper cell's (cells/paper.toml).
+    const SEEING: Seeing = Seeing {
+        cone_deg: 65.0,
+        range_m: (0.15, 0.45),
+        border_px: 40.0,
+    };
+
     fn camera() -> Camera {
         Camera::pinhole(640, 480, 600.0)
     }
@@ -281,20 +305,23 @@ mod tests {
     fn a_mark_shows_only_head_on_enough_in_range_and_in_the_image() {
         let (cam, f) = (camera(), facing_x());
         let head_on = look_at(&Vector3::new(0.8, 0.0, 0.06), &f.point);
-        assert!(shows(&cam, &head_on, 1.0, &f));
+        assert!(shows(&cam, &SEEING, &head_on, 1.0, &f));
         // From behind, from 70° off, too far, or looking away: not.
         let behind = look_at(&Vector3::new(0.2, 0.0, 0.06), &f.point);
-        assert!(!shows(&cam, &behind, 1.0, &f));
+        assert!(!shows(&cam, &SEEING, &behind, 1.0, &f));
         let oblique = look_at(
             &(f.point
                 + Vector3::new(70f64.to_radians().cos(), 70f64.to_radians().sin(), 0.0) * 0.3),
             &f.point,
         );
-        assert!(!shows(&cam, &oblique, 1.0, &f));
+        assert!(!shows(&cam, &SEEING, &oblique, 1.0, &f));
         let far = look_at(&Vector3::new(1.1, 0.0, 0.06), &f.point);
-        assert!(!shows(&cam, &far, 1.0, &f));
-        assert!(shows(&cam, &far, 2.0, &f), "zoomed, the far view reads it");
-        assert!(!shows(&cam, &turned(&head_on, 40.0), 1.0, &f));
+        assert!(!shows(&cam, &SEEING, &far, 1.0, &f));
+        assert!(
+            shows(&cam, &SEEING, &far, 2.0, &f),
+            "zoomed, the far view reads it"
+        );
+        assert!(!shows(&cam, &SEEING, &turned(&head_on, 40.0), 1.0, &f));
     }
 
     #[test]
@@ -317,16 +344,22 @@ mod tests {
             ..between
         };
         let all = [f];
-        assert!(unshown(&cam, &all, &[sight], &[], &[]).is_empty());
-        assert_eq!(unshown(&cam, &all, &[sight], &[between], &[]), vec![f]);
-        assert!(unshown(&cam, &all, &[sight], &[aside], &[]).is_empty());
+        assert!(unshown(&cam, &SEEING, &all, &[sight], &[], &[]).is_empty());
+        assert_eq!(
+            unshown(&cam, &SEEING, &all, &[sight], &[between], &[]),
+            vec![f]
+        );
+        assert!(unshown(&cam, &SEEING, &all, &[sight], &[aside], &[]).is_empty());
         // Picked before the image was taken: it no longer stood there.
         let later = Sight {
             picks_before: 1,
             ..sight
         };
-        assert!(unshown(&cam, &all, &[later], &[between], &[]).is_empty());
-        assert_eq!(unshown(&cam, &all, &[later], &[], &[between]), vec![f]);
+        assert!(unshown(&cam, &SEEING, &all, &[later], &[between], &[]).is_empty());
+        assert_eq!(
+            unshown(&cam, &SEEING, &all, &[later], &[], &[between]),
+            vec![f]
+        );
         assert!(within(&between, &Vector3::new(0.65, 0.0, 0.1), 0.0));
         assert!(!within(&between, &Vector3::new(0.69, 0.0, 0.1), 0.0));
         assert!(within(&between, &Vector3::new(0.69, 0.0, 0.1), 0.02));
@@ -336,22 +369,22 @@ mod tests {
     fn the_views_chosen_show_what_no_image_showed() {
         let (cam, t) = (camera(), table());
         let all = facings(&t);
-        let candidates = candidate_views(&t, &|v| v.translation.z > 0.2);
+        let candidates = candidate_views(&t, 0.34, &[35.0, 45.0, 55.0], &|v| v.translation.z > 0.2);
         assert!(!candidates.is_empty());
         let unshown_marks: Vec<Facing> = (all.iter())
             .filter(|f| f.normal.x > 0.9 && (f.point.y).abs() < 0.06)
             .copied()
             .collect();
-        let chosen = covering_views(&cam, &unshown_marks, &candidates, 4, 1);
+        let chosen = covering_views(&cam, &SEEING, &unshown_marks, &candidates, 4, 1);
         assert!(!chosen.is_empty() && chosen.len() <= 4);
         let first = chosen[0];
         let n = (unshown_marks.iter())
-            .filter(|f| shows(&cam, &first, 1.0, f))
+            .filter(|f| shows(&cam, &SEEING, &first, 1.0, f))
             .count();
         assert!(n >= 2, "the first view shows several of them, not {n}");
         // Nothing left to show: no view.
-        assert!(covering_views(&cam, &[], &candidates, 4, 1).is_empty());
+        assert!(covering_views(&cam, &SEEING, &[], &candidates, 4, 1).is_empty());
         // No view shows as many as asked: none.
-        assert!(covering_views(&cam, &unshown_marks, &candidates, 4, 10_000).is_empty());
+        assert!(covering_views(&cam, &SEEING, &unshown_marks, &candidates, 4, 10_000).is_empty());
     }
 }

@@ -10,31 +10,67 @@ use perception::geometry::look_at;
 use crate::planning::Table;
 use crate::planning::frames::Transform;
 
-/// Nothing on the table stands higher than this (the tallest object the cell handles, the
-/// 205 mm bottle, and a margin): measuring views keep the whole hand above it where they
-/// can, since what is not yet known may stand under it (m).
-pub(super) const UNKNOWN_TOP_M: f64 = 0.215;
+/// The space known free before anything is known of what stands on the table: beside the
+/// table over its top (objects stand only on the table), and over the table above the
+/// highest anything on it may stand.
+#[derive(Debug, Clone, Copy)]
+pub struct FreeSpace {
+    pub table: Table,
+    /// Nothing on the table stands higher than this (robot z, m): measuring views keep the
+    /// whole hand above it where they can, since what is not yet known may stand under it.
+    pub unknown_top_m: f64,
+}
 
-/// Views of a place felt but not known: the camera 420 mm away, `elevation_deg` down, from
-/// four directions (to find a mark of what stands there).
-pub(super) fn views_of(point: &Vector3<f64>, elevation_deg: f64) -> Vec<Transform> {
+impl FreeSpace {
+    /// Are `points` (the hand's corners) in space known free: over the table's top by
+    /// `TABLE_MARGIN_M` at least, and over [`Self::unknown_top_m`] where over the table's
+    /// footprint (grown by `TABLE_MARGIN_M`)?
+    pub fn contains(&self, points: impl IntoIterator<Item = Point3<f64>>) -> bool {
+        let table = &self.table;
+        points.into_iter().all(|p| {
+            let l = table.robot_from_table.inverse_transform_point(&p);
+            let over = l.x > -TABLE_MARGIN_M
+                && l.x < table.size_m[0] + TABLE_MARGIN_M
+                && l.y > -TABLE_MARGIN_M
+                && l.y < table.size_m[1] + TABLE_MARGIN_M;
+            l.z >= TABLE_MARGIN_M && (!over || p.z >= self.unknown_top_m)
+        })
+    }
+
+    /// Is `p` where an object standing on the table may be: over its top, up to
+    /// [`Self::unknown_top_m`] above it?
+    pub fn may_hold(&self, p: &Vector3<f64>) -> bool {
+        self.table
+            .over_footprint(p)
+            .is_some_and(|l| (0.0..=self.unknown_top_m).contains(&l.z))
+    }
+}
+
+/// Views of a place felt but not known: the camera `distance_m` away, `elevation_deg` down,
+/// from four directions (to find a mark of what stands there).
+pub(super) fn views_of(
+    point: &Vector3<f64>,
+    elevation_deg: f64,
+    distance_m: f64,
+) -> Vec<Transform> {
     let c = Vector3::new(point.x, point.y, point.z.min(0.1));
     [45.0f64, 135.0, 225.0, 315.0]
         .iter()
-        .map(|&az| view_towards(&c, az, elevation_deg))
+        .map(|&az| view_towards(&c, az, elevation_deg, distance_m))
         .collect()
 }
 
-/// The camera 420 mm from `centre`, looking at it from azimuth `azimuth_deg`, `elevation_deg`
-/// down.
+/// The camera `distance_m` from `centre`, looking at it from azimuth `azimuth_deg`,
+/// `elevation_deg` down.
 pub(super) fn view_towards(
     centre: &Vector3<f64>,
     azimuth_deg: f64,
     elevation_deg: f64,
+    distance_m: f64,
 ) -> Transform {
     let (s, e) = (azimuth_deg.to_radians(), elevation_deg.to_radians());
     let dir = Vector3::new(s.cos() * e.cos(), s.sin() * e.cos(), e.sin());
-    look_at(&(centre + dir * 0.42), centre)
+    look_at(&(centre + dir * distance_m), centre)
 }
 
 /// The point the search views look at: the table's centre, 60 mm up.
@@ -43,43 +79,37 @@ pub(super) fn table_centre(table: &Table) -> Vector3<f64> {
         .coords
 }
 
-/// The search viewpoints: the camera 420 mm from the table's centre, `elevation_deg` down,
-/// from six directions around it, and one from above. Not turned [`fingers_up`]: the
-/// image's wide side stays across the table (the hand is over the table's edge there).
-pub fn search_views(table: &Table, elevation_deg: f64) -> Vec<Transform> {
+/// The search viewpoints: the camera `distance_m` from the table's centre, `elevation_deg`
+/// down, from six directions around it, and one from above (`TOP_VIEW_EYE_M`). Not
+/// turned [`fingers_up`]: the image's wide side stays across the table (the hand is over
+/// the table's edge there).
+pub fn search_views(table: &Table, elevation_deg: f64, distance_m: f64) -> Vec<Transform> {
     let c = table_centre(table);
     let mut views: Vec<Transform> = [180.0f64, 135.0, 225.0, 90.0, 270.0, 0.0]
         .iter()
-        .map(|&az| view_towards(&c, az, elevation_deg))
+        .map(|&az| view_towards(&c, az, elevation_deg, distance_m))
         .collect();
-    views.push(look_at(&(c + Vector3::new(-0.05, 0.0, 0.45)), &c));
+    views.push(look_at(&(c + Vector3::from(TOP_VIEW_EYE_M)), &c));
     views
 }
 
-/// Margin around the table's footprint inside which the hand counts as over it (m).
+/// The eye of the search view from above, from the table's centre (m): nearly straight over
+/// it, a little towards the robot (straight down, [`look_at`] has no horizontal to keep).
+const TOP_VIEW_EYE_M: [f64; 3] = [-0.05, 0.0, 0.45];
+
+/// Margin around the table's footprint inside which the hand counts as over it (m): the
+/// hand's boxes are checked at their corners, and an edge of a box between two corners
+/// outside the footprint may pass over its edge.
 const TABLE_MARGIN_M: f64 = 0.03;
 
-/// Are `points` (the hand's corners) in space known free before anything is known: over
-/// the table's top by [`TABLE_MARGIN_M`] at least, and over [`UNKNOWN_TOP_M`] where over
-/// the table's footprint (grown by [`TABLE_MARGIN_M`]; objects stand only on the table)?
-pub fn in_free_space(table: &Table, points: impl IntoIterator<Item = Point3<f64>>) -> bool {
-    points.into_iter().all(|p| {
-        let l = table.robot_from_table.inverse_transform_point(&p);
-        let over = l.x > -TABLE_MARGIN_M
-            && l.x < table.size_m[0] + TABLE_MARGIN_M
-            && l.y > -TABLE_MARGIN_M
-            && l.y < table.size_m[1] + TABLE_MARGIN_M;
-        l.z >= TABLE_MARGIN_M && (!over || p.z >= UNKNOWN_TOP_M)
-    })
-}
-
 /// `view` (looking at `centre`) turned up about `centre` in steps of 2° (at most 20°) until
-/// the hand's lowest point (`lowest` of the camera pose) is over [`UNKNOWN_TOP_M`]: the
+/// the hand's lowest point (`lowest` of the camera pose) is over `unknown_top_m`: the
 /// search views come before anything is known.
 pub(super) fn raise_view(
     view: &Transform,
     centre: &Vector3<f64>,
     lowest: &dyn Fn(&Transform) -> f64,
+    unknown_top_m: f64,
 ) -> Transform {
     let offset = view.translation.vector - centre;
     let Some(axis) = offset.cross(&Vector3::z()).try_normalize(1e-9) else {
@@ -95,7 +125,7 @@ pub(super) fn raise_view(
             break;
         }
         let v = look_at(&eye, centre);
-        if lowest(&v) >= UNKNOWN_TOP_M {
+        if lowest(&v) >= unknown_top_m {
             return v;
         }
     }
@@ -103,7 +133,7 @@ pub(super) fn raise_view(
 }
 
 /// The camera at `seen_from`'s eye (raised by up to 100 mm in 20 mm steps while the hand's
-/// lowest point, `lowest` of the camera pose, is under [`UNKNOWN_TOP_M`]) looking at
+/// lowest point, `lowest` of the camera pose, is under `unknown_top_m`) looking at
 /// `point`, the image's x axis kept as horizontal as [`look_at`] keeps it (as the search
 /// views). `None` when the hand is still too low, or the camera is already looking at it
 /// (within 2°).
@@ -111,6 +141,7 @@ pub(super) fn turned_view(
     seen_from: &Transform,
     point: &Vector3<f64>,
     lowest: &dyn Fn(&Transform) -> f64,
+    unknown_top_m: f64,
 ) -> Option<Transform> {
     let eye = seen_from.translation.vector;
     let axis = seen_from.rotation * Vector3::z();
@@ -121,7 +152,7 @@ pub(super) fn turned_view(
     (0..=5).find_map(|k| {
         let e = eye + Vector3::new(0.0, 0.0, 0.02 * f64::from(k));
         let v = look_at(&e, point);
-        (lowest(&v) >= UNKNOWN_TOP_M).then_some(v)
+        (lowest(&v) >= unknown_top_m).then_some(v)
     })
 }
 
@@ -135,7 +166,7 @@ pub fn fingers_up(robot_from_camera: &Transform) -> Transform {
 }
 
 /// Views of a mark seen but not read, from other sides than the one it was seen from
-/// (`seen_from_eye`): the camera `distance_m` from `point`, [`AROUND_ELEVATION_DEG`] down,
+/// (`seen_from_eye`): the camera `distance_m` from `point`, `elevation_deg` down,
 /// turned 45°, 90° and 135° either way about it (nearest turns first), each steeper in 5°
 /// steps (at most 25°) until `free` of the camera pose holds, left out when it never does.
 /// A mark on a curved surface, seen obliquely, is read only nearly head-on, and its
@@ -144,6 +175,7 @@ pub fn views_around(
     point: &Vector3<f64>,
     seen_from_eye: &Vector3<f64>,
     distance_m: f64,
+    elevation_deg: f64,
     free: &dyn Fn(&Transform) -> bool,
 ) -> Vec<Transform> {
     let back = seen_from_eye - point;
@@ -153,14 +185,7 @@ pub fn views_around(
         .filter_map(|turn| {
             let a = a0 + turn.to_radians();
             let out = Vector3::new(a.cos(), a.sin(), 0.0);
-            first_free_view(
-                point,
-                &out,
-                AROUND_ELEVATION_DEG,
-                distance_m,
-                &[fingers_up],
-                free,
-            )
+            first_free_view(point, &out, elevation_deg, distance_m, &[fingers_up], free)
         })
         .collect()
 }
@@ -191,21 +216,9 @@ pub fn rolled_over(robot_from_camera: &Transform) -> Transform {
     robot_from_camera * UnitQuaternion::from_axis_angle(&Vector3::z_axis(), std::f64::consts::PI)
 }
 
-/// Elevation of the views around an unread mark (degrees down).
-const AROUND_ELEVATION_DEG: f64 = 30.0;
-
 /// How far into the table from its edge the edge views look (m): the strip the search
 /// views, raised over the table, see only steeply from above.
 const EDGE_STRIP_M: f64 = 0.12;
-
-/// Camera distance of the edge views from the point looked at (m): far enough out that the
-/// whole hand stays beside the table at [`EDGE_VIEW_ELEVATION_DEG`].
-const EDGE_VIEW_DISTANCE_M: f64 = 0.35;
-
-/// How steeply the edge views look down (degrees), or up to 25° steeper where the hand
-/// would not be in known free space: a mark on a bottle's side (a curved surface) reads
-/// within about 40° of head-on, elevation and azimuth together.
-const EDGE_VIEW_ELEVATION_DEG: f64 = 15.0;
 
 /// Height over the table's top of the point an edge view looks at (m): mid-height of the
 /// marks on the sides of the objects.
@@ -262,8 +275,8 @@ impl EdgeView {
 }
 
 /// Views of the strips along the table's near and side edges from outside them: the
-/// camera [`EDGE_VIEW_DISTANCE_M`] from points [`EDGE_STRIP_M`] in from the edge (three
-/// along the near edge, two along each side), at [`EDGE_VIEW_ELEVATION_DEG`] down or, where
+/// camera `distance_m` from points `EDGE_STRIP_M` in from the edge (three along the near
+/// edge, two along each side), at `elevation_deg` down or, where
 /// the hand would not be in known free space (`free` of the camera pose), up to 25° steeper
 /// in 5° steps, rolled over where the hand is free only so; a point with no free view is
 /// left out. Each point is looked at square to
@@ -272,7 +285,12 @@ impl EdgeView {
 /// a corner reads from neither edge. The search views, all aimed at the table's centre
 /// from over it, see those strips nearly from above, and a mark there facing out of the
 /// table too obliquely to read. The far edge is out of the arm's reach.
-pub fn edge_views(table: &Table, free: &dyn Fn(&Transform) -> bool) -> Vec<EdgeView> {
+pub fn edge_views(
+    table: &Table,
+    distance_m: f64,
+    elevation_deg: f64,
+    free: &dyn Fn(&Transform) -> bool,
+) -> Vec<EdgeView> {
     let [depth, width] = table.size_m;
     let s = EDGE_STRIP_M;
     // Edge, table-local point, outward direction, and the turn (degrees, anticlockwise
@@ -300,8 +318,8 @@ pub fn edge_views(table: &Table, free: &dyn Fn(&Transform) -> bool) -> Vec<EdgeV
             first_free_view(
                 &c,
                 &out,
-                EDGE_VIEW_ELEVATION_DEG,
-                EDGE_VIEW_DISTANCE_M,
+                elevation_deg,
+                distance_m,
                 &[|v| *v, rolled_over],
                 free,
             )
@@ -317,6 +335,24 @@ pub fn edge_views(table: &Table, free: &dyn Fn(&Transform) -> bool) -> Vec<EdgeV
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    // The paper cell's tuning (cells/paper.toml).
+    const UNKNOWN_TOP_M: f64 = 0.215;
+    const EDGE_VIEW_DISTANCE_M: f64 = 0.35;
+    const EDGE_VIEW_ELEVATION_DEG: f64 = 15.0;
+    const AROUND_ELEVATION_DEG: f64 = 30.0;
+
+    fn edge_views(table: &Table, free: &dyn Fn(&Transform) -> bool) -> Vec<EdgeView> {
+        super::edge_views(table, EDGE_VIEW_DISTANCE_M, EDGE_VIEW_ELEVATION_DEG, free)
+    }
+
+    fn in_free_space(table: &Table, points: impl IntoIterator<Item = Point3<f64>>) -> bool {
+        FreeSpace {
+            table: *table,
+            unknown_top_m: UNKNOWN_TOP_M,
+        }
+        .contains(points)
+    }
 
     /// A 600 x 400 mm table, its near edge 300 mm in front of the robot, centred on y = 0.
     fn test_table() -> Table {
@@ -335,7 +371,7 @@ mod tests {
         // "Lowest point": the camera's own height less 150 mm.
         let lowest = |v: &Transform| v.translation.z - 0.15;
         assert!(lowest(&view) < UNKNOWN_TOP_M);
-        let raised = raise_view(&view, &centre, &lowest);
+        let raised = raise_view(&view, &centre, &lowest, UNKNOWN_TOP_M);
         assert!(lowest(&raised) >= UNKNOWN_TOP_M, "{raised:?}");
         // Same distance from the centre, still looking at it.
         let d0 = (view.translation.vector - centre).norm();
@@ -346,7 +382,7 @@ mod tests {
         assert!(axis.dot(&to_centre) > 0.9999);
         // High enough already: unchanged.
         let high = |v: &Transform| v.translation.z;
-        assert_eq!(raise_view(&view, &centre, &high), view);
+        assert_eq!(raise_view(&view, &centre, &high, UNKNOWN_TOP_M), view);
     }
 
     #[test]
@@ -358,7 +394,7 @@ mod tests {
         let mark = Vector3::new(0.55, 0.15, 0.05);
         // "Lowest point": the camera's own height less 100 mm (the eye must be ≥ 315 mm).
         let lowest = |v: &Transform| v.translation.z - 0.10;
-        let turned = turned_view(&view, &mark, &lowest).expect("a view");
+        let turned = turned_view(&view, &mark, &lowest, UNKNOWN_TOP_M).expect("a view");
         let e = turned.translation.vector;
         assert!((e.xy() - eye.xy()).norm() < 1e-12);
         assert!((e.z - 0.32).abs() < 1e-9, "{e:?}");
@@ -368,15 +404,23 @@ mod tests {
         // Its image x axis stays horizontal, as the search views'.
         assert!((turned.rotation * Vector3::x()).z.abs() < 1e-9);
         // Already looking at it: nothing to turn.
-        assert!(turned_view(&view, &centre, &lowest).is_none());
+        assert!(turned_view(&view, &centre, &lowest, UNKNOWN_TOP_M).is_none());
         // The hand cannot get high enough: none.
-        assert!(turned_view(&view, &mark, &|v: &Transform| v.translation.z - 0.3).is_none());
+        assert!(
+            turned_view(
+                &view,
+                &mark,
+                &|v: &Transform| v.translation.z - 0.3,
+                UNKNOWN_TOP_M
+            )
+            .is_none()
+        );
     }
 
     #[test]
     fn views_of_a_place_look_at_it_from_four_sides() {
         let p = Vector3::new(0.6, 0.1, 0.15);
-        let views = views_of(&p, 35.0);
+        let views = views_of(&p, 35.0, 0.42);
         assert_eq!(views.len(), 4);
         let c = Vector3::new(0.6, 0.1, 0.1);
         let mut sum = Vector3::zeros();
@@ -481,7 +525,7 @@ mod tests {
     fn views_around_an_unread_mark_look_at_it_from_the_other_sides_nearest_first() {
         let point = Vector3::new(0.5, 0.0, 0.08);
         let eye = Vector3::new(0.2, 0.0, 0.3);
-        let views = views_around(&point, &eye, 0.3, &|_| true);
+        let views = views_around(&point, &eye, 0.3, AROUND_ELEVATION_DEG, &|_| true);
         assert_eq!(views.len(), 6);
         let azimuth = |v: &Transform| {
             let b = v.translation.vector - point;
@@ -500,10 +544,12 @@ mod tests {
             assert!((axis.z.asin().to_degrees() + AROUND_ELEVATION_DEG).abs() < 1e-6);
         }
         // Steeper where the hand is not free; left out where it never is.
-        let high = views_around(&point, &eye, 0.3, &|v| v.translation.z > 0.28);
+        let high = views_around(&point, &eye, 0.3, AROUND_ELEVATION_DEG, &|v| {
+            v.translation.z > 0.28
+        });
         assert_eq!(high.len(), 6);
         assert!(high.iter().all(|v| v.translation.z > 0.28));
-        assert!(views_around(&point, &eye, 0.3, &|_| false).is_empty());
+        assert!(views_around(&point, &eye, 0.3, AROUND_ELEVATION_DEG, &|_| false).is_empty());
     }
 
     #[test]
@@ -557,7 +603,7 @@ mod tests {
     #[test]
     fn search_views_look_at_the_table() {
         let table = test_table();
-        for v in search_views(&table, 35.0) {
+        for v in search_views(&table, 35.0, 0.42) {
             let axis = v.rotation * Vector3::z();
             assert!(axis.z < -0.5, "looks down");
             assert!(v.translation.z > 0.3);

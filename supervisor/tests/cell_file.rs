@@ -3,7 +3,7 @@
 
 use std::path::{Path, PathBuf};
 
-use supervisor::cell_file::{CameraSource, Cell, CellFileError};
+use supervisor::cell_file::{CameraSource, Cell, CellFileError, Tuning};
 
 fn cells_dir() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("../cells")
@@ -150,4 +150,94 @@ fn the_controllers_part_can_be_set_for_a_trial() {
         .expect("instance");
     assert_eq!(cell.instance(), "demo-7");
     assert!(cell.controller_toml().contains("demo-7"));
+}
+
+#[test]
+fn the_paper_cell_tunes_the_supervisor_with_the_defaults() {
+    let cell = Cell::load(&cells_dir().join("paper.toml")).expect("paper.toml");
+    assert_eq!(cell.tuning, Tuning::default());
+}
+
+#[test]
+fn a_cell_that_tunes_nothing_takes_the_defaults() {
+    let text = paper_text();
+    let start = text.find("[supervisor]").expect("[supervisor]");
+    let end = start + text[start..].find("\n\n").expect("the section's end");
+    let without = format!("{}{}", &text[..start], &text[end..]);
+    let cell = Cell::parse(&without, &cells_dir().join("edited.toml")).expect("no [supervisor]");
+    assert_eq!(cell.tuning, Tuning::default());
+}
+
+#[test]
+fn a_tunable_is_read_in_si_units() {
+    let cell = edited("unknown_top_mm = 215", "unknown_top_mm = 250").expect("250 mm");
+    assert!((cell.tuning.unknown_top_m - 0.25).abs() < 1e-12);
+    let cell = edited("capture_timeout_s = 3", "capture_timeout_s = 4.5").expect("4.5 s");
+    assert!((cell.tuning.capture_timeout_s - 4.5).abs() < 1e-12);
+}
+
+#[test]
+fn out_of_range_tuning_is_refused_naming_the_field() {
+    // Over the safe height: a transit would not clear what may stand on the table.
+    let e = refusal("unknown_top_mm = 215", "unknown_top_mm = 400");
+    assert!(e.contains("supervisor.unknown_top_mm"), "{e}");
+    assert!(e.contains("mm"), "{e}");
+    // Faster than the controller lets an approach go.
+    let e = refusal(
+        "watched_descent_speed_mm_s = 40",
+        "watched_descent_speed_mm_s = 80",
+    );
+    assert!(e.contains("supervisor.watched_descent_speed_mm_s"), "{e}");
+    // Slower than the 2F-140's slowest.
+    let e = refusal("jaw_speed_mm_s = 100", "jaw_speed_mm_s = 10");
+    assert!(e.contains("supervisor.jaw_speed_mm_s"), "{e}");
+    // One of a list, by its index.
+    let e = refusal(
+        "unshown_view_elevations_deg = [35, 45, 55]",
+        "unshown_view_elevations_deg = [35, 45, 95]",
+    );
+    assert!(
+        e.contains("supervisor.unshown_view_elevations_deg[2]"),
+        "{e}"
+    );
+    assert!(e.contains("deg"), "{e}");
+    // Counts.
+    let e = refusal("around_views = 3", "around_views = 7");
+    assert!(e.contains("supervisor.around_views"), "{e}");
+    let e = refusal(
+        "max_perception_restarts = 3",
+        "max_perception_restarts = 50",
+    );
+    assert!(e.contains("supervisor.max_perception_restarts"), "{e}");
+    // A range whose far end is not beyond its near one.
+    let e = refusal("seen_range_mm = [150, 450]", "seen_range_mm = [450, 150]");
+    assert!(e.contains("supervisor.seen_range_mm"), "{e}");
+    // Timeouts must be positive.
+    let e = refusal("gripper_timeout_s = 10", "gripper_timeout_s = 0");
+    assert!(e.contains("supervisor.gripper_timeout_s"), "{e}");
+}
+
+#[test]
+fn a_typo_in_the_tuning_is_refused() {
+    let e = refusal("clearance_mm = 5", "clearence_mm = 5");
+    assert!(e.contains("clearence_mm"), "{e}");
+}
+
+#[test]
+fn a_container_turned_off_the_robots_axes_is_refused() {
+    let e = refusal(
+        "robot_from_container = { translation_mm = [420, 380, 0], rpy_deg = [0, 0, 0] }",
+        "robot_from_container = { translation_mm = [420, 380, 0], rpy_deg = [0, 0, 30] }",
+    );
+    assert!(
+        e.contains("containers[0].robot_from_container.rpy_deg"),
+        "{e}"
+    );
+    assert!(
+        edited(
+            "robot_from_container = { translation_mm = [420, 380, 0], rpy_deg = [0, 0, 0] }",
+            "robot_from_container = { translation_mm = [420, 380, 0], rpy_deg = [0, 0, 90] }",
+        )
+        .is_ok()
+    );
 }

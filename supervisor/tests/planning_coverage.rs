@@ -1,47 +1,63 @@
 //! Approach with the fingertips leading (§4.4) and proximity-sensor coverage: blind spots
 //! the coverage check catches, the preference for covered candidates, the slowed approach,
-//! and the motion request the supervisor sends.
+//! and the motion request the supervisor sends. Scenes built in code (the shipped
+//! `scenes/blind-spot.toml` is planned by `cell plan`'s tests).
 
+use nalgebra::Vector3;
 use shm_schema::{MotionKind, Stamp};
-use supervisor::planning::{CoverageClass, HandPart, ObstacleRef, Plan, Scene, parse_scene, plan};
+use supervisor::planning::frames::transform_from_translation_rpy;
+use supervisor::planning::{
+    BoxShape, CoverageClass, GraspCandidate, HandModel, HandPart, KnownObject, ObstacleRef, Plan,
+    PlannerConfig, Scene, Table, Workspace, plan,
+};
 
-fn scene(rest: &str) -> Scene {
-    parse_scene(&format!(
-        r#"
-name = "coverage"
-[table]
-robot_from_table = {{ translation_mm = [300, -300, 0] }}
-size_mm = [600, 600]
-thickness_mm = 30
-{rest}
-"#
-    ))
-    .expect("test scene parses")
+/// A 600 x 600 mm table whose near edge is 300 mm in front of the robot, with `objects`.
+fn scene(objects: Vec<KnownObject>) -> Scene {
+    Scene {
+        name: "coverage".into(),
+        table: Table {
+            robot_from_table: transform_from_translation_rpy([0.3, -0.3, 0.0], [0.0; 3]),
+            size_m: [0.6, 0.6],
+            thickness_m: 0.03,
+            sigma_m: 0.0,
+        },
+        objects,
+        unseen: Vec::new(),
+        hand: HandModel::paper_like(),
+        workspace: Workspace::default(),
+        config: PlannerConfig::default(),
+    }
 }
 
-/// A short box (40 x 40 x 60 mm) and top grasps with their fingertips `heights_mm` above
-/// the table.
-fn short_box(heights_mm: &[f64]) -> String {
-    let mut s = r#"
-[[objects]]
-name = "short"
-storage = "bin"
-box_size_mm = [40, 40, 60]
-box_center_mm = [0, 0, 30]
-robot_from_object = { translation_mm = [500, 0, 0] }
-"#
-    .to_string();
-    for h in heights_mm {
-        s += &format!(
-            r#"
-[[objects.candidates]]
-name = "tips-at-{h}"
-object_from_hand = {{ translation_mm = [0, 0, {h}], rpy_deg = [180, 0, 0] }}
-jaw_opening_mm = 70
-"#
-        );
+/// A grasp from above, jaw across robot y, fingertips `height_mm` above the table.
+fn top(name: &str, height_mm: f64, opening_mm: f64) -> GraspCandidate {
+    GraspCandidate {
+        name: name.into(),
+        object_from_hand: transform_from_translation_rpy(
+            [0.0, 0.0, height_mm / 1e3],
+            [std::f64::consts::PI, 0.0, 0.0],
+        ),
+        jaw_opening_m: opening_mm / 1e3,
     }
-    s
+}
+
+/// A short box (40 x 40 x 60 mm) at (500, 0) mm and top grasps with their fingertips
+/// `heights_mm` above the table, at a 70 mm opening.
+fn short_box(heights_mm: &[f64]) -> KnownObject {
+    KnownObject {
+        name: "short".into(),
+        storage: "bin".into(),
+        shape: BoxShape {
+            center_m: Vector3::new(0.0, 0.0, 0.03),
+            half_extents_m: Vector3::new(0.02, 0.02, 0.03),
+        },
+        robot_from_object: transform_from_translation_rpy([0.5, 0.0, 0.0], [0.0; 3]),
+        covariance: nalgebra::Matrix6::zeros(),
+        candidates: heights_mm
+            .iter()
+            .map(|h| top(&format!("tips-at-{h}"), *h, 70.0))
+            .collect(),
+    }
 }
 
 fn object<'a>(plan: &'a Plan, name: &str) -> &'a supervisor::planning::ObjectPlan {
@@ -52,7 +68,7 @@ fn object<'a>(plan: &'a Plan, name: &str) -> &'a supervisor::planning::ObjectPla
 fn grasp_near_the_table_blinds_the_sensors_and_a_covered_candidate_is_preferred() {
     // Listed first: fingertips 8 mm above the table. Every fingertip sensor would see the
     // table within the trip distance, so none can be watched: the approach is blind.
-    let plan = plan(&scene(&short_box(&[8.0, 55.0]))).unwrap();
+    let plan = plan(&scene(vec![short_box(&[8.0, 55.0])])).unwrap();
     let o = object(&plan, "short");
     let chosen = o.chosen.as_ref().unwrap();
     assert_eq!(chosen.candidate_name, "tips-at-55");
@@ -73,7 +89,7 @@ fn grasp_near_the_table_blinds_the_sensors_and_a_covered_candidate_is_preferred(
 
 #[test]
 fn when_no_candidate_is_covered_the_plan_says_so_and_slows_down() {
-    let s = scene(&short_box(&[8.0]));
+    let s = scene(vec![short_box(&[8.0])]);
     let plan = plan(&s).unwrap();
     let chosen = object(&plan, "short").chosen.as_ref().unwrap();
     assert_eq!(chosen.coverage_class, CoverageClass::NotCovered);
@@ -87,25 +103,13 @@ fn when_no_candidate_is_covered_the_plan_says_so_and_slows_down() {
 
 #[test]
 fn missing_right_finger_sensors_leave_a_blind_spot_the_check_catches() {
-    // Only the left finger carries sensors: the right fingertip's columns are blind.
-    let hand = r#"
-[hand]
-[[hand.sensors]]
-name = "left tip front"
-mount = "left_finger"
-offset_mm = [8, 0, 0]
-direction = [0, 0.17, 0.98]
-half_angle_deg = 30
-range_mm = 100
-[[hand.sensors]]
-name = "left tip back"
-mount = "left_finger"
-offset_mm = [-8, 0, 0]
-direction = [0, 0.17, 0.98]
-half_angle_deg = 30
-range_mm = 100
-"#;
-    let s = scene(&format!("{hand}{}", short_box(&[55.0])));
+    // Only the left finger carries sensors, its two tip sensors (8 mm before and behind
+    // the tip's middle, tilted 10° outwards): the right fingertip's columns are blind.
+    let mut s = scene(vec![short_box(&[55.0])]);
+    s.hand
+        .sensors
+        .retain(|x| x.name == "left tip front" || x.name == "left tip back");
+    assert_eq!(s.hand.sensors.len(), 2);
     let partial = plan(&s).unwrap();
     let chosen = object(&partial, "short").chosen.as_ref().unwrap();
     assert!(!chosen.coverage.fully_covered);
@@ -119,7 +123,7 @@ range_mm = 100
     assert_eq!(chosen.watched_sensors, 0b11);
 
     // The full paper-like hand covers the same approach.
-    let full = plan(&scene(&short_box(&[55.0]))).unwrap();
+    let full = plan(&scene(vec![short_box(&[55.0])])).unwrap();
     assert!(
         object(&full, "short")
             .chosen
@@ -132,7 +136,7 @@ range_mm = 100
 
 #[test]
 fn fingertips_lead_and_the_standoff_is_behind_the_grasp() {
-    let s = scene(&short_box(&[55.0]));
+    let s = scene(vec![short_box(&[55.0])]);
     let plan = plan(&s).unwrap();
     let a = object(&plan, "short").chosen.as_ref().unwrap();
     let grasp = a.robot_from_hand_grasp.to_transform().unwrap();
@@ -150,7 +154,7 @@ fn fingertips_lead_and_the_standoff_is_behind_the_grasp() {
 
 #[test]
 fn approach_becomes_the_motion_requests_the_controller_executes() {
-    let plan = plan(&scene(&short_box(&[55.0]))).unwrap();
+    let plan = plan(&scene(vec![short_box(&[55.0])])).unwrap();
     let a = object(&plan, "short").chosen.as_ref().unwrap();
     let stamp = Stamp { tov_ns: 5, seq: 9 };
     let approach = a.approach_request(42, stamp);
@@ -178,14 +182,9 @@ fn sensor_that_would_see_the_target_is_not_watched_at_the_full_trip_distance() {
     // A narrow jaw around the box (6 mm per side): the tip sensors see the box's top edge
     // during the approach at 40 mm, so the trip distance is shortened or they are dropped;
     // whatever is watched must not see the target.
-    let mut text = short_box(&[]);
-    text += r#"
-[[objects.candidates]]
-name = "tight"
-object_from_hand = { translation_mm = [0, 0, 30], rpy_deg = [180, 0, 0] }
-jaw_opening_mm = 52
-"#;
-    let plan = plan(&scene(&text)).unwrap();
+    let mut short = short_box(&[]);
+    short.candidates.push(top("tight", 30.0, 52.0));
+    let plan = plan(&scene(vec![short])).unwrap();
     let a = object(&plan, "short").chosen.as_ref().unwrap();
     let sees_target = a.unwatched.iter().any(|u| u.sees == ObstacleRef::Target);
     assert!(
@@ -194,22 +193,4 @@ jaw_opening_mm = 52
         a.trip_distance_m,
         a.unwatched
     );
-}
-
-#[test]
-fn shipped_blind_spot_scene() {
-    let text = std::fs::read_to_string(concat!(
-        env!("CARGO_MANIFEST_DIR"),
-        "/scenes/blind-spot.toml"
-    ))
-    .unwrap();
-    let plan = plan(&parse_scene(&text).unwrap()).unwrap();
-    let coaster = object(&plan, "coaster").chosen.as_ref().unwrap();
-    assert_eq!(coaster.coverage_class, CoverageClass::NotCovered);
-    assert_eq!(coaster.watched_sensors, 0);
-    assert_eq!(coaster.coverage.covered_fraction, 0.0);
-    let mug = object(&plan, "mug");
-    assert_eq!(mug.chosen.as_ref().unwrap().candidate_name, "high");
-    assert_eq!(mug.fallbacks[0].candidate_name, "low");
-    assert_eq!(mug.fallbacks[0].coverage_class, CoverageClass::NotCovered);
 }

@@ -262,3 +262,78 @@ fn ctrl_c_stops_the_run_cleanly_with_its_own_exit_code() {
     assert!(stdout.contains("FAILED: stopped by the user"), "{stdout}");
     let _ = std::fs::remove_dir_all(dir);
 }
+
+/// A child started by the test itself (as systemd would start the cell's processes),
+/// stopped when dropped.
+struct Started(Child);
+
+impl Drop for Started {
+    fn drop(&mut self) {
+        // SAFETY: kill(2) on our own child.
+        unsafe {
+            libc::kill(self.0.id() as libc::pid_t, libc::SIGTERM);
+        }
+        let _ = self.0.wait();
+    }
+}
+
+fn start(binary: &str, args: &[String]) -> Started {
+    Started(
+        Command::new(target_binary(binary).expect("the cell's binaries"))
+            .args(args)
+            .stdout(Stdio::null())
+            .stderr(Stdio::inherit())
+            .spawn()
+            .expect("starts"),
+    )
+}
+
+#[test]
+fn cell_run_attaches_to_processes_it_did_not_start() {
+    let (config, dir) = private_cell("attach", |t| t);
+    let _sim = Sim::start(&config);
+    // A dry run writes the processes' configurations from the cell file; the test then
+    // starts them itself, as a deployment's services would.
+    let planned = cell_run(&config, &dir.join("plan"), &["--dry-run"]);
+    assert!(planned.status.success(), "{}", text(&planned.stderr));
+    let cfg = |name: &str| dir.join("plan").join(name).display().to_string();
+    let cell_text = std::fs::read_to_string(&config).expect("cell file");
+    let instance = cell_text
+        .lines()
+        .find_map(|l| l.strip_prefix("instance = "))
+        .expect("instance")
+        .trim_matches('"')
+        .to_owned();
+    let camera = repo().join("perception/cameras/hand_camera.toml");
+    let _controller = start(
+        "cell-controller",
+        &["--config".into(), cfg("controller.toml")],
+    );
+    let _perception = start(
+        "cell-perception",
+        &[
+            "--instance".into(),
+            instance,
+            "--camera".into(),
+            camera.display().to_string(),
+            "--config".into(),
+            cfg("perception.toml"),
+        ],
+    );
+    let out = cell_run(&config, &dir.join("report"), &["--attach"]);
+    let stdout = text(&out.stdout);
+    assert!(out.status.success(), "{stdout}\n{}", text(&out.stderr));
+    assert!(
+        stdout.contains("attached to its running processes"),
+        "{stdout}"
+    );
+    assert!(
+        stdout.contains("the table is clear: 3 objects conveyed"),
+        "{stdout}"
+    );
+    assert!(
+        !dir.join("report/controller.toml").exists(),
+        "an attached run starts nothing"
+    );
+    let _ = std::fs::remove_dir_all(dir);
+}

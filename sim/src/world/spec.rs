@@ -1,6 +1,7 @@
 //! What the virtual cell contains: table, containers, objects on the table, the hand and its
-//! camera. Built in code ([`SceneSpec::paper`], [`SceneSpec::random`]) or read from a scene
-//! file ([`SceneSpec::from_toml_str`], see [`super::file`]).
+//! camera. Built in code ([`SceneSpec::paper`], [`SceneSpec::random`]), or a scene file's
+//! objects ([`super::file`]) stood in a layout: a cell file's, or the defaults
+//! ([`SceneSpec::empty`]: the paper cell's).
 //!
 //! Robot frame: origin at the arm's base (shoulder), `x` away from the robot, `z` up, the
 //! table top at `z = 0` (the same frame the planner uses). Object frames are those of their
@@ -551,19 +552,91 @@ pub(crate) fn container_bodies(c: &ContainerSpec) -> [Body; 5] {
     ]
 }
 
+/// A scene's name: 1..=[`MAX_SCENE_NAME_LEN`] bytes without control characters.
+pub(crate) fn check_scene_name(name: &str) -> Result<(), WorldError> {
+    if name.is_empty() || name.len() > MAX_SCENE_NAME_LEN || name.chars().any(char::is_control) {
+        return Err(invalid(
+            "name",
+            format!("must be 1..={MAX_SCENE_NAME_LEN} bytes without control characters"),
+        ));
+    }
+    Ok(())
+}
+
+/// The checks of a scene's objects that hold whatever they stand on: their count, names
+/// (unique), descriptions (of kind `object`), poses and hidden marks, and that no two
+/// overlap. Field names as [`SceneSpec::validate`] gives them (`objects[1].name`).
+pub(crate) fn check_objects(objects: &[ObjectSpec]) -> Result<(), WorldError> {
+    if objects.len() > MAX_OBJECTS {
+        return Err(invalid(
+            "objects",
+            format!("{} objects, at most {MAX_OBJECTS}", objects.len()),
+        ));
+    }
+    for (i, o) in objects.iter().enumerate() {
+        let f = |s: &str| format!("objects[{i}].{s}");
+        if o.description.kind != Kind::Object {
+            return Err(invalid(f("description"), "must be of kind `object`"));
+        }
+        check_name(
+            &f("name"),
+            &o.description.name,
+            perception::description::MAX_NAME_LEN,
+            false,
+        )
+        .map_err(|e| invalid(f("name"), e.to_string()))?;
+        if objects[..i]
+            .iter()
+            .any(|p| p.description.name == o.description.name)
+        {
+            return Err(invalid(
+                f("name"),
+                format!(
+                    "`{}` is used twice (names must be unique)",
+                    o.description.name
+                ),
+            ));
+        }
+        check_pose(&f("robot_from_object"), &o.robot_from_object)?;
+        for (k, &m) in o.hidden_marks.iter().enumerate() {
+            if m >= o.description.marks.len() {
+                return Err(invalid(
+                    f(&format!("hidden_marks[{k}]")),
+                    format!(
+                        "{m}: the description has {} marks",
+                        o.description.marks.len()
+                    ),
+                ));
+            }
+            if o.hidden_marks[..k].contains(&m) {
+                return Err(invalid(
+                    f(&format!("hidden_marks[{k}]")),
+                    format!("{m} twice"),
+                ));
+            }
+        }
+    }
+    let bodies: Vec<Body> = objects
+        .iter()
+        .map(|o| Body::of_object(&o.robot_from_object, &o.description.shape))
+        .collect();
+    for (i, b) in bodies.iter().enumerate() {
+        if let Some(k) = (0..i).find(|&k| b.penetration(&bodies[k], OVERLAP_TOLERANCE_M).is_some())
+        {
+            return Err(invalid(
+                format!("objects[{i}].robot_from_object"),
+                format!("the object overlaps objects[{k}] `{}`", objects[k].name()),
+            ));
+        }
+    }
+    Ok(())
+}
+
 impl SceneSpec {
     /// Checks every field (SI names, e.g. `objects[2].hidden_marks[0]`) and that no two
     /// bodies overlap. [`super::World::new`] calls it; scene files are checked too.
     pub fn validate(&self) -> Result<(), WorldError> {
-        if self.name.is_empty()
-            || self.name.len() > MAX_SCENE_NAME_LEN
-            || self.name.chars().any(char::is_control)
-        {
-            return Err(invalid(
-                "name",
-                format!("must be 1..={MAX_SCENE_NAME_LEN} bytes without control characters"),
-            ));
-        }
+        check_scene_name(&self.name)?;
         let t = &self.table;
         check_pose("table.robot_from_table", &t.robot_from_table)?;
         check_len("table.size_m[0]", t.size_m[0], 0.05, MAX_COORD_M)?;
@@ -599,55 +672,7 @@ impl SceneSpec {
             check_len(&f("height_m"), c.height_m, 0.005, 1.0)?;
             check_len(&f("wall_m"), c.wall_m, 0.001, 0.1)?;
         }
-        if self.objects.len() > MAX_OBJECTS {
-            return Err(invalid(
-                "objects",
-                format!("{} objects, at most {MAX_OBJECTS}", self.objects.len()),
-            ));
-        }
-        for (i, o) in self.objects.iter().enumerate() {
-            let f = |s: &str| format!("objects[{i}].{s}");
-            if o.description.kind != Kind::Object {
-                return Err(invalid(f("description"), "must be of kind `object`"));
-            }
-            check_name(
-                &f("name"),
-                &o.description.name,
-                perception::description::MAX_NAME_LEN,
-                false,
-            )
-            .map_err(|e| invalid(f("name"), e.to_string()))?;
-            if self.objects[..i]
-                .iter()
-                .any(|p| p.description.name == o.description.name)
-            {
-                return Err(invalid(
-                    f("name"),
-                    format!(
-                        "`{}` is used twice (names must be unique)",
-                        o.description.name
-                    ),
-                ));
-            }
-            check_pose(&f("robot_from_object"), &o.robot_from_object)?;
-            for (k, &m) in o.hidden_marks.iter().enumerate() {
-                if m >= o.description.marks.len() {
-                    return Err(invalid(
-                        f(&format!("hidden_marks[{k}]")),
-                        format!(
-                            "{m}: the description has {} marks",
-                            o.description.marks.len()
-                        ),
-                    ));
-                }
-                if o.hidden_marks[..k].contains(&m) {
-                    return Err(invalid(
-                        f(&format!("hidden_marks[{k}]")),
-                        format!("{m} twice"),
-                    ));
-                }
-            }
-        }
+        check_objects(&self.objects)?;
         self.hand.validate()?;
         check_pose("hand_from_camera", &self.hand_from_camera)?;
         check_pose("robot_from_hand_home", &self.robot_from_hand_home)?;
@@ -699,17 +724,6 @@ impl SceneSpec {
                     format!(
                         "the object overlaps container `{}`",
                         self.containers[*c].name
-                    ),
-                ));
-            }
-            if let Some(k) =
-                (0..i).find(|&k| b.penetration(&bodies[k], OVERLAP_TOLERANCE_M).is_some())
-            {
-                return Err(invalid(
-                    f,
-                    format!(
-                        "the object overlaps objects[{k}] `{}`",
-                        self.objects[k].name()
                     ),
                 ));
             }

@@ -97,7 +97,8 @@ pub struct PerceptionSection {
     pub frames_per_view: u32,
 }
 
-/// The supervisor's tuning.
+/// The supervisor's tuning (the file's `[supervisor]`, in SI units; angles stay in degrees).
+/// The defaults are the paper cell's.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Tuning {
     /// Free-motion speed of the arm (m/s).
@@ -110,12 +111,98 @@ pub struct Tuning {
     pub standoff_m: f64,
     /// Height of transits over the table (m, robot frame).
     pub safe_height_m: f64,
-    /// Distance of the camera from a mark it centres on (m).
+    /// Distance of the camera from a mark it centres on, and of the views around an unread
+    /// mark (m).
     pub centre_distance_m: f64,
     /// Most search rounds (search, then a pick) before the task gives up.
     pub max_rounds: usize,
     /// Exposure and transfer time charged per frame in cell time (s).
     pub frame_time_s: f64,
+
+    // Views.
+    /// How steeply the search views look down at the table's centre, and the views of a
+    /// place (degrees).
+    pub search_elevation_deg: f64,
+    /// Distance of the camera from the point a search view, or a view of a place, looks at (m).
+    pub search_distance_m: f64,
+    /// Distance of the low edge views from the point of the table's strip they look at (m).
+    pub edge_view_distance_m: f64,
+    /// How steeply the edge views look down (degrees; steeper where the hand would not be
+    /// in known free space).
+    pub edge_view_elevation_deg: f64,
+    /// How steeply the views around an unread mark look down (degrees).
+    pub around_elevation_deg: f64,
+    /// Distance of the views chosen to show what no image has from the point they look at (m).
+    pub unshown_view_distance_m: f64,
+    /// How steeply those views look down (degrees, each tried).
+    pub unshown_view_elevations_deg: [f64; 3],
+    /// Nothing on the table reaches higher than this (m, robot z): the tallest object the
+    /// cell handles and a margin. Measuring views keep the whole hand above it where
+    /// what is not known yet may stand.
+    pub unknown_top_m: f64,
+    /// Lowest hand origin of a measuring view (m, robot frame).
+    pub min_view_hand_height_m: f64,
+
+    // What an image shows (the views chosen for what no image has).
+    /// A mark is seen within this angle of head-on (degrees).
+    pub seen_cone_deg: f64,
+    /// A mark is seen from this near to this far at zoom 1 (m).
+    pub seen_range_m: [f64; 2],
+    /// A mark is seen when its centre is this far inside the image's edges (px at zoom 1).
+    pub seen_border_px: f64,
+
+    // Looks and their limits.
+    /// Zoom of the second look at a mark seen but not read.
+    pub unread_zoom: f64,
+    /// Views from other sides an unread mark is looked at from, at most.
+    pub around_views: usize,
+    /// Views taken to show what no image has, at most, per search and per trial.
+    pub unshown_views_per_search: usize,
+    pub unshown_views_per_trial: usize,
+    /// A view to show what no image has is taken only when it shows this many such marks.
+    pub unshown_min_marks: usize,
+    /// Before the way down to a side standoff, the marks no image has shown within this of
+    /// it (horizontally) are looked for (m).
+    pub unshown_near_standoff_m: f64,
+    /// A look at a standoff also serves standoffs this close to it (m).
+    pub standoff_look_reuse_m: f64,
+
+    // Recoveries and timeouts.
+    /// Controller faults not of the request's doing acknowledged within one trial, at most.
+    pub max_recoveries: usize,
+    /// Restarts of perception within one trial, at most.
+    pub max_perception_restarts: u32,
+    /// The controller must report holding with a ready gripper within this at the start (s).
+    pub ready_timeout_s: f64,
+    /// A gripper request must be done within this (s, wall time).
+    pub gripper_timeout_s: f64,
+    /// A capture must be reported within this, and 1 s more per frame (s, wall time).
+    pub capture_timeout_s: f64,
+    /// A motion must be done within this many times its time at the speed asked for, plus
+    /// [`Self::motion_timeout_extra_s`] of cell time and as much again of wall time.
+    pub motion_timeout_factor: f64,
+    pub motion_timeout_extra_s: f64,
+
+    // Margins and speeds.
+    /// Margin the supervisor's own moves keep from the boxes it knows (m).
+    pub clearance_m: f64,
+    /// A watched sensor reading within this of the trip distance at the standoff is left
+    /// out (m).
+    pub standoff_sensor_margin_m: f64,
+    /// Speed of the way down to a standoff watched by the fingertip sensors (m/s).
+    pub watched_descent_speed_m_s: f64,
+    /// That way is watched below the unknown top plus the trip distance plus this (m).
+    pub watched_descent_extra_m: f64,
+    /// Speed of the gripper's jaws (m/s).
+    pub jaw_speed_m_s: f64,
+    /// Margin between a dropped object's footprint and the container's walls (m).
+    pub drop_wall_gap_m: f64,
+    /// Gap kept between objects dropped into a container (m).
+    pub drop_placed_gap_m: f64,
+    /// Height of the lowest of the held object and the hand over the rim when it opens (m).
+    pub drop_over_rim_m: f64,
+    /// Half width of the column kept free around a mark seen but not read (m).
+    pub unread_column_half_m: f64,
 }
 
 impl Default for Tuning {
@@ -129,6 +216,41 @@ impl Default for Tuning {
             centre_distance_m: 0.30,
             max_rounds: 40,
             frame_time_s: 0.1,
+            search_elevation_deg: 35.0,
+            search_distance_m: 0.42,
+            edge_view_distance_m: 0.35,
+            edge_view_elevation_deg: 15.0,
+            around_elevation_deg: 30.0,
+            unshown_view_distance_m: 0.34,
+            unshown_view_elevations_deg: [35.0, 45.0, 55.0],
+            unknown_top_m: 0.215,
+            min_view_hand_height_m: 0.10,
+            seen_cone_deg: 65.0,
+            seen_range_m: [0.15, 0.45],
+            seen_border_px: 40.0,
+            unread_zoom: 2.0,
+            around_views: 3,
+            unshown_views_per_search: 4,
+            unshown_views_per_trial: 12,
+            unshown_min_marks: 6,
+            unshown_near_standoff_m: 0.15,
+            standoff_look_reuse_m: 0.10,
+            max_recoveries: 12,
+            max_perception_restarts: 3,
+            ready_timeout_s: 15.0,
+            gripper_timeout_s: 10.0,
+            capture_timeout_s: 3.0,
+            motion_timeout_factor: 2.0,
+            motion_timeout_extra_s: 3.0,
+            clearance_m: 0.005,
+            standoff_sensor_margin_m: 0.005,
+            watched_descent_speed_m_s: 0.04,
+            watched_descent_extra_m: 0.02,
+            jaw_speed_m_s: 0.1,
+            drop_wall_gap_m: 0.010,
+            drop_placed_gap_m: 0.010,
+            drop_over_rim_m: 0.03,
+            unread_column_half_m: 0.06,
         }
     }
 }

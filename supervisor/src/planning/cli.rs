@@ -1,72 +1,16 @@
-//! The command-line edge of planning: `cell plan SCENE.toml [--json]` and
-//! `cell bench plan [--json]`. The only place in planning that reads files, prints or
-//! looks at a clock.
+//! The command-line edge of planning: `cell bench plan [--json]`. The only place in
+//! planning that prints or looks at a clock. (`cell plan` is the `cell` package's: it builds
+//! its scene from a cell file and a scene file.)
 
 use std::hint::black_box;
-use std::io::Read;
 use std::path::PathBuf;
 use std::time::Instant;
 
 use anyhow::Context;
 
 use super::bench_scenes::random_scene;
+use super::plan;
 use super::scene::Scene;
-use super::scene_file::{MAX_SCENE_BYTES, parse_scene};
-use super::{explain, plan};
-
-/// `cell plan SCENE.toml [--json]`: plan a scene file and print the plan.
-#[derive(clap::Args, Debug, Clone)]
-pub struct PlanArgs {
-    /// Scene file (TOML, millimetres and degrees; see controller/scenes/).
-    pub scene: PathBuf,
-    /// Print the plan as JSON (with the explanation as a list of lines) instead of text.
-    #[arg(long)]
-    pub json: bool,
-}
-
-/// Reads at most [`MAX_SCENE_BYTES`] (+1 to notice more) from a file.
-fn read_bounded(path: &PathBuf) -> anyhow::Result<String> {
-    let file = std::fs::File::open(path).with_context(|| format!("opening {}", path.display()))?;
-    let mut bytes = Vec::new();
-    file.take(MAX_SCENE_BYTES as u64 + 1)
-        .read_to_end(&mut bytes)
-        .with_context(|| format!("reading {}", path.display()))?;
-    if bytes.len() > MAX_SCENE_BYTES {
-        anyhow::bail!(
-            "{}: larger than {MAX_SCENE_BYTES} bytes; not a scene file",
-            path.display()
-        );
-    }
-    String::from_utf8(bytes).with_context(|| format!("{}: not UTF-8 text", path.display()))
-}
-
-/// Runs `cell plan`.
-///
-/// # Errors
-/// The file cannot be read, or the scene is invalid (the error names the field).
-pub fn run_plan(args: &PlanArgs) -> anyhow::Result<()> {
-    let text = read_bounded(&args.scene)?;
-    let scene = parse_scene(&text).with_context(|| format!("scene {}", args.scene.display()))?;
-    let plan = plan(&scene).with_context(|| format!("planning {}", args.scene.display()))?;
-    let text = explain(&plan);
-    if args.json {
-        let mut value = serde_json::to_value(&plan)?;
-        if let Some(map) = value.as_object_mut() {
-            map.insert(
-                "explanation".to_string(),
-                serde_json::Value::Array(
-                    text.lines()
-                        .map(|l| serde_json::Value::String(l.to_string()))
-                        .collect(),
-                ),
-            );
-        }
-        println!("{}", serde_json::to_string_pretty(&value)?);
-    } else {
-        print!("{text}");
-    }
-    Ok(())
-}
 
 /// `cell bench plan [--json] [--scaling] [--svg PATH]`: time the planner on seeded random
 /// scenes, single-threaded.

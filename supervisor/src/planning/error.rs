@@ -4,18 +4,6 @@
 /// `hand.sensors[1].half_angle_deg`, ...) so a person can fix the file.
 #[derive(Debug, thiserror::Error)]
 pub enum SceneError {
-    /// The scene text is larger than [`crate::planning::scene_file::MAX_SCENE_BYTES`].
-    #[error("scene text is {size} bytes; at most {max} bytes are accepted")]
-    TooLarge {
-        /// Size of the text offered.
-        size: usize,
-        /// The limit.
-        max: usize,
-    },
-    /// The TOML did not parse or did not match the schema (an unknown field, a wrong type);
-    /// the message carries the line and the field.
-    #[error("scene TOML: {0}")]
-    Toml(#[from] toml::de::Error),
     /// A field has a value outside its allowed range, or is not finite.
     #[error("{field}: {problem}")]
     Invalid {

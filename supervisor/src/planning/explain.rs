@@ -1,4 +1,4 @@
-//! The plan as text a person can read (`cell plan SCENE.toml`).
+//! The plan as text a person can read (`cell plan --config CELL.toml --scene SCENE.toml`).
 
 use std::fmt::Write;
 

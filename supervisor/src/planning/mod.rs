@@ -12,7 +12,8 @@
 //! ```
 //!
 //! Frames: `robot`, `table`, `object`, `hand` (see [`hand`]); a transform `a_from_b` maps
-//! b-coordinates into a. SI units inside; the scene file ([`scene_file`]) uses `_mm`/`_deg`.
+//! b-coordinates into a. SI units throughout: a [`Scene`] is built in memory — by the task
+//! from its fused estimates, by `cell plan` from a cell file and a scene file.
 //! [`Approach::approach_request`] turns a planned approach into a
 //! [`shm_schema::MotionRequest`].
 
@@ -28,7 +29,6 @@ pub mod hand;
 mod order;
 mod planner;
 pub mod scene;
-pub mod scene_file;
 mod sensing;
 pub mod types;
 pub mod uncertainty;
@@ -40,7 +40,6 @@ pub use explain::explain;
 pub use hand::{HandModel, HandPart, ProximitySensor, SensorMount};
 pub use planner::plan;
 pub use scene::{BoxShape, GraspCandidate, KnownObject, Scene, Table, UnseenRegion};
-pub use scene_file::parse_scene;
 pub use types::{
     Approach, Coverage, CoverageClass, ObjectPlan, ObstacleRef, OrderRule, PathPoint, Plan,
     Refusal, RefusalReason, SweepInfo, UnwatchedSensor, WorkspaceLimit,

@@ -2,8 +2,8 @@
 //! pose, covariance, grasp candidates, container), the unseen space, the hand, the
 //! workspace and the tunables.
 //!
-//! Build one in code (the supervisor does, from fused estimates and QR descriptions) or
-//! parse one from TOML with [`super::scene_file::parse_scene`]. [`Scene::validate`] runs at
+//! Build one in code: the supervisor does, from fused estimates and QR descriptions, and
+//! `cell plan` from a cell file and a scene file. [`Scene::validate`] runs at
 //! the start of every [`super::plan`], so a scene built in code is bounded too.
 
 use nalgebra::{Matrix6, Point3, Vector3};
