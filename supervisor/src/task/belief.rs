@@ -102,7 +102,10 @@ impl Task<'_> {
         let objects = self.object_boxes();
         // The column kept free round an unread mark (it rises as much again above the
         // mark), and the height anything not known may reach.
-        let (half, top_m) = (self.cfg.unread_column_half_m, self.cfg.unknown_top_m);
+        let (half, top_m) = (
+            self.cfg.tuning.unread_column_half_m,
+            self.cfg.tuning.unknown_top_m,
+        );
         // An unread mark: an unknown object around it, standing on the table — unless its
         // line of sight meets an object that is known where the mark can be (a mark of it
         // that did not read: what is known is opaque, the mark is on it).

@@ -60,14 +60,14 @@ impl Task<'_> {
         }
         // Seen but not read there: zoom in (the mark twice as large in the image).
         if looking && outcome == Measured::Unread {
-            outcome = self.measure_here(self.cfg.unread_zoom, true, &aim)?;
+            outcome = self.measure_here(self.cfg.tuning.unread_zoom, true, &aim)?;
         }
         // Still not read: from straight above it (a mark facing up, or one seen too
         // obliquely from the side).
         if outcome == Measured::Unread && self.look_from_above(&point)? {
             outcome = self.measure_here(1.0, true, &aim)?;
             if outcome == Measured::Unread {
-                outcome = self.measure_here(self.cfg.unread_zoom, true, &aim)?;
+                outcome = self.measure_here(self.cfg.tuning.unread_zoom, true, &aim)?;
             }
             if outcome == Measured::Nothing {
                 outcome = Measured::Unread;
@@ -116,7 +116,7 @@ impl Task<'_> {
             &hand_from,
             &hand_to,
             &obstacles,
-            self.cfg.clearance_m,
+            self.cfg.tuning.clearance_m,
             ROUTE_STEP_M,
         ) {
             return Ok(false);
@@ -124,7 +124,7 @@ impl Task<'_> {
         // From where the hand is straight to the centring view when the whole way is over
         // what may be unseen; else back to the search view and in along the line of sight.
         let moving = clearance::Moving::hand(&HandModel::paper_like(), opening);
-        let (free, margin) = (self.cfg.free_space(), self.cfg.clearance_m);
+        let (free, margin) = (self.cfg.free_space(), self.cfg.tuning.clearance_m);
         if let Some(now) = self.hand_pose()
             && straight_over_unknown(&moving, &now, &hand_to, &obstacles, &free, margin)
         {
@@ -171,7 +171,12 @@ impl Task<'_> {
         point: &Vector3<f64>,
     ) -> Option<Transform> {
         let hand_lowest_z = self.hand_lowest_z();
-        turned_view(seen_from, point, &hand_lowest_z, self.cfg.unknown_top_m)
+        turned_view(
+            seen_from,
+            point,
+            &hand_lowest_z,
+            self.cfg.tuning.unknown_top_m,
+        )
     }
 
     /// The view to centre on a mark seen from `towards_camera`: on that line of sight at the
@@ -202,11 +207,11 @@ impl Task<'_> {
             };
             for extra in [0.0, 0.05, 0.10] {
                 let view = fingers_up(&look_at(
-                    &(point + dir * (self.cfg.centre_distance_m + extra)),
+                    &(point + dir * (self.cfg.tuning.centre_distance_m + extra)),
                     point,
                 ));
                 let lowest = hand_lowest_z(&view);
-                if lowest >= self.cfg.unknown_top_m {
+                if lowest >= self.cfg.tuning.unknown_top_m {
                     return (view, true);
                 }
                 if best.is_none_or(|(l, _)| lowest > l) {
@@ -218,7 +223,7 @@ impl Task<'_> {
             || {
                 (
                     fingers_up(&look_at(
-                        &(point + towards_camera * self.cfg.centre_distance_m),
+                        &(point + towards_camera * self.cfg.tuning.centre_distance_m),
                         point,
                     )),
                     false,
@@ -241,8 +246,8 @@ impl Task<'_> {
         let views = views_around(
             point,
             &aim.eye,
-            cfg.centre_distance_m,
-            cfg.around_elevation_deg,
+            cfg.tuning.centre_distance_m,
+            cfg.tuning.around_elevation_deg,
             &|c| {
                 let hand = c * inv;
                 moving.lowest_z(&hand) >= free.unknown_top_m
@@ -250,13 +255,13 @@ impl Task<'_> {
             },
         );
         let mut outcome = Measured::Unread;
-        for v in views.iter().take(cfg.around_views) {
+        for v in views.iter().take(cfg.tuning.around_views) {
             if !self.camera_to_except(v, point, "look around an unread mark")? {
                 continue;
             }
             outcome = self.measure_here(1.0, true, aim)?;
             if outcome == Measured::Unread {
-                outcome = self.measure_here(self.cfg.unread_zoom, true, aim)?;
+                outcome = self.measure_here(self.cfg.tuning.unread_zoom, true, aim)?;
             }
             if outcome == Measured::Read {
                 return Ok(outcome);
@@ -272,10 +277,10 @@ impl Task<'_> {
     /// when the hand would come under the unknown top), if the way there is clear.
     pub(super) fn look_from_above(&mut self, point: &Vector3<f64>) -> Step<bool> {
         let hand_lowest_z = self.hand_lowest_z();
-        let mut eye = point + Vector3::new(-0.02, 0.0, self.cfg.centre_distance_m);
+        let mut eye = point + Vector3::new(-0.02, 0.0, self.cfg.tuning.centre_distance_m);
         let view = loop {
             let v = fingers_up(&look_at(&eye, point));
-            if hand_lowest_z(&v) >= self.cfg.unknown_top_m || eye.z > 0.6 {
+            if hand_lowest_z(&v) >= self.cfg.tuning.unknown_top_m || eye.z > 0.6 {
                 break v;
             }
             eye.z += 0.02;

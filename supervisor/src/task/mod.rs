@@ -191,7 +191,7 @@ impl Task<'_> {
         // Nothing could be picked of what is known: search once more (measuring again from
         // closer views may free a candidate) before giving up.
         let mut stuck = false;
-        for round in 0..self.cfg.max_rounds {
+        for round in 0..self.cfg.tuning.max_rounds {
             self.rec.rounds = round + 1;
             // Search at every round: the object picked last may have hidden another one
             // (its marks, or the object itself, behind it), and the way down to a side
@@ -290,7 +290,7 @@ impl Task<'_> {
         }
         Err(Failure(format!(
             "the table was not empty after {} rounds",
-            self.cfg.max_rounds
+            self.cfg.tuning.max_rounds
         )))
     }
 }

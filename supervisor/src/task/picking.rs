@@ -305,7 +305,7 @@ impl Task<'_> {
             || self
                 .looked
                 .iter()
-                .any(|q| (q - near).norm() < self.cfg.standoff_look_reuse_m)
+                .any(|q| (q - near).norm() < self.cfg.tuning.standoff_look_reuse_m)
         {
             return Ok(false);
         }
@@ -314,8 +314,12 @@ impl Task<'_> {
         self.search_at(Looks::Around(near))?;
         self.absorb_perception();
         if self.estimates.len() == known
-            && let Some(views) =
-                self.views_of_unshown(Some(&near), &[], self.cfg.unshown_views_per_search, 1)
+            && let Some(views) = self.views_of_unshown(
+                Some(&near),
+                &[],
+                self.cfg.tuning.unshown_views_per_search,
+                1,
+            )
             && !views.is_empty()
         {
             self.search_at(Looks::Views(views))?;
@@ -346,7 +350,7 @@ impl Task<'_> {
             for i in 0..(st.sensor_count as usize).min(st.sensors.len()) {
                 let d = f64::from(st.sensors[i].distance_m);
                 if req.watched_sensors & (1 << i) != 0
-                    && d < req.trip_distance_m + self.cfg.standoff_sensor_margin_m
+                    && d < req.trip_distance_m + self.cfg.tuning.standoff_sensor_margin_m
                 {
                     if let Some(p) = felt_point(&hand, opening_m, &here, i, d)
                         && !self.explained(&p)
@@ -429,7 +433,8 @@ impl Task<'_> {
                         for i in 0..(st.sensor_count as usize).min(st.sensors.len()) {
                             let d = f64::from(st.sensors[i].distance_m);
                             if mask & (1 << i) != 0
-                                && d < req.trip_distance_m + self.cfg.standoff_sensor_margin_m
+                                && d < req.trip_distance_m
+                                    + self.cfg.tuning.standoff_sensor_margin_m
                             {
                                 if felt_point(&hand, a.jaw_opening_m, &here, i, d)
                                     .is_some_and(|p| self.explained_but(&p, name))

@@ -23,12 +23,12 @@ impl Task<'_> {
             min_turn_z_m: MIN_TURN_HAND_Z_M,
             margins: match how {
                 Way::ToStandoff => clearance::Margins {
-                    way_m: self.cfg.clearance_m,
+                    way_m: self.cfg.tuning.clearance_m,
                     end_m: 0.0,
                     end_zone_m: STANDOFF_END_ZONE_M,
                     step_m: ROUTE_STEP_M,
                 },
-                Way::Down => clearance::Margins::uniform(self.cfg.clearance_m, ROUTE_STEP_M),
+                Way::Down => clearance::Margins::uniform(self.cfg.tuning.clearance_m, ROUTE_STEP_M),
             },
             sideways: matches!(how, Way::ToStandoff),
         }
@@ -53,7 +53,7 @@ impl Task<'_> {
         let link = &mut self.link;
         // Straight there when all that moves stays over what may stand on the table unseen
         // and clear of what is known (no need to go up to the safe height and down again).
-        let (free, margin) = (cfg.free_space(), cfg.clearance_m);
+        let (free, margin) = (cfg.free_space(), cfg.tuning.clearance_m);
         if how == Way::Down && straight_over_unknown(moving, from, target, obstacles, &free, margin)
         {
             Some(vec![*target])
@@ -139,10 +139,11 @@ impl Task<'_> {
                 // A slide in to a side standoff along its approach: watched all the way.
                 if watched_descent(&from, p) {
                     let mut high = *p;
-                    high.translation.z =
-                        (self.cfg.unknown_top_m + trip + self.cfg.watched_descent_extra_m)
-                            .min(from.translation.z)
-                            .max(p.translation.z);
+                    high.translation.z = (self.cfg.tuning.unknown_top_m
+                        + trip
+                        + self.cfg.tuning.watched_descent_extra_m)
+                        .min(from.translation.z)
+                        .max(p.translation.z);
                     if high.translation.z < from.translation.z - 0.005 {
                         self.move_to(&high, search, what)?;
                     }
@@ -183,7 +184,8 @@ impl Task<'_> {
             if let Some(st) = &self.link.last_state {
                 for i in 0..(st.sensor_count as usize).min(st.sensors.len()) {
                     let d = f64::from(st.sensors[i].distance_m);
-                    if mask & (1 << i) != 0 && d < trip_m + self.cfg.standoff_sensor_margin_m {
+                    if mask & (1 << i) != 0 && d < trip_m + self.cfg.tuning.standoff_sensor_margin_m
+                    {
                         match felt_point(&hand, opening, &here, i, d) {
                             Some(p) if !self.explained(&p) => unknown = Some(p),
                             _ => mask &= !(1 << i),
@@ -193,7 +195,7 @@ impl Task<'_> {
             }
             if unknown.is_none() && mask != 0 {
                 let mut req = request(MotionKind::Approach, shm_pose_from_transform(target));
-                let speed = self.cfg.watched_descent_speed_m_s;
+                let speed = self.cfg.tuning.watched_descent_speed_m_s;
                 req.speed_m_s = speed;
                 req.watched_sensors = mask;
                 req.trip_distance_m = trip_m;
@@ -317,7 +319,7 @@ impl Task<'_> {
             opening,
             &hand,
             &self.known_boxes(),
-            self.cfg.clearance_m,
+            self.cfg.tuning.clearance_m,
         ) {
             return Ok(false);
         }

@@ -34,12 +34,12 @@ impl Task<'_> {
         let containers = self.container_boxes();
         edge_views(
             &cfg.table,
-            cfg.edge_view_distance_m,
-            cfg.edge_view_elevation_deg,
+            cfg.tuning.edge_view_distance_m,
+            cfg.tuning.edge_view_elevation_deg,
             &|c| {
                 let hand = c * inv;
                 free.contains(moving.corners_at(&hand))
-                    && clearance::pose_clear(&moving, &hand, &containers, cfg.clearance_m)
+                    && clearance::pose_clear(&moving, &hand, &containers, cfg.tuning.clearance_m)
             },
         )
         .into_iter()
@@ -55,9 +55,11 @@ impl Task<'_> {
     /// [`Self::search`], or only the views of a place (a look before the hand goes down
     /// there) or the views given, keeping what the last search found.
     pub(super) fn search_at(&mut self, looks: Looks) -> Step<()> {
-        let (elevation_deg, distance_m) =
-            (self.cfg.search_elevation_deg, self.cfg.search_distance_m);
-        let unknown_top_m = self.cfg.unknown_top_m;
+        let (elevation_deg, distance_m) = (
+            self.cfg.tuning.search_elevation_deg,
+            self.cfg.tuning.search_distance_m,
+        );
+        let unknown_top_m = self.cfg.tuning.unknown_top_m;
         tracing::debug!("timing: search at {elevation_deg}° ({looks:?})");
         let kind = match &looks {
             Looks::Table => "table",
@@ -260,6 +262,7 @@ impl Task<'_> {
     pub(super) fn search_unshown(&mut self) -> Step<bool> {
         let budget = self
             .cfg
+            .tuning
             .unshown_views_per_trial
             .saturating_sub(self.unshown_views);
         if budget == 0 {
@@ -270,8 +273,8 @@ impl Task<'_> {
         let Some(views) = self.views_of_unshown(
             None,
             &edges,
-            budget.min(self.cfg.unshown_views_per_search),
-            self.cfg.unshown_min_marks,
+            budget.min(self.cfg.tuning.unshown_views_per_search),
+            self.cfg.tuning.unshown_min_marks,
         ) else {
             return Ok(false);
         };
@@ -305,7 +308,7 @@ impl Task<'_> {
         let table = &cfg.table;
         let mut all = shown::facings(table);
         if let Some(p) = near {
-            all.retain(|f| (f.point - p).xy().norm() < cfg.unshown_near_standoff_m);
+            all.retain(|f| (f.point - p).xy().norm() < cfg.tuning.unshown_near_standoff_m);
         }
         let standing = self.object_boxes();
         // No other object's mark is in (or at) one that is known.
@@ -324,15 +327,15 @@ impl Task<'_> {
         let free = cfg.free_space();
         let mut candidates = shown::candidate_views(
             table,
-            cfg.unshown_view_distance_m,
-            &cfg.unshown_view_elevations_deg,
+            cfg.tuning.unshown_view_distance_m,
+            &cfg.tuning.unshown_view_elevations_deg,
             &|c| {
                 let hand = c * inv;
                 cfg.in_workspace(&hand)
                     && hand.translation.z >= cfg.min_view_hand_z_m
                     && (moving.lowest_z(&hand) >= free.unknown_top_m
                         || free.contains(moving.corners_at(&hand)))
-                    && clearance::pose_clear(&moving, &hand, &containers, cfg.clearance_m)
+                    && clearance::pose_clear(&moving, &hand, &containers, cfg.tuning.clearance_m)
             },
         );
         candidates.extend(edges.iter().map(|e| e.robot_from_camera));

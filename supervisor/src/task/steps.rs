@@ -18,7 +18,7 @@ impl Task<'_> {
     /// Waits for the controller to hold with a ready gripper (the cell's ready timeout).
     pub(super) fn wait_ready(&mut self) -> Step<()> {
         let procs = &mut *self.procs;
-        let within = self.cfg.ready_timeout_s;
+        let within = self.cfg.tuning.ready_timeout_s;
         let ok = self.link.wait_state(
             Duration::from_secs_f64(within),
             &mut ProcWatch(procs),
@@ -58,8 +58,8 @@ impl Task<'_> {
 
     pub(super) fn motion_timeout(&self, distance_m: f64, speed_m_s: f64) -> Duration {
         let (factor, extra) = (
-            self.cfg.motion_timeout_factor,
-            self.cfg.motion_timeout_extra_s,
+            self.cfg.tuning.motion_timeout_factor,
+            self.cfg.tuning.motion_timeout_extra_s,
         );
         let cell = distance_m / speed_m_s.max(1e-3) * factor + extra;
         Duration::from_secs_f64(cell / self.cfg.time_scale + extra)
@@ -83,10 +83,10 @@ impl Task<'_> {
             target.rotation.euler_angles()
         );
         let mut req = request(MotionKind::MoveTo, shm_pose_from_transform(target));
-        req.speed_m_s = self.cfg.speed_m_s;
+        req.speed_m_s = self.cfg.tuning.speed_m_s;
         let t = Instant::now();
         let moved_before = self.link.moved_cell_s;
-        let timeout = self.motion_timeout(d, self.cfg.speed_m_s);
+        let timeout = self.motion_timeout(d, self.cfg.tuning.speed_m_s);
         let outcome = self.execute_recovering(req, timeout, what);
         let cell = self.arm_step_cell_s(t.elapsed(), moved_before);
         tracing::debug!(
@@ -137,7 +137,7 @@ impl Task<'_> {
                     }
                 }
             };
-            if self.rec.recoveries.len() >= self.cfg.max_recoveries {
+            if self.rec.recoveries.len() >= self.cfg.tuning.max_recoveries {
                 return Ok(outcome);
             }
             tracing::warn!("{what}: {why}; reset and again");
@@ -196,12 +196,12 @@ impl Task<'_> {
     pub(super) fn gripper(&mut self, opening_m: f64, what: &str) -> Step<GripperObjectStatus> {
         let mut req = request(MotionKind::Gripper, shm_schema::Pose::IDENTITY);
         req.jaw_opening_m = opening_m;
-        let speed = self.cfg.jaw_speed_m_s;
+        let speed = self.cfg.tuning.jaw_speed_m_s;
         req.speed_m_s = speed;
         let opening = |link: &SupervisorLink| link.last_state.map(|s| s.gripper.opening_m);
         let before = opening(self.link);
         let t = Instant::now();
-        let timeout = Duration::from_secs_f64(self.cfg.gripper_timeout_s);
+        let timeout = Duration::from_secs_f64(self.cfg.tuning.gripper_timeout_s);
         let outcome = self.execute_recovering(req, timeout, what)?;
         // The jaws' travel at their speed, and the rest of the step as the wall time it
         // took, as for the arm: the gripper's status is polled every 10 ms of wall time, 2 s
@@ -229,7 +229,8 @@ impl Task<'_> {
         for attempt in 0..3 {
             self.captures += 1;
             self.procs.maybe_kill_perception(self.captures);
-            let timeout = Duration::from_secs_f64(self.cfg.capture_timeout_s + f64::from(frames));
+            let timeout =
+                Duration::from_secs_f64(self.cfg.tuning.capture_timeout_s + f64::from(frames));
             let procs = &mut *self.procs;
             match self
                 .link
@@ -251,7 +252,7 @@ impl Task<'_> {
                         let read = r.read_ns as f64 * 1e-9;
                         let qr = (r.qr_ns as f64 * 1e-9).min(read);
                         self.rec.time.search_and_measurement_s +=
-                            self.cfg.frame_time_s + (read - qr);
+                            self.cfg.tuning.frame_time_s + (read - qr);
                         self.rec.time.qr_reading_s += qr;
                     }
                     return Ok(reports);
@@ -306,7 +307,7 @@ impl Task<'_> {
         self.edges_seen.clear();
         self.edges_taken = false;
         self.link.object_inbox.clear();
-        if self.rec.perception_restarts > self.cfg.max_perception_restarts {
+        if self.rec.perception_restarts > self.cfg.tuning.max_perception_restarts {
             return Err(Failure(format!(
                 "{why}: perception restarted {} times in one trial",
                 self.rec.perception_restarts
