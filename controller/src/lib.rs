@@ -10,6 +10,7 @@ pub mod bench;
 pub mod clock;
 pub mod config;
 pub mod core;
+pub mod fail_stop;
 pub mod geometry;
 pub mod hard_loop;
 pub mod motion;

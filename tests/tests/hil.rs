@@ -22,7 +22,8 @@ use std::time::Instant;
 use drivers::can::{CanBus, SocketCanBus};
 use drivers::emulator::{ArmEmulator, ProximityCanConfig, ProximityCanNode};
 use drivers::protocol::arm_can::{
-    ArmCanLayout, ArmReport, ArmReportDecoder, ArmState, ControlCommand, StopReason,
+    ArmCanLayout, ArmCommand, ArmCommandDecoder, ArmReport, ArmReportDecoder, ArmState,
+    ControlCommand, StopReason,
 };
 use drivers::protocol::proximity::{ProximityReading, SensorStatus};
 use drivers::protocol::proximity_can::ProximityCanLayout;
@@ -764,6 +765,103 @@ fn abort_scenario_on_vcan_quick_stops_the_arm() {
     );
 }
 
+// ---- fail-stop: a controller that crashes quick-stops the arm -----------------------------
+
+/// How the controller is made to crash.
+#[derive(Debug, Clone, Copy)]
+enum Crash {
+    /// A fatal signal from outside; the process must die of it.
+    Signal(libc::c_int),
+    /// A panic (the test-only hook of debug builds), which then aborts as release builds do.
+    Panic,
+}
+
+/// cell-controller with its arm on vcan1 crashes `how`; the arm's side of the bus sees a
+/// QUICK_STOP with reason ControllerFailure before the process is gone, and the process
+/// dies of the crash (no clean exit that could hide it).
+fn crash_quick_stops_the_arm(how: Crash) {
+    let layout = ArmCanLayout::default();
+    let mut arm_side = open_bus("vcan1");
+    let tag = match how {
+        Crash::Signal(sig) => format!("crash-sig{sig}"),
+        Crash::Panic => "crash-panic".to_owned(),
+    };
+    let instance = instance_name("hil", &tag);
+    let mut cmd = std::process::Command::new(markcell_tests::cell_controller_path());
+    cmd.args(["--instance", &instance])
+        .args([
+            "--sensor-bus",
+            "vcan0",
+            "--arm-bus",
+            "vcan1",
+            "--sensors",
+            "1",
+        ])
+        .args(["--wait", "sleep", "--realtime-priority", "0"])
+        .stdin(std::process::Stdio::null())
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::null());
+    if let Crash::Panic = how {
+        // No backtrace: symbolising a debug binary's takes more memory than the guest has
+        // (the kernel killed it), and the quick-stop is sent before the report anyway.
+        cmd.env("MARKCELL_TEST_PANIC_AFTER_MS", "300")
+            .env("RUST_BACKTRACE", "0");
+    }
+    markcell_tests::die_with_parent(&mut cmd);
+    let mut child = cmd.spawn().expect("cell-controller starts");
+    // Up: its first frame for the arm (the halt it sends at start, after the fail-stop is
+    // armed).
+    let deadline = Instant::now() + std::time::Duration::from_secs(20);
+    while layout
+        .offset_of(&recv_on(&mut arm_side, deadline))
+        .is_none()
+    {}
+    if let Crash::Signal(sig) = how {
+        // SAFETY: kill(2) on our own child.
+        unsafe {
+            libc::kill(child.id() as libc::pid_t, sig);
+        }
+    }
+    let mut decoder = ArmCommandDecoder::new(layout);
+    let deadline = Instant::now() + std::time::Duration::from_secs(10);
+    loop {
+        let frame = recv_on(&mut arm_side, deadline);
+        if let Ok(Some(ArmCommand::QuickStop { reason, .. })) = decoder.decode(&frame) {
+            assert_eq!(reason, StopReason::ControllerFailure as u8, "{how:?}");
+            break;
+        }
+    }
+    let status = child.wait().expect("wait");
+    use std::os::unix::process::ExitStatusExt as _;
+    let expected = match how {
+        Crash::Signal(sig) => sig,
+        Crash::Panic => libc::SIGABRT,
+    };
+    assert_eq!(status.signal(), Some(expected), "{how:?}: {status}");
+}
+
+#[test]
+fn a_controller_that_crashes_quick_stops_the_arm_first() {
+    let Some(_buses) = hil::exclusive(
+        "a_controller_that_crashes_quick_stops_the_arm_first",
+        &["vcan0", "vcan1"],
+    ) else {
+        return;
+    };
+    let _wd = Watchdog::arm(
+        "a_controller_that_crashes_quick_stops_the_arm_first",
+        TEST_LIMIT,
+    );
+    for how in [
+        Crash::Signal(libc::SIGQUIT),
+        Crash::Signal(libc::SIGABRT),
+        Crash::Signal(libc::SIGSEGV),
+        Crash::Panic,
+    ] {
+        crash_quick_stops_the_arm(how);
+    }
+}
+
 /// The kernel's rule that the virtual bus must copy: a `can_id` with CAN_ERR_FLAG (bit 29) is
 /// an error frame whether or not the extended flag (bit 31) is set, and a socket with an
 /// empty error mask (the project's) never receives it. Counterpart of the virtual-bus test
@@ -1019,13 +1117,19 @@ fn vivid_frames_reach_perception_on_camera_frames_through_the_v4l2_source() {
             started.elapsed()
         );
         let stats = rig.stop();
-        assert_eq!(got.len(), 3, "{layout:?}: frames {stats:?}");
+        assert_eq!(stats.frames_sent, 3, "{layout:?}: {stats:?}");
+        // Perception read all three (its reports, above); this test's own subscriber keeps
+        // only the last few of a burst, so it checks the frames it saw, in order.
+        assert!(!got.is_empty(), "{layout:?}: frames {stats:?}");
         let want_pose = robot_from_flange * flange_from_camera;
-        for (i, (h, pixels)) in got.iter().enumerate() {
-            assert_eq!(
-                (h.capture_id, h.frame_index, h.frames_in_capture),
-                (42, i as u32, 3)
+        let mut last_index = None;
+        for (h, pixels) in &got {
+            assert_eq!((h.capture_id, h.frames_in_capture), (42, 3));
+            assert!(
+                h.frame_index < 3 && last_index < Some(h.frame_index),
+                "{h:?}"
             );
+            last_index = Some(h.frame_index);
             assert_eq!((h.width_px, h.height_px, h.zoom), (640, 480, 1.0));
             assert_eq!(PixelFormat::from_raw(h.pixel_format), Some(format));
             assert_eq!(h.stride_bytes, 640 * format.bytes_per_pixel());
@@ -1046,7 +1150,8 @@ fn vivid_frames_reach_perception_on_camera_frames_through_the_v4l2_source() {
                 .fold((u8::MAX, 0), |(lo, hi), &p| (lo.min(p), hi.max(p)));
             assert!(
                 hi - lo > 100,
-                "{layout:?} frame {i}: pixels {lo}..{hi}: not a picture"
+                "{layout:?} frame {}: pixels {lo}..{hi}: not a picture",
+                h.frame_index
             );
         }
         assert!(got.windows(2).all(|w| w[1].0.stamp.seq > w[0].0.stamp.seq));

@@ -79,7 +79,9 @@ extern "C" fn on_signal(_: libc::c_int) {
 }
 
 fn install_signal_handlers() {
-    for sig in [libc::SIGINT, libc::SIGTERM] {
+    // SIGHUP (the terminal or the session went away) stops cleanly, as SIGTERM does; the
+    // fatal signals quick-stop the arm from their handler (controller::fail_stop).
+    for sig in [libc::SIGINT, libc::SIGTERM, libc::SIGHUP] {
         // SAFETY: the handler only stores to an atomic, which is async-signal-safe.
         unsafe {
             libc::signal(
@@ -150,6 +152,7 @@ fn main() -> anyhow::Result<()> {
     }
     let cfg = file.resolve()?;
     install_signal_handlers();
+    controller::fail_stop::install();
 
     let bus = CellBus::open(&cfg.instance, "cell-controller")
         .with_context(|| format!("opening cell instance {:?}", cfg.instance))?;
@@ -181,6 +184,11 @@ fn main() -> anyhow::Result<()> {
                 .open(&bus)?,
         )
     };
+
+    arm_fail_stop(
+        cfg.arm_can_base_id,
+        arm_bus.as_ref().or(sensor_can.as_ref()),
+    );
 
     let gripper_link = match &cfg.gripper {
         Some(g) => {
@@ -248,6 +256,7 @@ fn main() -> anyhow::Result<()> {
         );
     }
 
+    inject_panic_for_tests();
     let clock = MonotonicClock;
     let mut hard_loop = HardLoop::new(
         cfg,
@@ -278,4 +287,46 @@ fn main() -> anyhow::Result<()> {
         );
     }
     Ok(())
+}
+
+/// Arms the fail-stop with the arm's QUICK_STOP frame and its socket, when the arm is on
+/// SocketCAN (on a virtual bus the arm's watchdog is the stop; see controller::fail_stop).
+fn arm_fail_stop(base_id: u16, arm: Option<&AnyCanBus>) {
+    let Some(AnyCanBus::SocketCan(bus)) = arm else {
+        tracing::info!("arm on a virtual bus: a crash leaves the stop to the arm's watchdog");
+        return;
+    };
+    let layout = drivers::protocol::arm_can::ArmCanLayout { base_id };
+    match layout.quick_stop(
+        drivers::protocol::arm_can::StopReason::ControllerFailure as u8,
+        0,
+    ) {
+        Ok(frame) => controller::fail_stop::arm(
+            bus.raw_fd(),
+            drivers::can::socketcan_bus::frame_bytes(&frame),
+        ),
+        Err(e) => tracing::warn!("fail-stop NOT armed: {e}"),
+    }
+}
+
+/// Tests only (debug builds): `MARKCELL_TEST_PANIC_AFTER_MS=N` panics a thread after N ms
+/// and then aborts, as a release build (`panic = "abort"`) does on any panic. Release
+/// binaries have no such hook.
+fn inject_panic_for_tests() {
+    #[cfg(debug_assertions)]
+    if let Some(ms) = std::env::var("MARKCELL_TEST_PANIC_AFTER_MS")
+        .ok()
+        .and_then(|v| v.parse::<u64>().ok())
+    {
+        std::thread::spawn(move || {
+            std::thread::sleep(std::time::Duration::from_millis(ms));
+            let _ = std::panic::catch_unwind(|| {
+                #[allow(clippy::panic)]
+                {
+                    panic!("injected panic (MARKCELL_TEST_PANIC_AFTER_MS)")
+                }
+            });
+            std::process::abort();
+        });
+    }
 }

@@ -33,6 +33,16 @@ struct RawCanFrame {
 
 const _: () = assert!(core::mem::size_of::<RawCanFrame>() == libc::CAN_MTU);
 
+/// `frame` as the kernel's `struct can_frame` bytes: what one `write(2)` on a raw CAN
+/// socket sends (async-signal-safe, unlike anything that allocates or locks).
+pub fn frame_bytes(frame: &CanFrame) -> [u8; libc::CAN_MTU] {
+    let mut out = [0u8; libc::CAN_MTU];
+    out[..4].copy_from_slice(&frame.id().to_socketcan().to_ne_bytes());
+    out[4] = frame.len() as u8;
+    out[8..8 + frame.len()].copy_from_slice(frame.data());
+    out
+}
+
 /// Whether `name` can be a Linux interface name: 1..=15 characters from `[A-Za-z0-9_.-]`.
 pub fn valid_ifname(name: &str) -> bool {
     (1..=MAX_IFNAME_LEN).contains(&name.len())
@@ -111,6 +121,12 @@ impl SocketCanBus {
             ..RawCanFrame::default()
         };
         self.write_raw(&raw)
+    }
+
+    /// The socket's file descriptor, for a last frame written from a signal handler
+    /// ([`frame_bytes`] gives what to write).
+    pub fn raw_fd(&self) -> std::os::fd::RawFd {
+        self.socket.as_raw_fd()
     }
 
     fn write_raw(&mut self, raw: &RawCanFrame) -> Result<(), CanError> {

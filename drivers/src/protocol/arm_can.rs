@@ -64,6 +64,8 @@ pub enum StopReason {
     SensorFault = 3,
     SupervisorLost = 4,
     InvalidCommand = 5,
+    /// The controller is going down on a fault it cannot handle (a panic, a fatal signal).
+    ControllerFailure = 6,
 }
 
 /// The arm's state as it reports it.
