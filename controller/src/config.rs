@@ -132,6 +132,11 @@ pub struct SensorSection {
     pub serial_baud: u32,
     /// A sensor silent for longer than this counts as tripped.
     pub timeout_ms: f64,
+    /// Frames in a row whose sample counter did not advance (the previous frame's value
+    /// again, or an older one) after which the sensor counts as frozen: a watched sensor
+    /// aborts an approach (`AbortCause::SensorFrozen`) and an approach watching it is refused
+    /// until its counter advances again. Such frames are never used as readings. 1–100.
+    pub max_repeated_counter: u8,
 }
 
 impl Default for SensorSection {
@@ -143,6 +148,7 @@ impl Default for SensorSection {
             serial_port: String::new(),
             serial_baud: 921_600,
             timeout_ms: 5.0,
+            max_repeated_counter: 3,
         }
     }
 }
@@ -151,8 +157,26 @@ impl Default for SensorSection {
 #[serde(deny_unknown_fields, default)]
 pub struct ArmSection {
     pub can_base_id: u16,
-    /// No status or feedback for this long while moving: fault and stop.
+    /// No status or feedback for this long while moving: fault and stop. It also bounds,
+    /// capped at [`MAX_ACK_WINDOW_PERIODS`] loop periods, how far behind the newest setpoint
+    /// the one the arm reports applied (`applied_seq`) may be, in send time and in as many
+    /// periods' worth of setpoints (a lag counts only beyond both): past it, fault and stop
+    /// (`ArmFaultCause::SetpointsNotApplied`).
     pub feedback_timeout_ms: f64,
+    /// While moving, the arm's measured TCP farther than this from the path of the
+    /// setpoints sent in the `following_window_ms` up to the one it reports applied: fault
+    /// and stop (`ArmFaultCause::FollowingError`). Cell-space millimetres; the time scale
+    /// does not enter (the path ends at the arm's own acknowledgement, not at the newest
+    /// setpoint). 0.1–2600. The default, 100 mm, is about five times what the virtual arm
+    /// lags at 500 mm/s (21 mm in real time, its braking-limited tracking; 2 mm in the demo
+    /// at 200x): a gross fault (stuck, collided, lying feedback), not a tracking tolerance.
+    pub max_following_error_mm: f64,
+    /// How far back (send time, wall) from the setpoint the arm reports applied the path it
+    /// may be on reaches: the time it may take to catch up with a setpoint that jumped (the
+    /// loop's generator advances up to four periods at once after a stall). As for the
+    /// acknowledgement, a setpoint is out of the window only when it is both older and more
+    /// periods' worth of setpoints back. Capped at [`MAX_ACK_WINDOW_PERIODS`] loop periods.
+    pub following_window_ms: f64,
 }
 
 impl Default for ArmSection {
@@ -160,9 +184,16 @@ impl Default for ArmSection {
         Self {
             can_base_id: 0x080,
             feedback_timeout_ms: 50.0,
+            max_following_error_mm: 100.0,
+            following_window_ms: 20.0,
         }
     }
 }
+
+/// The acknowledgement window is at most this many loop periods: the setpoint sequence
+/// number on the wire wraps at 64 (`drivers::protocol::pack::SEQ_MODULO`), and an arm whose
+/// `applied_seq` froze shows a lag of up to 64 periods only.
+pub const MAX_ACK_WINDOW_PERIODS: u64 = 56;
 
 #[derive(Debug, Clone, Deserialize)]
 #[serde(deny_unknown_fields, default)]
@@ -198,12 +229,16 @@ impl Default for LimitsSection {
 #[serde(deny_unknown_fields, default)]
 pub struct SafetySection {
     pub supervisor_heartbeat_timeout_ms: f64,
+    /// A motion request whose stamp is older than this when the loop reads it is refused
+    /// (`RefusalCode::Stale`): the supervisor asked too long ago. Stop requests are exempt.
+    pub max_request_age_ms: f64,
 }
 
 impl Default for SafetySection {
     fn default() -> Self {
         Self {
             supervisor_heartbeat_timeout_ms: 100.0,
+            max_request_age_ms: 100.0,
         }
     }
 }
@@ -342,8 +377,17 @@ pub struct Resolved {
     pub serial_port: String,
     pub serial_baud: u32,
     pub sensor_timeout_ns: u64,
+    /// `sensors.max_repeated_counter`.
+    pub sensor_max_repeated_counter: u8,
     pub arm_can_base_id: u16,
     pub arm_feedback_timeout_ns: u64,
+    /// `arm.max_following_error_mm` in metres.
+    pub arm_max_following_error_m: f64,
+    /// `arm.following_window_ms`, capped at [`MAX_ACK_WINDOW_PERIODS`] periods.
+    pub arm_following_window_ns: u64,
+    /// How long before the newest setpoint the one the arm reports applied may have been
+    /// sent: `arm.feedback_timeout_ms`, capped at [`MAX_ACK_WINDOW_PERIODS`] periods.
+    pub arm_ack_window_ns: u64,
     pub max_speed_m_s: f64,
     pub max_accel_m_s2: f64,
     pub max_approach_speed_m_s: f64,
@@ -353,6 +397,8 @@ pub struct Resolved {
     pub workspace_max_m: [f64; 3],
     pub max_trip_distance_m: f64,
     pub heartbeat_timeout_ns: u64,
+    /// `safety.max_request_age_ms`.
+    pub max_request_age_ns: u64,
     /// Cell time per wall time of the motion generator (1 on a real cell).
     pub time_scale: f64,
     /// `None`: no gripper configured.
@@ -453,6 +499,12 @@ impl ControllerConfig {
                 "required when transport = \"serial\"",
             ));
         }
+        if !(1..=100).contains(&s.max_repeated_counter) {
+            return Err(invalid(
+                "sensors.max_repeated_counter",
+                format!("{} is not in 1..=100 frames", s.max_repeated_counter),
+            ));
+        }
         if self.arm.can_base_id > 0x7DD {
             return Err(invalid("arm.can_base_id", "arm ids leave the 11-bit range"));
         }
@@ -521,8 +573,18 @@ impl ControllerConfig {
             }
         }
         let gripper = self.gripper.resolve()?;
+        let period_ns = (1e9 / rate).round() as u64;
+        let arm_feedback_timeout_ns =
+            ms_to_ns("arm.feedback_timeout_ms", self.arm.feedback_timeout_ms)?;
+        let following_error_mm = self.arm.max_following_error_mm;
+        if !following_error_mm.is_finite() || !(0.1..=2600.0).contains(&following_error_mm) {
+            return Err(invalid(
+                "arm.max_following_error_mm",
+                format!("{following_error_mm} is not in [0.1, 2600] mm"),
+            ));
+        }
         Ok(Resolved {
-            period_ns: (1e9 / rate).round() as u64,
+            period_ns,
             wait: self.loop_.wait,
             cpu: self.loop_.cpu,
             realtime_priority: self.loop_.realtime_priority,
@@ -539,11 +601,16 @@ impl ControllerConfig {
             serial_port: s.serial_port.clone(),
             serial_baud: s.serial_baud,
             sensor_timeout_ns: ms_to_ns("sensors.timeout_ms", s.timeout_ms)?,
+            sensor_max_repeated_counter: s.max_repeated_counter,
             arm_can_base_id: self.arm.can_base_id,
-            arm_feedback_timeout_ns: ms_to_ns(
-                "arm.feedback_timeout_ms",
-                self.arm.feedback_timeout_ms,
-            )?,
+            arm_feedback_timeout_ns,
+            arm_max_following_error_m: following_error_mm * mm,
+            arm_following_window_ns: ms_to_ns(
+                "arm.following_window_ms",
+                self.arm.following_window_ms,
+            )?
+            .min(MAX_ACK_WINDOW_PERIODS * period_ns),
+            arm_ack_window_ns: arm_feedback_timeout_ns.min(MAX_ACK_WINDOW_PERIODS * period_ns),
             max_speed_m_s: max_speed * mm,
             max_accel_m_s2: accel * mm,
             max_approach_speed_m_s: approach * mm,
@@ -564,6 +631,10 @@ impl ControllerConfig {
             heartbeat_timeout_ns: ms_to_ns(
                 "safety.supervisor_heartbeat_timeout_ms",
                 self.safety.supervisor_heartbeat_timeout_ms,
+            )?,
+            max_request_age_ns: ms_to_ns(
+                "safety.max_request_age_ms",
+                self.safety.max_request_age_ms,
             )?,
             time_scale,
             gripper,
@@ -708,6 +779,54 @@ mod tests {
             .resolve()
             .unwrap_err()
             .to_string()
+    }
+
+    #[test]
+    fn plausibility_settings_resolve_and_errors_name_the_field() {
+        let r = ControllerConfig::default().resolve().unwrap();
+        assert_eq!(r.sensor_max_repeated_counter, 3);
+        assert!((r.arm_max_following_error_m - 0.1).abs() < 1e-12);
+        // 50 ms of feedback timeout at 1 kHz: under the 56-period cap.
+        assert_eq!(r.arm_ack_window_ns, 50_000_000);
+        assert_eq!(r.arm_following_window_ns, 20_000_000);
+        let c = ControllerConfig::parse(
+            "[loop]\nrate_hz = 2000\n[arm]\nfeedback_timeout_ms = 1000\nmax_following_error_mm = 12.5\n",
+            "t",
+        )
+        .unwrap();
+        let r = c.resolve().unwrap();
+        assert_eq!(r.arm_ack_window_ns, MAX_ACK_WINDOW_PERIODS * 500_000);
+        assert_eq!(r.arm_following_window_ns, 20_000_000);
+        assert!((r.arm_max_following_error_m - 0.0125).abs() < 1e-12);
+        for (text, field) in [
+            (
+                "[sensors]\nmax_repeated_counter = 0\n",
+                "sensors.max_repeated_counter",
+            ),
+            (
+                "[sensors]\nmax_repeated_counter = 101\n",
+                "sensors.max_repeated_counter",
+            ),
+            (
+                "[arm]\nmax_following_error_mm = 0\n",
+                "arm.max_following_error_mm",
+            ),
+            (
+                "[arm]\nmax_following_error_mm = nan\n",
+                "arm.max_following_error_mm",
+            ),
+            (
+                "[arm]\nmax_following_error_mm = 3000\n",
+                "arm.max_following_error_mm",
+            ),
+            (
+                "[arm]\nfollowing_window_ms = 0\n",
+                "arm.following_window_ms",
+            ),
+        ] {
+            let err = resolve_err(text);
+            assert!(err.contains(field), "{text}: {err}");
+        }
     }
 
     #[test]

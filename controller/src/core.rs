@@ -8,6 +8,14 @@
 //!   past its timeout aborts the approach in the same call that noticed it;
 //! * a lost supervisor heartbeat stops any motion; no motion is accepted without one;
 //! * missing arm feedback or an arm fault during motion stops the arm;
+//! * implausible devices (see [`plausibility`]): a watched sensor whose sample counter stops
+//!   advancing (`sensors.max_repeated_counter` frames in a row) aborts an approach
+//!   (`AbortCause::SensorFrozen`) and refuses one (`RefusalCode::SensorFrozen`) until the
+//!   counter advances; frames that repeat or go back, or name another sensor, are counted
+//!   and never used; an arm that, while moving, does not acknowledge the setpoints
+//!   (`applied_seq`) or does not follow them within `arm.max_following_error_mm` is stopped
+//!   and latches `Fault` (`ArmFaultCause::SetpointsNotApplied` / `FollowingError`) until a
+//!   Reset;
 //! * a malformed or out-of-workspace request is refused with a reason;
 //! * the controller starts in `Holding` with the arm told to halt (and a configured gripper
 //!   told to activate);
@@ -27,14 +35,31 @@ use drivers::protocol::arm_can::{ArmReport, ArmState, ControlCommand, StopReason
 use drivers::protocol::gripper::{GripperError, GripperFault, GripperStatus, ObjectStatus};
 use drivers::protocol::proximity::{ProximityReading, SensorStatus};
 use nalgebra::Isometry3;
+use plausibility::{CounterWatch, MotionWatch, SetpointLog, Window};
 use shm_schema::{
     AbortCause, AbortEvent, ArmFaultCause, ControllerMode, GripperFaultCause, GripperRequestState,
     GripperState, MAX_SENSORS, MotionKind, MotionRequest, Pose, Reason, RefusalCode, SensorReading,
     Stamp,
 };
 
+pub mod plausibility;
+
+pub use plausibility::{SensorFrameFault, SensorHealth};
+
 /// Marker for "no sensor involved" in an abort.
 pub const NO_SENSOR: u32 = u32::MAX;
+
+/// What the plausibility checks of the arm measured so far (for tests and tuning).
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct ArmPlausibility {
+    /// Largest following error judged (metres, cell space).
+    pub max_following_error_m: f64,
+    /// Largest acknowledgement lag judged (wall ns between sending the setpoint the arm
+    /// reported applied and sending the newest one).
+    pub max_ack_lag_ns: u64,
+    /// Feedback frames whose following error was judged.
+    pub following_checks: u64,
+}
 
 /// A command for the gripper driver (SI, already validated against the model's ranges).
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -126,13 +151,20 @@ struct Motion {
     segment: Segment,
     watched: u32,
     trip_distance_m: f64,
+    /// The arm's acknowledgements and feedback during this motion.
+    arm: MotionWatch,
 }
 
 #[derive(Debug, Clone, Copy, Default)]
 struct SensorSlot {
+    /// The last reading used (its counter advanced).
     last: Option<ProximityReading>,
     received_ns: u64,
+    /// Frames used.
     frames: u64,
+    counter: CounterWatch,
+    index_mismatches: u64,
+    last_fault: Option<SensorFrameFault>,
 }
 
 /// The controller state machine.
@@ -162,6 +194,11 @@ pub struct ControllerCore {
     aborts: u64,
     /// `None` when no gripper is configured.
     gripper: Option<GripperSlot>,
+    /// The setpoints that went onto the bus (the hard loop reports each one).
+    setpoints: SetpointLog,
+    arm_plausibility: ArmPlausibility,
+    /// Frames naming a sensor beyond the configured count (counted, not used).
+    unknown_sensor_frames: u64,
     outbox: Outbox,
 }
 
@@ -220,6 +257,9 @@ impl ControllerCore {
             refusal: Reason::EMPTY,
             aborts: 0,
             gripper,
+            setpoints: SetpointLog::new(),
+            arm_plausibility: ArmPlausibility::default(),
+            unknown_sensor_frames: 0,
             outbox: Outbox {
                 control: Some(ControlCommand::Halt),
                 gripper: gripper.map(|_| GripperCommand::Activate),
@@ -266,12 +306,44 @@ impl ControllerCore {
         self.heartbeat_ns = Some(self.heartbeat_ns.map_or(sent_ns, |t| t.max(sent_ns)));
     }
 
-    /// An arm status or feedback frame arrived.
+    /// An arm status or feedback frame arrived. While moving, a status's `applied_seq` must
+    /// name a setpoint sent within the acknowledgement window of the newest one, and the
+    /// feedback that follows it must lie within `arm.max_following_error_mm` of the path of
+    /// the setpoints sent within the following window up to the applied one
+    /// ([`plausibility`]); either failing stops the arm and latches `Fault`.
     pub fn on_arm_report(&mut self, report: ArmReport, now_ns: u64) {
         self.arm_report_ns = Some(now_ns);
         match report {
-            ArmReport::Feedback { pose } => self.measured = Some(to_isometry(&pose)),
-            ArmReport::Status { state, error, .. } => {
+            ArmReport::Feedback { pose } => {
+                let measured = to_isometry(&pose);
+                self.measured = Some(measured);
+                let Some(m) = self.motion.as_mut() else {
+                    return;
+                };
+                let position = measured.translation.vector.into();
+                let bound = self.cfg.arm_max_following_error_m;
+                let window = Window::new(self.cfg.arm_following_window_ns, self.cfg.period_ns);
+                let judged = m.arm.on_feedback(&self.setpoints, position, bound, window);
+                let p = &mut self.arm_plausibility;
+                match judged {
+                    Ok(None) => {}
+                    Ok(Some(error)) => {
+                        p.following_checks += 1;
+                        p.max_following_error_m = p.max_following_error_m.max(error);
+                    }
+                    Err(e) => {
+                        p.following_checks += 1;
+                        p.max_following_error_m = p.max_following_error_m.max(e.0);
+                        self.arm_fault(ArmFaultCause::FollowingError, now_ns);
+                    }
+                }
+            }
+            ArmReport::Status {
+                state,
+                error,
+                applied_seq,
+                ..
+            } => {
                 self.arm_state = Some(state);
                 self.arm_error_code = error;
                 if state == ArmState::Fault {
@@ -283,18 +355,70 @@ impl ControllerCore {
                         self.arm_fault_cause = ArmFaultCause::Device;
                     }
                     self.arm_streaming_requested = false;
+                    return;
+                }
+                let Some(m) = self.motion.as_mut() else {
+                    return;
+                };
+                let window = Window::new(self.cfg.arm_ack_window_ns, self.cfg.period_ns);
+                let judged = m.arm.on_status(&self.setpoints, applied_seq, window);
+                let p = &mut self.arm_plausibility;
+                match judged {
+                    Ok(lag) => p.max_ack_lag_ns = p.max_ack_lag_ns.max(lag),
+                    Err(lag) => {
+                        p.max_ack_lag_ns = p.max_ack_lag_ns.max(lag.0);
+                        self.arm_fault(ArmFaultCause::SetpointsNotApplied, now_ns);
+                    }
                 }
             }
         }
     }
 
+    /// A setpoint went onto the arm bus with wire sequence number `seq` (the hard loop calls
+    /// this for every setpoint it transmitted; the plausibility checks of the arm need it).
+    pub fn on_setpoint_sent(&mut self, seq: u8, setpoint: &Pose, now_ns: u64) {
+        let counter = self.setpoints.record(seq, setpoint.translation_m, now_ns);
+        if let Some(m) = self.motion.as_mut() {
+            m.arm.on_setpoint_sent(counter, now_ns);
+        }
+    }
+
+    /// The arm is implausible or silent during a motion: stop it (quick-stop, abort event
+    /// `ArmFault`) and latch `Fault` with `cause` until a Reset.
+    fn arm_fault(&mut self, cause: ArmFaultCause, now_ns: u64) {
+        self.abort(AbortCause::ArmFault, NO_SENSOR, f64::NAN, now_ns);
+        self.mode = ControllerMode::Fault;
+        self.arm_fault_cause = cause;
+    }
+
     /// A proximity reading arrived; a trip of a watched sensor aborts at once.
+    ///
+    /// A reading is used only if its sample counter advanced; one that repeats the previous
+    /// frame's counter or goes back is counted and dropped, and once
+    /// `sensors.max_repeated_counter` such frames came in a row the sensor is frozen: a
+    /// watched sensor aborts the approach (`AbortCause::SensorFrozen`). A reading naming a
+    /// sensor beyond the configured count (a serial frame's index) is counted and dropped.
     pub fn on_sensor(&mut self, reading: ProximityReading, now_ns: u64) {
         let index = reading.sensor as usize;
         if index >= self.cfg.sensor_count as usize {
+            self.unknown_sensor_frames = self.unknown_sensor_frames.saturating_add(1);
             return;
         }
+        let max_repeated = self.cfg.sensor_max_repeated_counter;
         let slot = &mut self.sensors[index];
+        if !slot.counter.advance(reading.seq) {
+            slot.last_fault = Some(SensorFrameFault::CounterNotAdvancing {
+                counter: reading.seq,
+            });
+            if slot.counter.is_frozen(max_repeated)
+                && let Some(m) = self.motion
+                && m.kind == MotionKind::Approach
+                && m.watched & (1 << index) != 0
+            {
+                self.abort(AbortCause::SensorFrozen, index as u32, f64::NAN, now_ns);
+            }
+            return;
+        }
         slot.last = Some(reading);
         slot.received_ns = now_ns;
         slot.frames += 1;
@@ -320,14 +444,55 @@ impl ControllerCore {
         }
     }
 
+    /// A frame arrived for sensor `sensor` (by its CAN identifier) naming sensor `claimed`
+    /// in its payload: a fault of that sensor, counted; the frame is not used.
+    pub fn on_sensor_index_mismatch(&mut self, sensor: u8, claimed: u8) {
+        if let Some(slot) = self.sensors[..self.cfg.sensor_count as usize].get_mut(sensor as usize)
+        {
+            slot.index_mismatches = slot.index_mismatches.saturating_add(1);
+            slot.last_fault = Some(SensorFrameFault::IndexMismatch { claimed });
+        } else {
+            self.unknown_sensor_frames = self.unknown_sensor_frames.saturating_add(1);
+        }
+    }
+
+    /// What the controller judged of sensor `index`'s frames (`None` beyond the count).
+    pub fn sensor_health(&self, index: usize) -> Option<SensorHealth> {
+        let slot = self.sensors[..self.cfg.sensor_count as usize].get(index)?;
+        Some(SensorHealth {
+            frozen: slot.counter.is_frozen(self.cfg.sensor_max_repeated_counter),
+            not_advancing_run: slot.counter.run(),
+            not_advancing_frames: slot.counter.refused(),
+            index_mismatches: slot.index_mismatches,
+            last_fault: slot.last_fault,
+        })
+    }
+
+    /// Frames that named a sensor beyond the configured count (not used).
+    pub fn unknown_sensor_frames(&self) -> u64 {
+        self.unknown_sensor_frames
+    }
+
+    /// What the plausibility checks of the arm measured so far.
+    pub fn arm_plausibility(&self) -> ArmPlausibility {
+        self.arm_plausibility
+    }
+
     /// A motion request arrived; it is started or refused (with the reason in the state).
     pub fn on_request(&mut self, req: &MotionRequest, now_ns: u64) {
         if let Err(r) = self.try_request(req, now_ns) {
-            self.refused_request_id = req.request_id;
-            self.refusal_code = r.code;
-            self.refusal = r.reason;
-            self.outbox.request_done = true;
+            self.refuse(req.request_id, r.code, r.reason);
         }
+    }
+
+    /// Refuses request `request_id` without looking at it (request admission, see
+    /// [`crate::admission`]): the refusal shows in the state like any other, and nothing
+    /// else changes.
+    pub fn refuse(&mut self, request_id: u64, code: RefusalCode, reason: Reason) {
+        self.refused_request_id = request_id;
+        self.refusal_code = code;
+        self.refusal = reason;
+        self.outbox.request_done = true;
     }
 
     fn try_request(&mut self, req: &MotionRequest, now_ns: u64) -> Result<(), Refusal> {
@@ -599,6 +764,7 @@ impl ControllerCore {
                 0
             },
             trip_distance_m: req.trip_distance_m,
+            arm: MotionWatch::new(self.commanded.translation.vector.into()),
         });
         self.begin_request(req.request_id);
         self.mode = match kind {
@@ -642,6 +808,15 @@ impl ControllerCore {
                 continue;
             }
             let slot = &self.sensors[i];
+            if slot.counter.is_frozen(self.cfg.sensor_max_repeated_counter) {
+                return Err(refused(
+                    RefusalCode::SensorFrozen,
+                    format_args!(
+                        "sensor {i} is frozen: its sample counter has not advanced for {} frames",
+                        slot.counter.run()
+                    ),
+                ));
+            }
             let Some(last) = slot.last else {
                 return Err(refused(
                     RefusalCode::SensorSilent,
@@ -900,9 +1075,7 @@ impl ControllerCore {
             return;
         }
         if !self.arm_fresh(now_ns) {
-            self.abort(AbortCause::ArmFault, NO_SENSOR, f64::NAN, now_ns);
-            self.mode = ControllerMode::Fault;
-            self.arm_fault_cause = ArmFaultCause::FeedbackLost;
+            self.arm_fault(ArmFaultCause::FeedbackLost, now_ns);
             return;
         }
         if let Some(m) = self.motion
@@ -927,7 +1100,9 @@ impl ControllerCore {
         };
         self.outbox.quick_stop = Some(match cause {
             AbortCause::Proximity => StopReason::ProximityTrip,
-            AbortCause::SensorFault | AbortCause::SensorSilent => StopReason::SensorFault,
+            AbortCause::SensorFault | AbortCause::SensorSilent | AbortCause::SensorFrozen => {
+                StopReason::SensorFault
+            }
             AbortCause::SupervisorLost => StopReason::SupervisorLost,
             AbortCause::ArmFault | AbortCause::GripperFault => StopReason::Requested,
         });

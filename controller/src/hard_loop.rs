@@ -7,12 +7,16 @@
 //! the core, and takes the commands the core queued. Between iterations, with
 //! [`WaitStrategy::SpinPoll`], it keeps draining the
 //! sensor inputs, so a trip is turned into a quick-stop within microseconds: that is the
-//! sensor-abort path ([`HardLoop::poll_sensors`]).
+//! sensor-abort path ([`HardLoop::poll_sensors`]). Every setpoint that went onto the arm bus
+//! is reported to the core with its wire sequence number
+//! ([`ControllerCore::on_setpoint_sent`]): the arm's `applied_seq` and following error are
+//! judged against it.
 //!
 //! Real-time budget: everything here is allocated and opened in [`HardLoop::new`]; the
 //! cyclic calls do bounded work (at most [`MAX_FRAMES_PER_DRAIN`] frames per bus per call),
 //! never allocate, never lock, and never log (tests/no_alloc.rs proves the first).
 
+use crate::admission::RequestAdmission;
 use crate::clock::Clock;
 use crate::config::{Resolved, WaitStrategy};
 use crate::core::{ControllerCore, GripperCommand, Outbox};
@@ -20,7 +24,8 @@ use crate::stats::LoopStatistics;
 use drivers::can::{CanBus, CanFrame};
 use drivers::protocol::arm_can::{ArmCanLayout, ArmReportDecoder, StopReason};
 use drivers::protocol::gripper::Gripper;
-use drivers::protocol::proximity_can::ProximityCanLayout;
+use drivers::protocol::pack::SEQ_MODULO;
+use drivers::protocol::proximity_can::{ProximityCanError, ProximityCanLayout};
 use drivers::protocol::proximity_serial::SerialFrameDecoder;
 use drivers::serial::SerialLink;
 use iceoryx2::port::notifier::Notifier;
@@ -119,6 +124,8 @@ pub struct HardLoop<B: CanBus, S: SerialLink> {
     io: IoCounters,
     stats: LoopStatistics,
     last_tick_ns: u64,
+    /// Request admission: the one trusted writer, request age and id order.
+    admission: RequestAdmission,
 }
 
 impl<B: CanBus, S: SerialLink> HardLoop<B, S> {
@@ -166,6 +173,7 @@ impl<B: CanBus, S: SerialLink> HardLoop<B, S> {
             .validate()
             .map_err(|e| LoopError::Config(e.to_string()))?;
         let period = cfg.period_ns;
+        let admission = RequestAdmission::new(cfg.max_request_age_ns);
         Ok(Self {
             core: ControllerCore::new(cfg),
             sensors,
@@ -188,6 +196,7 @@ impl<B: CanBus, S: SerialLink> HardLoop<B, S> {
             io: IoCounters::default(),
             stats: LoopStatistics::new(period, realtime_flags),
             last_tick_ns: now_ns,
+            admission,
         })
     }
 
@@ -208,7 +217,11 @@ impl<B: CanBus, S: SerialLink> HardLoop<B, S> {
         match self.proximity.decode(frame) {
             Ok(Some(reading)) => return self.core.on_sensor(reading, now_ns),
             Ok(None) => {}
-            Err(_) => {
+            Err(e) => {
+                if let ProximityCanError::IndexMismatch { sensor, claimed } = e {
+                    // A fault of that sensor (its id says one sensor, its payload another).
+                    self.core.on_sensor_index_mismatch(sensor, claimed);
+                }
                 self.io.malformed_frames += 1;
                 return;
             }
@@ -367,6 +380,8 @@ impl<B: CanBus, S: SerialLink> HardLoop<B, S> {
                         && hb.stamp.tov_ns != 0
                     {
                         self.core.on_heartbeat(hb.stamp.tov_ns.min(now));
+                        // Its process is the one trusted writer of requests.
+                        self.admission.on_heartbeat(hb.payload());
                     }
                 }
                 Ok(None) => break,
@@ -380,7 +395,12 @@ impl<B: CanBus, S: SerialLink> HardLoop<B, S> {
             match self.ports.requests.receive() {
                 Ok(Some(req)) => {
                     let req = *req.payload();
-                    self.core.on_request(&req, clock.now_ns());
+                    let now = clock.now_ns();
+                    // Admission first (sender, age, id order), then the core's judgement.
+                    match self.admission.admit(&req, now) {
+                        Ok(()) => self.core.on_request(&req, now),
+                        Err(n) => self.core.refuse(req.request_id, n.code, n.reason),
+                    }
                 }
                 Ok(None) => break,
                 Err(_) => {
@@ -444,8 +464,16 @@ impl<B: CanBus, S: SerialLink> HardLoop<B, S> {
         {
             self.setpoint_seq = self.setpoint_seq.wrapping_add(1);
             if let Ok(frames) = self.arm_layout.setpoint(&pose, self.setpoint_seq) {
+                let mut sent = true;
                 for f in &frames {
-                    self.transmit_arm(f);
+                    sent &= self.transmit_arm(f);
+                }
+                if sent {
+                    // The core checks the arm's `applied_seq` and following error against
+                    // what went out (the wire carries the number modulo 64).
+                    let now = clock.now_ns();
+                    self.core
+                        .on_setpoint_sent(self.setpoint_seq % SEQ_MODULO, &pose, now);
                 }
             }
         }
@@ -493,6 +521,8 @@ impl<B: CanBus, S: SerialLink> HardLoop<B, S> {
             + self.arm_bus.as_ref().map_or(0, |b| b.malformed_frames());
         self.stats
             .set_frame_counters(malformed, self.serial_decoder.garbage_bytes());
+        self.stats
+            .set_delivery_counters(self.admission.counters(), self.io.publish_errors);
         self.state_seq += 1;
         let Ok(sample) = self.ports.state.loan_uninit() else {
             self.io.publish_errors += 1;

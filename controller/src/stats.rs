@@ -1,5 +1,6 @@
 //! Loop statistics, updated every iteration without allocation.
 
+use crate::admission::AdmissionCounters;
 use shm_schema::LoopStats;
 
 /// Running statistics of the hard loop.
@@ -41,6 +42,17 @@ impl LoopStatistics {
         self.stats.serial_garbage_bytes = garbage_bytes;
     }
 
+    /// What the loop's inputs lost or refused ([`AdmissionCounters`]) and how many of its
+    /// own sends failed.
+    pub fn set_delivery_counters(&mut self, admission: AdmissionCounters, publish_errors: u64) {
+        let s = &mut self.stats;
+        s.requests_received = admission.requests_received;
+        s.requests_not_admitted = admission.requests_not_admitted;
+        s.requests_lost = admission.requests_lost;
+        s.heartbeats_lost = admission.heartbeats_lost;
+        s.publish_errors = publish_errors;
+    }
+
     pub fn snapshot(&self) -> LoopStats {
         self.stats
     }
@@ -62,5 +74,30 @@ mod tests {
         assert_eq!(snap.mean_jitter_ns, 13);
         assert_eq!(snap.worst_iteration_ns, 1_500_000);
         assert_eq!(snap.overruns, 1);
+    }
+
+    #[test]
+    fn delivery_counters_reach_the_snapshot() {
+        let mut s = LoopStatistics::new(1_000_000, 0);
+        s.set_delivery_counters(
+            AdmissionCounters {
+                requests_received: 5,
+                requests_not_admitted: 2,
+                requests_lost: 1,
+                heartbeats_lost: 3,
+            },
+            4,
+        );
+        let snap = s.snapshot();
+        assert_eq!(
+            (
+                snap.requests_received,
+                snap.requests_not_admitted,
+                snap.requests_lost,
+                snap.heartbeats_lost,
+                snap.publish_errors
+            ),
+            (5, 2, 1, 3, 4)
+        );
     }
 }

@@ -2,7 +2,7 @@
 
 use controller::config::ControllerConfig;
 use controller::core::GripperCommand;
-use controller::core::{ControllerCore, Outbox};
+use controller::core::{ControllerCore, Outbox, SensorFrameFault};
 use drivers::protocol::arm_can::{ArmReport, ArmState, ControlCommand, StopReason, error_code};
 use drivers::protocol::gripper::{
     Activation, GripperError, GripperFault, GripperStatus, ObjectStatus, Operation,
@@ -10,7 +10,7 @@ use drivers::protocol::gripper::{
 use drivers::protocol::proximity::{ProximityReading, SensorStatus};
 use shm_schema::{
     AbortCause, ArmFaultCause, ControllerMode, ControllerState, GripperFaultCause,
-    GripperObjectStatus, GripperRequestState, MotionKind, MotionRequest, Pose, Stamp,
+    GripperObjectStatus, GripperRequestState, MotionKind, MotionRequest, Pose, RefusalCode, Stamp,
 };
 
 const MS: u64 = 1_000_000;
@@ -19,6 +19,15 @@ struct Rig {
     core: ControllerCore,
     now: u64,
     last: Outbox,
+    /// Each sensor's sample counter (advances with every frame [`Rig::sensor`] sends).
+    sensor_seq: [u8; 2],
+    /// The setpoint sequence number of the hard loop (wraps at 256, 64 on the wire).
+    setpoint_seq: u8,
+    /// The last setpoint "sent" (wire number and pose): the rig's arm applies it and is
+    /// there at its next report, like an arm that follows without lag.
+    applied: Option<(u8, Pose)>,
+    /// Every setpoint "sent", oldest first (wire number, pose).
+    sent: Vec<(u8, Pose)>,
 }
 
 fn pose(x: f64, y: f64, z: f64) -> Pose {
@@ -33,6 +42,7 @@ fn request(id: u64, kind: MotionKind, target: Pose) -> MotionRequest {
         stamp: Stamp::default(),
         request_id: id,
         kind: kind as u32,
+        sender_pid: 0,
         target,
         speed_m_s: 0.0,
         watched_sensors: 0,
@@ -67,6 +77,10 @@ impl Rig {
             core: ControllerCore::new(cfg),
             now: 0,
             last: Outbox::default(),
+            sensor_seq: [0; 2],
+            setpoint_seq: 0,
+            applied: None,
+            sent: Vec::new(),
         };
         // Comes up stopped: the first thing it asks of the arm is a halt, and of a gripper
         // an activation.
@@ -81,45 +95,75 @@ impl Rig {
         rig
     }
 
-    /// One millisecond of a healthy world: heartbeat, arm feedback, sensors far away.
+    /// One millisecond of a healthy world: heartbeat, an arm report (it applied the last
+    /// setpoint sent and is there; before any, it is at (0.4, 0, 0.3)), sensors far away.
     fn feed_world(&mut self, sensor_distance_m: f32) {
         self.core.on_heartbeat(self.now);
-        self.core.on_arm_report(
-            ArmReport::Status {
-                state: ArmState::Streaming,
-                error: 0,
-                applied_seq: 0,
-                quick_stops: 0,
-            },
-            self.now,
-        );
-        self.core.on_arm_report(
-            ArmReport::Feedback {
-                pose: pose(0.4, 0.0, 0.3),
-            },
-            self.now,
-        );
+        let (seq, at) = self.applied.unwrap_or((0, pose(0.4, 0.0, 0.3)));
+        self.arm_reports(seq, at);
         for sensor in 0..2 {
             self.sensor(sensor, sensor_distance_m, SensorStatus::Ok);
         }
     }
 
+    /// An arm report: a streaming STATUS acknowledging wire number `applied_seq`, then the
+    /// FEEDBACK of the TCP at `at`.
+    fn arm_reports(&mut self, applied_seq: u8, at: Pose) {
+        self.core.on_arm_report(
+            ArmReport::Status {
+                state: ArmState::Streaming,
+                error: 0,
+                applied_seq,
+                quick_stops: 0,
+            },
+            self.now,
+        );
+        self.core
+            .on_arm_report(ArmReport::Feedback { pose: at }, self.now);
+    }
+
+    /// A frame of `sensor`, its counter advanced.
     fn sensor(&mut self, sensor: u8, distance_m: f32, status: SensorStatus) {
+        let seq = &mut self.sensor_seq[sensor as usize];
+        *seq = seq.wrapping_add(1);
+        let seq = *seq;
+        self.sensor_frame(sensor, distance_m, status, seq);
+    }
+
+    /// A frame of `sensor` with sample counter `seq` (the rig's counter is not changed).
+    fn sensor_frame(&mut self, sensor: u8, distance_m: f32, status: SensorStatus, seq: u8) {
         self.core.on_sensor(
             ProximityReading {
                 sensor,
                 distance_m,
                 status,
-                seq: 0,
+                seq,
             },
             self.now,
         );
     }
 
+    /// One millisecond of the loop: tick, then "send" what was queued as the hard loop does
+    /// (a setpoint goes out unless a quick-stop is pending, and the core hears of it).
     fn tick(&mut self) -> Outbox {
-        self.now += MS;
-        self.core.tick(self.now, 0.001);
+        self.tick_by(1)
+    }
+
+    /// A tick after `ms` milliseconds of wall time (a stalled loop: the generator advances
+    /// at most four periods, as `HardLoop` clamps it).
+    fn tick_by(&mut self, ms: u64) -> Outbox {
+        self.now += ms * MS;
+        self.core.tick(self.now, (ms.min(4) as f64) * 0.001);
         self.last = self.core.take_outbox();
+        if let Some(setpoint) = self.last.setpoint
+            && self.last.quick_stop.is_none()
+        {
+            self.setpoint_seq = self.setpoint_seq.wrapping_add(1);
+            let seq = self.setpoint_seq % 64;
+            self.core.on_setpoint_sent(seq, &setpoint, self.now);
+            self.applied = Some((seq, setpoint));
+            self.sent.push((seq, setpoint));
+        }
         self.last
     }
 
@@ -1044,4 +1088,385 @@ fn safety_timeouts_stay_in_wall_time_under_a_time_scale() {
     }
     let i = stop_at.expect("heartbeat loss never stopped the arm");
     assert!((99..=101).contains(&i), "stopped after {i} wall ms");
+}
+
+// ---- plausibility: frozen sensors, foreign frames, the arm's acknowledgement and following
+
+#[test]
+fn a_frozen_sensor_aborts_a_watched_approach_and_refuses_one_until_its_counter_advances() {
+    let mut rig = Rig::new();
+    rig.start_approach();
+    for _ in 0..5 {
+        rig.feed_world(0.5);
+        assert!(rig.tick().abort.is_none());
+    }
+    // Sensor 1's frames keep coming, its counter stuck at the last value. Two repeats are
+    // tolerated, and never used: the near reading in them trips nothing.
+    let frozen = rig.sensor_seq[1];
+    for _ in 0..2 {
+        rig.sensor_frame(1, 0.001, SensorStatus::Ok, frozen);
+        assert!(rig.core.take_outbox().is_empty());
+    }
+    assert_eq!(rig.core.mode(), ControllerMode::Approaching);
+    let h = rig.core.sensor_health(1).unwrap();
+    assert_eq!(
+        (h.frozen, h.not_advancing_run, h.not_advancing_frames),
+        (false, 2, 2)
+    );
+    assert_eq!(
+        h.last_fault,
+        Some(SensorFrameFault::CounterNotAdvancing { counter: frozen })
+    );
+    assert!((rig.state().sensors[1].distance_m - 0.5).abs() < 1e-6);
+    // The third in a row (sensors.max_repeated_counter = 3): frozen, aborted in that call.
+    rig.sensor_frame(1, 0.5, SensorStatus::Ok, frozen);
+    let out = rig.core.take_outbox();
+    assert_eq!(out.quick_stop, Some(StopReason::SensorFault));
+    assert!(out.setpoint.is_none());
+    let abort = out.abort.expect("an abort");
+    assert_eq!(abort.cause, AbortCause::SensorFrozen as u32);
+    assert_eq!((abort.sensor, abort.request_id), (1, 7));
+    assert_eq!(rig.core.mode(), ControllerMode::Aborted);
+    assert!(rig.core.sensor_health(1).unwrap().frozen);
+
+    // Recovery is a Reset; while the counter stays frozen, an approach watching the sensor
+    // is refused by its own code.
+    rig.core
+        .on_request(&request(8, MotionKind::Reset, Pose::IDENTITY), rig.now);
+    assert_eq!(rig.core.mode(), ControllerMode::Holding);
+    rig.core.on_heartbeat(rig.now);
+    rig.sensor(0, 0.5, SensorStatus::Ok);
+    rig.sensor_frame(1, 0.5, SensorStatus::Ok, frozen);
+    let reason = rig.refusal_of(approach(9, pose(0.4, 0.0, 0.2)));
+    assert!(reason.contains("sensor 1 is frozen"), "{reason}");
+    assert_eq!(rig.state().refusal_code, RefusalCode::SensorFrozen as u32);
+    // The counter advances: the sensor is trusted again and the approach starts.
+    rig.sensor(1, 0.5, SensorStatus::Ok);
+    assert!(!rig.core.sensor_health(1).unwrap().frozen);
+    rig.core
+        .on_request(&approach(10, pose(0.4, 0.0, 0.2)), rig.now);
+    assert_eq!(rig.core.mode(), ControllerMode::Approaching);
+}
+
+#[test]
+fn a_counter_that_goes_back_is_frozen_too_and_only_watched_sensors_abort() {
+    // With max_repeated_counter = 1 the first frame that does not advance freezes.
+    let mut rig = Rig::with(|f| f.sensors.max_repeated_counter = 1);
+    let mut req = approach(7, pose(0.4, 0.0, 0.2));
+    req.watched_sensors = 0b01;
+    rig.core.on_request(&req, rig.now);
+    rig.tick();
+    // Sensor 1 (not watched) goes back: frozen, but nothing aborts.
+    let back = rig.sensor_seq[1].wrapping_sub(5);
+    rig.sensor_frame(1, 0.5, SensorStatus::Ok, back);
+    assert!(rig.core.sensor_health(1).unwrap().frozen);
+    assert!(rig.core.take_outbox().abort.is_none());
+    assert_eq!(rig.core.mode(), ControllerMode::Approaching);
+    // A frame that advances from it is used again (a sensor that restarted its count is
+    // followed after one refused frame).
+    rig.sensor_frame(1, 0.3, SensorStatus::Ok, back.wrapping_add(1));
+    assert!(!rig.core.sensor_health(1).unwrap().frozen);
+    assert!((rig.state().sensors[1].distance_m - 0.3).abs() < 1e-6);
+    // Sensor 0 (watched) goes back once: aborted.
+    let back = rig.sensor_seq[0].wrapping_sub(1);
+    rig.sensor_frame(0, 0.5, SensorStatus::Ok, back);
+    let abort = rig.core.take_outbox().abort.expect("an abort");
+    assert_eq!(abort.cause, AbortCause::SensorFrozen as u32);
+    assert_eq!(abort.sensor, 0);
+}
+
+#[test]
+fn frames_naming_another_sensor_are_counted_against_it_and_never_used() {
+    let mut rig = Rig::new();
+    rig.start_approach();
+    let before = rig.state().sensors;
+    // CAN: a frame on sensor 0's identifier whose payload says sensor 1 (the hard loop's
+    // decoder refuses it and tells the core whose it was).
+    rig.core.on_sensor_index_mismatch(0, 1);
+    let h = rig.core.sensor_health(0).unwrap();
+    assert_eq!(h.index_mismatches, 1);
+    assert_eq!(
+        h.last_fault,
+        Some(SensorFrameFault::IndexMismatch { claimed: 1 })
+    );
+    assert_eq!(rig.core.sensor_health(1).unwrap().index_mismatches, 0);
+    // Serial: the index is the only name a frame has; one beyond the configured sensors is
+    // counted and dropped, whatever it reads.
+    rig.sensor_frame(5, 0.001, SensorStatus::Fault, 1);
+    rig.core.on_sensor_index_mismatch(7, 0);
+    assert_eq!(rig.core.unknown_sensor_frames(), 2);
+    assert!(rig.core.sensor_health(5).is_none());
+    // Neither is a reading: nothing aborts, nothing changes.
+    assert!(rig.core.take_outbox().is_empty());
+    assert_eq!(rig.core.mode(), ControllerMode::Approaching);
+    let after = rig.state().sensors;
+    for i in 0..2 {
+        assert_eq!(before[i].frames, after[i].frames);
+        assert_eq!(before[i].distance_m, after[i].distance_m);
+    }
+}
+
+/// Ticks until the motion ends or the arm faults, feeding a healthy world but for the arm's
+/// report, which `arm` makes from the rig (it returns the wire number acknowledged and the
+/// pose measured); returns the tick that faulted, if one did.
+fn run_with_arm(rig: &mut Rig, ticks: u32, mut arm: impl FnMut(&Rig) -> (u8, Pose)) -> Option<u32> {
+    for i in 0..ticks {
+        rig.core.on_heartbeat(rig.now);
+        let (seq, at) = arm(rig);
+        rig.arm_reports(seq, at);
+        for sensor in 0..2 {
+            rig.sensor(sensor, 0.5, SensorStatus::Ok);
+        }
+        let out = rig.tick();
+        if out.quick_stop.is_some() {
+            return Some(i);
+        }
+        if out.request_done {
+            return None;
+        }
+    }
+    None
+}
+
+fn distance(a: &Pose, b: &Pose) -> f64 {
+    let d: Vec<f64> = (0..3)
+        .map(|i| a.translation_m[i] - b.translation_m[i])
+        .collect();
+    (d[0] * d[0] + d[1] * d[1] + d[2] * d[2]).sqrt()
+}
+
+#[test]
+fn a_healthy_arm_is_judged_on_every_report_and_never_trips() {
+    let mut rig = Rig::new();
+    rig.core.on_request(
+        &request(3, MotionKind::MoveTo, pose(0.4, 0.3, 0.3)),
+        rig.now,
+    );
+    // 850 reports: the sequence number wraps at 64 thirteen times.
+    let faulted = run_with_arm(&mut rig, 2000, |r| {
+        r.applied.unwrap_or((0, pose(0.4, 0.0, 0.3)))
+    });
+    assert_eq!(faulted, None);
+    assert_eq!(rig.state().completed_request_id, 3);
+    let p = rig.core.arm_plausibility();
+    assert!(p.following_checks > 800, "{p:?}");
+    assert!(p.max_following_error_m < 1e-9, "{p:?}");
+    assert!(p.max_ack_lag_ns <= MS, "{p:?}");
+}
+
+#[test]
+fn an_arm_that_stops_following_faults_with_its_following_error_until_a_reset() {
+    let mut rig = Rig::with(|f| f.arm.max_following_error_mm = 10.0);
+    rig.core.on_request(
+        &request(3, MotionKind::MoveTo, pose(0.4, 0.3, 0.3)),
+        rig.now,
+    );
+    let healthy = |r: &Rig| r.applied.unwrap_or((0, pose(0.4, 0.0, 0.3)));
+    assert_eq!(run_with_arm(&mut rig, 100, healthy), None);
+    assert!(rig.core.arm_plausibility().max_following_error_m < 1e-9);
+    // The arm stops where it is (a collision, a brake) but goes on acknowledging every
+    // setpoint and reporting its (unchanging) position.
+    let stuck = rig.applied.unwrap().1;
+    let faulted = run_with_arm(&mut rig, 500, |r| (r.applied.unwrap().0, stuck));
+    assert!(faulted.is_some(), "the stuck arm was never noticed");
+    assert_eq!(rig.last.quick_stop, Some(StopReason::Requested));
+    assert!(rig.last.setpoint.is_none());
+    assert_eq!(rig.last.abort.unwrap().cause, AbortCause::ArmFault as u32);
+    assert_eq!(rig.core.mode(), ControllerMode::Fault);
+    let s = rig.state();
+    assert_eq!(s.arm_fault_cause, ArmFaultCause::FollowingError as u32);
+    // It tripped on the first report past the bound: the setpoint it had applied then was
+    // just over 10 mm from where it stood.
+    let error = rig.core.arm_plausibility().max_following_error_m;
+    assert!(error > 0.010 && error < 0.0115, "{error}");
+    // Nothing moves until a Reset, which clears the cause.
+    let reason = rig.refusal_of(request(4, MotionKind::MoveTo, pose(0.4, 0.0, 0.3)));
+    assert!(reason.contains("Fault"), "{reason}");
+    rig.core
+        .on_request(&request(5, MotionKind::Reset, Pose::IDENTITY), rig.now);
+    assert_eq!(rig.core.mode(), ControllerMode::Holding);
+    assert_eq!(rig.state().arm_fault_cause, ArmFaultCause::None as u32);
+}
+
+#[test]
+fn under_a_time_scale_the_arm_is_judged_against_the_setpoints_it_applied_not_the_newest() {
+    // At 200x and 0.5 m/s one 1 ms tick moves the setpoint 100 mm of cell space. An arm
+    // whose report is two ticks late, and that has only covered half the way from the
+    // setpoint of its previous report to the one it now acknowledges, is on its path: no
+    // following error, even with a 1 mm bound, though the newest setpoint leads it by
+    // about 200 mm.
+    let mut rig = Rig::with(|f| {
+        f.motion.time_scale = 200.0;
+        f.arm.max_following_error_mm = 1.0;
+    });
+    rig.core.on_request(
+        &request(3, MotionKind::MoveTo, pose(-0.4, 0.0, 0.3)),
+        rig.now,
+    );
+    let mut lead = 0.0f64;
+    let faulted = run_with_arm(&mut rig, 100, |r| {
+        let n = r.sent.len();
+        if n < 3 {
+            return (0, pose(0.4, 0.0, 0.3));
+        }
+        let (seq, applied) = r.sent[n - 3];
+        let previous = if n >= 4 {
+            r.sent[n - 4].1
+        } else {
+            pose(0.4, 0.0, 0.3)
+        };
+        let mut at = applied;
+        for i in 0..3 {
+            at.translation_m[i] = 0.5 * (applied.translation_m[i] + previous.translation_m[i]);
+        }
+        (seq, at)
+    });
+    for (_, p) in &rig.sent {
+        lead = lead.max(distance(p, &rig.sent[0].1));
+    }
+    assert_eq!(faulted, None, "{:?}", rig.state().arm_fault_cause);
+    assert_eq!(rig.state().completed_request_id, 3);
+    let p = rig.core.arm_plausibility();
+    assert!(p.following_checks > 5, "{p:?}");
+    assert!(p.max_following_error_m < 1e-9, "{p:?}");
+    assert!(lead > 0.7, "the move went {lead} m");
+    // The same arm against the newest setpoint would have been over 200 mm off.
+    let s = rig.sent.len();
+    assert!(distance(&rig.sent[s / 2].1, &rig.sent[s / 2 - 2].1) > 0.19);
+}
+
+#[test]
+fn an_arm_that_does_not_apply_the_setpoints_faults_but_a_stall_of_either_side_does_not() {
+    // Acknowledgement window: arm.feedback_timeout_ms = 50 ms (under 56 periods at 1 kHz).
+    let mut rig = Rig::new();
+    rig.core.on_request(
+        &request(3, MotionKind::MoveTo, pose(0.4, 0.5, 0.3)),
+        rig.now,
+    );
+    let healthy = |r: &Rig| r.applied.unwrap_or((0, pose(0.4, 0.0, 0.3)));
+    assert_eq!(run_with_arm(&mut rig, 20, healthy), None);
+    // The loop stalls for 80 ms: the arm keeps reporting the last setpoint, nothing new was
+    // sent meanwhile, so nothing lags.
+    let (seq, at) = rig.applied.unwrap();
+    let stall_start = rig.now;
+    for _ in 0..80 {
+        rig.now += MS;
+        rig.core.on_heartbeat(rig.now);
+        rig.arm_reports(seq, at);
+        rig.sensor(0, 0.5, SensorStatus::Ok);
+        rig.sensor(1, 0.5, SensorStatus::Ok);
+    }
+    // The loop's next tick is the one 80 ms after the last.
+    rig.now = stall_start;
+    let out = rig.tick_by(80);
+    assert!(
+        out.quick_stop.is_none(),
+        "{:?} {:?}",
+        out.abort,
+        rig.state().arm_fault_cause
+    );
+    assert_eq!(run_with_arm(&mut rig, 5, healthy), None);
+    // The arm stalls for 40 ms (no reports), then reports the newest setpoint.
+    for _ in 0..40 {
+        rig.core.on_heartbeat(rig.now);
+        rig.sensor(0, 0.5, SensorStatus::Ok);
+        rig.sensor(1, 0.5, SensorStatus::Ok);
+        assert!(rig.tick().quick_stop.is_none());
+    }
+    assert_eq!(run_with_arm(&mut rig, 5, healthy), None);
+    assert_eq!(rig.core.mode(), ControllerMode::Moving);
+    // The arm stops applying setpoints: it reports the same number (and stays where that
+    // setpoint put it) while the loop streams on. Faulted once the one it applied was sent
+    // more than 50 ms before the newest.
+    let (seq, at) = rig.applied.unwrap();
+    let faulted = run_with_arm(&mut rig, 200, |_| (seq, at));
+    let tick = faulted.expect("never faulted");
+    assert!((49..=51).contains(&tick), "faulted after {tick} setpoints");
+    assert_eq!(rig.core.mode(), ControllerMode::Fault);
+    assert_eq!(
+        rig.state().arm_fault_cause,
+        ArmFaultCause::SetpointsNotApplied as u32
+    );
+    assert_eq!(rig.last.abort.unwrap().cause, AbortCause::ArmFault as u32);
+}
+
+#[test]
+fn an_arm_that_never_takes_a_setpoint_of_the_motion_faults() {
+    // It keeps acknowledging the hold setpoints' number from before the motion began.
+    let mut rig = Rig::new();
+    for _ in 0..10 {
+        rig.feed_world(0.5);
+        rig.tick();
+    }
+    rig.core.on_request(
+        &request(3, MotionKind::MoveTo, pose(0.4, 0.5, 0.3)),
+        rig.now,
+    );
+    let before = rig.applied.unwrap_or((0, pose(0.4, 0.0, 0.3)));
+    let faulted = run_with_arm(&mut rig, 200, |_| before);
+    let tick = faulted.expect("never faulted");
+    assert!((50..=53).contains(&tick), "faulted after {tick} setpoints");
+    assert_eq!(
+        rig.state().arm_fault_cause,
+        ArmFaultCause::SetpointsNotApplied as u32
+    );
+}
+
+#[test]
+fn an_arm_catching_up_with_a_setpoint_that_jumped_after_a_stall_is_not_a_following_error() {
+    // At 200x and 0.1 m/s a stalled loop's next tick advances four periods (HardLoop's
+    // clamp): the setpoint jumps 80 mm of cell space, eight times the bound. An arm that
+    // moves at most 0.25 m/s (50 mm a tick) needs several reports to catch up; it is on the
+    // path of the setpoints of the following window all along. One that stays put is
+    // noticed once the window has moved past it.
+    let config = |f: &mut ControllerConfig| {
+        f.motion.time_scale = 200.0;
+        f.arm.max_following_error_mm = 10.0;
+    };
+    let start = pose(0.8, -0.8, 0.3);
+    let target = pose(-0.8, 0.8, 0.3);
+    for stuck_after_stall in [false, true] {
+        let mut rig = Rig::with(config);
+        rig.applied = None;
+        rig.core
+            .on_arm_report(ArmReport::Feedback { pose: start }, rig.now);
+        let mut req = request(3, MotionKind::MoveTo, target);
+        req.speed_m_s = 0.1;
+        rig.core.on_request(&req, rig.now);
+        assert_eq!(rig.core.mode(), ControllerMode::Moving);
+        let mut at = start;
+        let mut arm = move |r: &Rig, stuck: bool| -> (u8, Pose) {
+            let Some((seq, goal)) = r.applied else {
+                return (0, at);
+            };
+            if !stuck {
+                let d = distance(&goal, &at);
+                let step = d.min(0.05);
+                for i in 0..3 {
+                    at.translation_m[i] +=
+                        (goal.translation_m[i] - at.translation_m[i]) * step / d.max(1e-12);
+                }
+            }
+            (seq, at)
+        };
+        assert_eq!(run_with_arm(&mut rig, 3, |r| arm(r, false)), None);
+        // The loop stalls 30 ms (the arm has nothing new to report meanwhile).
+        rig.core.on_heartbeat(rig.now + 30 * MS);
+        let before = rig.applied.unwrap().1;
+        rig.tick_by(30);
+        let jump = distance(&rig.applied.unwrap().1, &before);
+        assert!(jump > 0.079, "the setpoint jumped {jump} m");
+        let faulted = run_with_arm(&mut rig, 500, |r| arm(r, stuck_after_stall));
+        if stuck_after_stall {
+            assert!(faulted.is_some(), "the arm that stayed put was not noticed");
+            assert_eq!(
+                rig.state().arm_fault_cause,
+                ArmFaultCause::FollowingError as u32
+            );
+        } else {
+            assert_eq!(faulted, None, "{:?}", rig.core.arm_plausibility());
+            assert_eq!(rig.state().completed_request_id, 3);
+            assert!(rig.core.arm_plausibility().max_following_error_m < 1e-6);
+        }
+    }
 }

@@ -102,9 +102,13 @@ fn the_loop_allocates_nothing_from_the_system_heap() {
         request_id += 1;
         requests
             .send_copy(MotionRequest {
-                stamp: Stamp::default(),
+                stamp: Stamp {
+                    tov_ns: shm_schema::time::monotonic_ns(),
+                    seq: request_id,
+                },
                 request_id,
                 kind: kind as u32,
+                sender_pid: std::process::id(),
                 target,
                 speed_m_s: if kind == MotionKind::Gripper {
                     0.0
@@ -149,6 +153,7 @@ fn the_loop_allocates_nothing_from_the_system_heap() {
                         seq: 1,
                     },
                     schema_fingerprint: shm_schema::SCHEMA_FINGERPRINT,
+                    pid: std::process::id(),
                     ..Heartbeat::default()
                 })
                 .unwrap();

@@ -1,13 +1,16 @@
 //! Opening the cell's iceoryx2 node and typed ports for catalogue entries.
 
-use crate::catalogue::{EventSpec, ServiceSpec};
+use crate::catalogue::{EventSpec, Overflow, ServiceSpec};
 use crate::fingerprint::{SCHEMA_FINGERPRINT, fingerprint_hex};
 use crate::messages::CameraFrameHeader;
 use core::fmt::Debug;
+use iceoryx2::identifiers::UniqueNodeId;
+use iceoryx2::node::NodeView;
 use iceoryx2::port::listener::Listener;
 use iceoryx2::port::notifier::Notifier;
-use iceoryx2::port::publisher::Publisher;
-use iceoryx2::port::subscriber::Subscriber;
+use iceoryx2::port::publisher::{Publisher, PublisherCreateError};
+use iceoryx2::port::subscriber::{Subscriber, SubscriberCreateError};
+use iceoryx2::port::{BackpressureAction, BackpressureInfo};
 use iceoryx2::prelude::*;
 use iceoryx2::service::attribute::{AttributeKey, AttributeValue, AttributeVerifier};
 use iceoryx2::service::builder::event::{EventOpenError, EventOpenOrCreateError};
@@ -56,6 +59,17 @@ pub enum BusError {
         service: String,
         port: &'static str,
         detail: String,
+    },
+    #[error(
+        "cannot create a {port} on {service:?}: the service allows {max} and {holders} \
+         holds it. Is another one already running on this cell instance? Stop it first."
+    )]
+    Held {
+        service: String,
+        port: &'static str,
+        max: usize,
+        /// Who holds the ports: process id, executable and node name of each.
+        holders: String,
     },
 }
 
@@ -159,7 +173,7 @@ impl CellBus {
             .subscriber_max_buffer_size(spec.subscriber_buffer.max(spec.history))
             .max_publishers(spec.max_publishers)
             .max_subscribers(spec.max_subscribers)
-            .enable_safe_overflow(true)
+            .enable_safe_overflow(spec.overflow == Overflow::DropOldest)
             .open_or_create_with_attributes(&verifier);
         match result {
             Ok(factory) => Ok((full, factory)),
@@ -186,7 +200,7 @@ impl CellBus {
             .subscriber_max_buffer_size(spec.subscriber_buffer.max(spec.history))
             .max_publishers(spec.max_publishers)
             .max_subscribers(spec.max_subscribers)
-            .enable_safe_overflow(true)
+            .enable_safe_overflow(spec.overflow == Overflow::DropOldest)
             .open_or_create_with_attributes(&verifier);
         match result {
             Ok(factory) => Ok((full, factory)),
@@ -247,16 +261,54 @@ impl CellBus {
     }
 
     /// A publisher on a catalogue service with a run-time suffix (e.g. a CAN bus name).
+    ///
+    /// On an [`Overflow::FailSender`] service a send to a full subscriber retries for up to
+    /// its `wait_ns`, then returns `SendError::UnableToDeliver` (the sample is not
+    /// delivered); `Ok(n)` counts the subscribers that got it. When the service's publishers
+    /// are all taken, the error names the processes holding them.
     pub fn publisher_at<T: Debug + ZeroCopySend + 'static>(
         &self,
         spec: &ServiceSpec,
         suffix: Option<&str>,
     ) -> Result<Publisher<ipc::Service, T, ()>, BusError> {
         let (full, factory) = self.pubsub::<T>(spec, suffix)?;
-        factory
-            .publisher_builder()
-            .create()
-            .map_err(port_error(full, "publisher"))
+        let create = || {
+            let builder = factory.publisher_builder();
+            match spec.overflow {
+                Overflow::DropOldest => builder.create(),
+                Overflow::FailSender { wait_ns } => builder
+                    .set_backpressure_handler(move |info: &BackpressureInfo| {
+                        if info.elapsed_time.as_nanos() < u128::from(wait_ns) {
+                            BackpressureAction::Retry
+                        } else {
+                            BackpressureAction::DiscardDataAndFail
+                        }
+                    })
+                    .create(),
+            }
+        };
+        match create() {
+            Err(PublisherCreateError::ExceedsMaxSupportedPublishers) => {
+                // A dead process's port counts until its resources are removed.
+                if remove_stale_nodes(self.node.config()) > 0
+                    && let Ok(p) = create()
+                {
+                    return Ok(p);
+                }
+                let mut nodes = Vec::new();
+                factory.dynamic_config().list_publishers(|d| {
+                    nodes.push(d.node_id);
+                    CallbackProgression::Continue
+                });
+                Err(BusError::Held {
+                    service: full,
+                    port: "publisher",
+                    max: spec.max_publishers,
+                    holders: describe_nodes(self.node.config(), &nodes),
+                })
+            }
+            other => other.map_err(port_error(full, "publisher")),
+        }
     }
 
     /// A subscriber on a catalogue service.
@@ -267,17 +319,36 @@ impl CellBus {
         self.subscriber_at(spec, None)
     }
 
-    /// A subscriber on a catalogue service with a run-time suffix.
+    /// A subscriber on a catalogue service with a run-time suffix. When the service's
+    /// subscribers are all taken, the error names the processes holding them.
     pub fn subscriber_at<T: Debug + ZeroCopySend + 'static>(
         &self,
         spec: &ServiceSpec,
         suffix: Option<&str>,
     ) -> Result<Subscriber<ipc::Service, T, ()>, BusError> {
         let (full, factory) = self.pubsub::<T>(spec, suffix)?;
-        factory
-            .subscriber_builder()
-            .create()
-            .map_err(port_error(full, "subscriber"))
+        let create = || factory.subscriber_builder().create();
+        match create() {
+            Err(SubscriberCreateError::ExceedsMaxSupportedSubscribers) => {
+                if remove_stale_nodes(self.node.config()) > 0
+                    && let Ok(s) = create()
+                {
+                    return Ok(s);
+                }
+                let mut nodes = Vec::new();
+                factory.dynamic_config().list_subscribers(|d| {
+                    nodes.push(d.node_id);
+                    CallbackProgression::Continue
+                });
+                Err(BusError::Held {
+                    service: full,
+                    port: "subscriber",
+                    max: spec.max_subscribers,
+                    holders: describe_nodes(self.node.config(), &nodes),
+                })
+            }
+            other => other.map_err(port_error(full, "subscriber")),
+        }
     }
 
     fn event(
@@ -364,6 +435,44 @@ pub fn remove_stale_nodes(config: &Config) -> usize {
         .count()
 }
 
+/// Who the nodes `ids` are, for an error message: `process 4242 (cell-controller, node
+/// "cell-controller")` for each, found in iceoryx2's node listing (the process id alone when
+/// the node is not listed as alive).
+pub fn describe_nodes(config: &Config, ids: &[UniqueNodeId]) -> String {
+    let mut out: Vec<String> = Vec::new();
+    for id in ids {
+        let mut found = None;
+        let _ = Node::<ipc::Service>::list(config, |state| {
+            if let NodeState::Alive(view) = &state
+                && view.id() == id
+            {
+                found = view.details().as_ref().map(|d| {
+                    format!(
+                        "process {} ({}, node {:?})",
+                        d.process_id().value(),
+                        String::from_utf8_lossy(d.executable().as_bytes()),
+                        d.name().as_str()
+                    )
+                });
+                return CallbackProgression::Stop;
+            }
+            CallbackProgression::Continue
+        });
+        let text = found.unwrap_or_else(|| match id.pid::<ipc::Service>() {
+            Ok(pid) => format!("process {}", pid.value()),
+            Err(_) => format!("node {id}"),
+        });
+        if !out.contains(&text) {
+            out.push(text);
+        }
+    }
+    if out.is_empty() {
+        "another process".to_owned()
+    } else {
+        out.join(" and ")
+    }
+}
+
 /// The port factory of the camera-frame service.
 type FrameFactory = iceoryx2::service::port_factory::publish_subscribe::PortFactory<
     ipc::Service,
@@ -392,5 +501,88 @@ fn open_error(
             service,
             detail: format!("{e:?}"),
         },
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::catalogue::MOTION_REQUESTS;
+    use crate::messages::MotionRequest;
+    use iceoryx2::port::SendError;
+
+    fn instance(tag: &str) -> String {
+        format!("bustest{tag}{}", std::process::id())
+    }
+
+    #[test]
+    fn a_full_request_queue_fails_at_the_sender_and_overwrites_nothing() {
+        let instance = instance("full");
+        let a = CellBus::open(&instance, "writer").unwrap();
+        let b = CellBus::open(&instance, "reader").unwrap();
+        let publisher = a.publisher::<MotionRequest>(&MOTION_REQUESTS).unwrap();
+        let subscriber = b.subscriber::<MotionRequest>(&MOTION_REQUESTS).unwrap();
+        let request = |id| MotionRequest {
+            request_id: id,
+            ..MotionRequest::default()
+        };
+        for id in 1..=MOTION_REQUESTS.subscriber_buffer as u64 {
+            assert_eq!(publisher.send_copy(request(id)), Ok(1), "request {id}");
+        }
+        // The reader reads nothing: the next send retries for the catalogue's wait, then
+        // fails at the sender instead of evicting request 1.
+        assert_eq!(
+            publisher.send_copy(request(99)),
+            Err(SendError::UnableToDeliver)
+        );
+        let mut got = Vec::new();
+        while let Some(r) = subscriber.receive().unwrap() {
+            got.push(r.request_id);
+        }
+        let sent: Vec<u64> = (1..=MOTION_REQUESTS.subscriber_buffer as u64).collect();
+        assert_eq!(
+            got, sent,
+            "every queued request arrives, in order, none evicted"
+        );
+        // Room again: sends go through.
+        assert_eq!(publisher.send_copy(request(100)), Ok(1));
+    }
+
+    #[test]
+    fn a_second_writer_or_reader_is_refused_naming_the_holder() {
+        let instance = instance("held");
+        let first = CellBus::open(&instance, "first-supervisor").unwrap();
+        let _publisher = first.publisher::<MotionRequest>(&MOTION_REQUESTS).unwrap();
+        let _subscriber = first.subscriber::<MotionRequest>(&MOTION_REQUESTS).unwrap();
+        let second = CellBus::open(&instance, "second").unwrap();
+        let pid = std::process::id().to_string();
+        for (port, err) in [
+            (
+                "publisher",
+                second
+                    .publisher::<MotionRequest>(&MOTION_REQUESTS)
+                    .map(|_| ())
+                    .unwrap_err(),
+            ),
+            (
+                "subscriber",
+                second
+                    .subscriber::<MotionRequest>(&MOTION_REQUESTS)
+                    .map(|_| ())
+                    .unwrap_err(),
+            ),
+        ] {
+            assert!(matches!(err, BusError::Held { .. }), "{err:?}");
+            let text = err.to_string();
+            println!("{text}");
+            for want in [
+                port,
+                "controller/requests",
+                &format!("process {pid}"),
+                "\"first-supervisor\"",
+            ] {
+                assert!(text.contains(want), "{port}: {text:?} lacks {want:?}");
+            }
+        }
     }
 }

@@ -5,6 +5,19 @@
 //! service's limits (iceoryx2 treats the values given when opening as minimums), so every
 //! process uses these same numbers.
 
+/// What a full subscriber buffer does to the next sample.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Overflow {
+    /// The oldest sample is dropped for the new one (iceoryx2's safe overflow): streams
+    /// whose newest sample is what counts. Silent at both ends; a reader sees it only as a
+    /// gap in `Stamp::seq`.
+    DropOldest,
+    /// Nothing is overwritten (safe overflow off): a send to a full buffer retries for up to
+    /// `wait_ns`, then fails at the sender with `SendError::UnableToDeliver` and the sample
+    /// is not delivered. For commands, where losing one silently is a fault.
+    FailSender { wait_ns: u64 },
+}
+
 /// Quality of service of one publish-subscribe service.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct ServiceSpec {
@@ -12,10 +25,11 @@ pub struct ServiceSpec {
     pub name: &'static str,
     /// Samples a late-joining subscriber receives.
     pub history: usize,
-    /// Samples a subscriber buffers before the oldest is dropped (safe overflow).
+    /// Samples a subscriber buffers; what happens when it is full is `overflow`.
     pub subscriber_buffer: usize,
     pub max_publishers: usize,
     pub max_subscribers: usize,
+    pub overflow: Overflow,
 }
 
 /// One event service.
@@ -26,22 +40,30 @@ pub struct EventSpec {
     pub max_listeners: usize,
 }
 
-/// `MotionRequest`, supervisor → controller. Not overwritten silently: 16 deep.
+/// `MotionRequest`, supervisor → controller. Never overwritten: 16 deep, and a send to a
+/// full queue (a controller that stopped reading) fails at the sender after 100 ms, so a
+/// Stop is delivered or its sender knows. One writer (the supervisor) and one reader (the
+/// controller): a second supervisor or controller on the instance is refused at start.
 pub const MOTION_REQUESTS: ServiceSpec = ServiceSpec {
     name: "controller/requests",
     history: 0,
     subscriber_buffer: 16,
-    max_publishers: 2,
-    max_subscribers: 2,
+    max_publishers: 1,
+    max_subscribers: 1,
+    overflow: Overflow::FailSender {
+        wait_ns: 100_000_000,
+    },
 };
 
-/// `ControllerState`, every loop iteration; readers want the newest.
+/// `ControllerState`, every loop iteration; readers want the newest. One publisher: a
+/// second controller on the instance is refused.
 pub const CONTROLLER_STATE: ServiceSpec = ServiceSpec {
     name: "controller/state",
     history: 1,
     subscriber_buffer: 4,
     max_publishers: 1,
     max_subscribers: 8,
+    overflow: Overflow::DropOldest,
 };
 
 /// `AbortEvent`, one per aborted motion.
@@ -51,6 +73,7 @@ pub const ABORT_EVENTS: ServiceSpec = ServiceSpec {
     subscriber_buffer: 32,
     max_publishers: 1,
     max_subscribers: 8,
+    overflow: Overflow::DropOldest,
 };
 
 /// Wakes the supervisor on an abort or a finished request (ids in `messages::wake`).
@@ -67,6 +90,7 @@ pub const SUPERVISOR_HEARTBEAT: ServiceSpec = ServiceSpec {
     subscriber_buffer: 8,
     max_publishers: 1,
     max_subscribers: 8,
+    overflow: Overflow::DropOldest,
 };
 
 /// `Heartbeat` of the controller.
@@ -76,6 +100,7 @@ pub const CONTROLLER_HEARTBEAT: ServiceSpec = ServiceSpec {
     subscriber_buffer: 8,
     max_publishers: 1,
     max_subscribers: 8,
+    overflow: Overflow::DropOldest,
 };
 
 /// `Heartbeat` of the perception process.
@@ -85,6 +110,7 @@ pub const PERCEPTION_HEARTBEAT: ServiceSpec = ServiceSpec {
     subscriber_buffer: 8,
     max_publishers: 1,
     max_subscribers: 8,
+    overflow: Overflow::DropOldest,
 };
 
 /// Camera frames: `[u8]` pixels with a `CameraFrameHeader` user header.
@@ -94,6 +120,7 @@ pub const CAMERA_FRAMES: ServiceSpec = ServiceSpec {
     subscriber_buffer: 2,
     max_publishers: 1,
     max_subscribers: 4,
+    overflow: Overflow::DropOldest,
 };
 
 /// `MarkObservation`, perception → supervisor.
@@ -103,6 +130,7 @@ pub const MARK_OBSERVATIONS: ServiceSpec = ServiceSpec {
     subscriber_buffer: 64,
     max_publishers: 1,
     max_subscribers: 4,
+    overflow: Overflow::DropOldest,
 };
 
 /// `ObjectEstimate`, perception → supervisor; history so a restarted supervisor catches up.
@@ -112,6 +140,7 @@ pub const OBJECT_ESTIMATES: ServiceSpec = ServiceSpec {
     subscriber_buffer: 32,
     max_publishers: 1,
     max_subscribers: 4,
+    overflow: Overflow::DropOldest,
 };
 
 /// `FrameReport`, perception → supervisor: what each frame held, once it is read.
@@ -121,6 +150,7 @@ pub const FRAME_REPORTS: ServiceSpec = ServiceSpec {
     subscriber_buffer: 64,
     max_publishers: 1,
     max_subscribers: 4,
+    overflow: Overflow::DropOldest,
 };
 
 /// `PerceptionCommand`, supervisor → perception.
@@ -130,6 +160,7 @@ pub const PERCEPTION_COMMANDS: ServiceSpec = ServiceSpec {
     subscriber_buffer: 16,
     max_publishers: 2,
     max_subscribers: 2,
+    overflow: Overflow::DropOldest,
 };
 
 /// `CaptureRequest`, supervisor → camera.
@@ -139,6 +170,7 @@ pub const CAPTURE_REQUESTS: ServiceSpec = ServiceSpec {
     subscriber_buffer: 16,
     max_publishers: 2,
     max_subscribers: 2,
+    overflow: Overflow::DropOldest,
 };
 
 /// `SimTruth`, virtual cell → reports and tests (never the planner).
@@ -148,6 +180,7 @@ pub const SIM_TRUTH: ServiceSpec = ServiceSpec {
     subscriber_buffer: 8,
     max_publishers: 1,
     max_subscribers: 4,
+    overflow: Overflow::DropOldest,
 };
 
 /// `Heartbeat` of the virtual cell.
@@ -157,6 +190,7 @@ pub const SIM_HEARTBEAT: ServiceSpec = ServiceSpec {
     subscriber_buffer: 8,
     max_publishers: 1,
     max_subscribers: 8,
+    overflow: Overflow::DropOldest,
 };
 
 /// Quality of service of every virtual CAN bus (`vcan/<bus>`, named at run time): each
@@ -167,6 +201,7 @@ pub const VIRTUAL_CAN_BUS: ServiceSpec = ServiceSpec {
     subscriber_buffer: 1024,
     max_publishers: 16,
     max_subscribers: 16,
+    overflow: Overflow::DropOldest,
 };
 
 /// All fixed publish-subscribe services, for listings and tests.
@@ -197,5 +232,14 @@ mod tests {
         names.dedup();
         assert_eq!(before, names.len());
         assert!(names.iter().all(|n| !n.starts_with('/') && !n.is_empty()));
+    }
+
+    #[test]
+    fn requests_are_never_overwritten_and_have_one_writer_and_one_reader() {
+        let r = super::MOTION_REQUESTS;
+        assert!(matches!(r.overflow, super::Overflow::FailSender { .. }));
+        assert_eq!((r.max_publishers, r.max_subscribers), (1, 1));
+        assert_eq!(super::CONTROLLER_STATE.max_publishers, 1);
+        assert_eq!(super::SUPERVISOR_HEARTBEAT.max_publishers, 1);
     }
 }

@@ -270,6 +270,10 @@ pub struct MotionRequest {
     pub request_id: u64,
     /// A [`MotionKind`] as `u32`.
     pub kind: u32,
+    /// Process id of the sender. The controller takes requests only from the process whose
+    /// supervisor heartbeat it follows ([`Heartbeat::pid`] on `heartbeat/supervisor`); 0 is
+    /// no process. (It fills what was padding after `kind`: the size is unchanged.)
+    pub sender_pid: u32,
     /// `T_robot_hand` to reach.
     pub target: Pose,
     /// Cruise speed of the TCP; 0 = the controller's limit. For a `Gripper` request: the
@@ -352,6 +356,21 @@ pub struct LoopStats {
     pub malformed_frames: u64,
     /// Bytes skipped while resynchronising serial lines.
     pub serial_garbage_bytes: u64,
+    /// Motion requests read from `controller/requests`.
+    pub requests_received: u64,
+    /// Requests refused before they were looked at (`RefusalCode::UntrustedSender`,
+    /// `Stale`, `IdNotIncreasing`, or no supervisor heartbeat yet).
+    pub requests_not_admitted: u64,
+    /// Requests missing from their sender's numbering (gaps in `Stamp::seq`): sent but never
+    /// read. `controller/requests` never overwrites, so a gap is a send that failed at the
+    /// sender (which was told), never a silent overflow.
+    pub requests_lost: u64,
+    /// Supervisor heartbeats missing from their numbering: the newest-wins buffer of
+    /// `heartbeat/supervisor` overflowed while the loop did not read it (iceoryx2 drops the
+    /// oldest silently; the gap is the only trace).
+    pub heartbeats_lost: u64,
+    /// Sends of the controller that failed (state, aborts, wake-ups, its heartbeat).
+    pub publish_errors: u64,
     /// Bit 0: SCHED_FIFO granted, bit 1: memory locked, bit 2: CPU affinity set.
     pub realtime_flags: u32,
 }
@@ -535,6 +554,15 @@ pub enum ArmFaultCause {
     Device = 1,
     /// The arm's status and feedback frames stopped arriving during a motion.
     FeedbackLost = 2,
+    /// During a motion the arm's status kept arriving but the setpoint it says it applied
+    /// (`applied_seq`) was sent longer before the newest one than the acknowledgement window
+    /// allows: it is not taking the setpoints (stuck, not streaming, or reporting a stale
+    /// sequence number).
+    SetpointsNotApplied = 3,
+    /// During a motion the arm's measured TCP was farther than `arm.max_following_error_mm`
+    /// from the path of the setpoints sent shortly (`arm.following_window_ms`) before the one
+    /// it says it applied.
+    FollowingError = 4,
 }
 
 impl ArmFaultCause {
@@ -543,6 +571,8 @@ impl ArmFaultCause {
             0 => Some(Self::None),
             1 => Some(Self::Device),
             2 => Some(Self::FeedbackLost),
+            3 => Some(Self::SetpointsNotApplied),
+            4 => Some(Self::FollowingError),
             _ => None,
         }
     }
@@ -576,6 +606,17 @@ pub enum RefusalCode {
     GripperNotReady = 10,
     /// The gripper failed the running request.
     GripperFailed = 11,
+    /// The request's `sender_pid` is not the process whose supervisor heartbeat the
+    /// controller follows.
+    UntrustedSender = 12,
+    /// The request's stamp is older than `safety.max_request_age_ms` (or lies in the future).
+    Stale = 13,
+    /// The request id is not greater than the last one taken from this sender.
+    IdNotIncreasing = 14,
+    /// A watched sensor is frozen: its frames keep coming but their sample counter has not
+    /// advanced for `sensors.max_repeated_counter` frames in a row (it clears when the
+    /// counter advances again).
+    SensorFrozen = 15,
 }
 
 impl RefusalCode {
@@ -593,6 +634,10 @@ impl RefusalCode {
             SensorUnderTrip,
             GripperNotReady,
             GripperFailed,
+            UntrustedSender,
+            Stale,
+            IdNotIncreasing,
+            SensorFrozen,
         ]
         .into_iter()
         .find(|c| *c as u32 == raw)
@@ -615,6 +660,9 @@ pub enum AbortCause {
     ArmFault = 5,
     /// The gripper faulted or stopped answering (see [`GripperState::fault_cause`]).
     GripperFault = 6,
+    /// A watched sensor is frozen: its frames keep coming but their sample counter has not
+    /// advanced for `sensors.max_repeated_counter` frames in a row.
+    SensorFrozen = 7,
 }
 
 impl AbortCause {
@@ -626,6 +674,7 @@ impl AbortCause {
             4 => Some(Self::SupervisorLost),
             5 => Some(Self::ArmFault),
             6 => Some(Self::GripperFault),
+            7 => Some(Self::SensorFrozen),
             _ => None,
         }
     }
@@ -669,6 +718,8 @@ pub struct Heartbeat {
     pub stamp: Stamp,
     /// A [`ProcessRole`] as `u32`.
     pub role: u32,
+    /// The sender's process id. On `heartbeat/supervisor` it names the one trusted writer:
+    /// the controller takes motion requests only with this [`MotionRequest::sender_pid`].
     pub pid: u32,
     /// The sender's [`crate::SCHEMA_FINGERPRINT`]; a mismatch is refused.
     pub schema_fingerprint: u64,
@@ -711,10 +762,12 @@ mod tests {
         assert_eq!(size_of::<Stamp>(), 16);
         assert_eq!(size_of::<Pose>(), 56);
         assert_eq!(size_of::<Name>(), 36);
+        // kind and sender_pid share one 8-byte slot.
         assert_eq!(
             size_of::<MotionRequest>(),
-            16 + 8 + 8 + 56 + 8 + 8 + 8 + 8 + 8
+            16 + 8 + (4 + 4) + 56 + 8 + 8 + 8 + 8 + 8
         );
+        assert_eq!(size_of::<LoopStats>(), 13 * 8 + 8);
         assert_eq!(size_of::<GripperState>(), 6 * 4 + 5 * 8);
         assert_eq!(size_of::<Heartbeat>(), 16 + 4 + 4 + 8);
         assert_eq!(size_of::<SensorReading>(), 24);
@@ -744,8 +797,24 @@ mod tests {
             ArmFaultCause::from_raw(2),
             Some(ArmFaultCause::FeedbackLost)
         );
-        assert_eq!(ArmFaultCause::from_raw(3), None);
+        assert_eq!(
+            ArmFaultCause::from_raw(3),
+            Some(ArmFaultCause::SetpointsNotApplied)
+        );
+        assert_eq!(
+            ArmFaultCause::from_raw(4),
+            Some(ArmFaultCause::FollowingError)
+        );
+        assert_eq!(ArmFaultCause::from_raw(5), None);
+        assert_eq!(AbortCause::from_raw(7), Some(AbortCause::SensorFrozen));
+        assert_eq!(AbortCause::from_raw(8), None);
+        assert_eq!(RefusalCode::from_raw(15), Some(RefusalCode::SensorFrozen));
+        assert_eq!(RefusalCode::from_raw(16), None);
         assert_eq!(AbortCause::from_raw(3), Some(AbortCause::SensorSilent));
+        assert_eq!(
+            RefusalCode::from_raw(14),
+            Some(RefusalCode::IdNotIncreasing)
+        );
         assert_eq!(PixelFormat::from_raw(7), None);
     }
 

@@ -7,6 +7,12 @@
 //! ([`HeartbeatPacer::progress`], called by every wait of the link) within
 //! [`PROGRESS_BOUND`]: a supervisor that hangs still stops the arm, a bound later; one that
 //! dies takes the thread with it.
+//!
+//! The heartbeat also names the one trusted writer: the controller takes motion requests
+//! only from the process whose heartbeat it follows (`Heartbeat::pid`), so [`HeartbeatPacer::
+//! start`] returns once the first beat is out — a request sent after it is never taken for a
+//! stranger's. [`HeartbeatPacer::halt`] stops the beats for good: the escalation when a Stop
+//! cannot be delivered (the controller stops the arm when the heartbeat lapses).
 
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
@@ -30,6 +36,8 @@ pub fn beat_allowed(now_ns: u64, progress_ns: u64, bound: Duration) -> bool {
 struct Shared {
     progress_ns: AtomicU64,
     stop: AtomicBool,
+    /// No more beats, whatever the progress ([`HeartbeatPacer::halt`]).
+    halted: AtomicBool,
     /// Set when the thread ended on a bus error.
     failed: AtomicBool,
 }
@@ -43,8 +51,10 @@ pub struct HeartbeatPacer {
 }
 
 impl HeartbeatPacer {
-    /// Starts beating on `instance`'s supervisor heartbeat service, from a node of its own.
-    /// Fails when the node or the publisher cannot be opened.
+    /// Starts beating on `instance`'s supervisor heartbeat service, from a node of its own;
+    /// returns once the first beat was sent. Fails when the node or the publisher cannot be
+    /// opened (another supervisor holds the heartbeat: the error names its process) or the
+    /// first beat cannot be sent.
     pub fn start(instance: &str, bound: Duration) -> anyhow::Result<Self> {
         let shared = Arc::new(Shared::default());
         shared.progress_ns.store(monotonic_ns(), Ordering::Release);
@@ -65,20 +75,20 @@ impl HeartbeatPacer {
                         Ok((bus, publisher))
                     });
                 let (_bus, publisher) = match opened {
-                    Ok(ports) => {
-                        let _ = opened_tx.send(Ok(()));
-                        ports
-                    }
+                    Ok(ports) => ports,
                     Err(e) => {
                         let _ = opened_tx.send(Err(e.clone()));
                         return Err(e);
                     }
                 };
                 let mut seq = 0u64;
+                let mut opened_tx = Some(opened_tx);
                 while !thread_shared.stop.load(Ordering::Acquire) {
                     let now = monotonic_ns();
                     let progress = thread_shared.progress_ns.load(Ordering::Acquire);
-                    if beat_allowed(now, progress, bound) {
+                    if beat_allowed(now, progress, bound)
+                        && !thread_shared.halted.load(Ordering::Acquire)
+                    {
                         seq += 1;
                         let beat = Heartbeat {
                             stamp: Stamp { tov_ns: now, seq },
@@ -87,9 +97,17 @@ impl HeartbeatPacer {
                             schema_fingerprint: shm_schema::SCHEMA_FINGERPRINT,
                         };
                         if let Err(e) = publisher.send_copy(beat) {
+                            let e = format!("heartbeat: {e:?}");
+                            if let Some(tx) = opened_tx.take() {
+                                let _ = tx.send(Err(e.clone()));
+                            }
                             thread_shared.failed.store(true, Ordering::Release);
-                            return Err(format!("heartbeat: {e:?}"));
+                            return Err(e);
                         }
+                    }
+                    // The first beat is out: `start` may return.
+                    if let Some(tx) = opened_tx.take() {
+                        let _ = tx.send(Ok(()));
                     }
                     std::thread::sleep(HEARTBEAT_PERIOD);
                 }
@@ -117,6 +135,18 @@ impl HeartbeatPacer {
         self.shared
             .progress_ns
             .store(monotonic_ns(), Ordering::Release);
+    }
+
+    /// Stops the beats for good (the thread stays until drop). The controller then stops
+    /// any motion when its heartbeat timeout runs out and takes nothing more from this
+    /// process until a new heartbeat and a Reset.
+    pub fn halt(&self) {
+        self.shared.halted.store(true, Ordering::Release);
+    }
+
+    /// Whether [`Self::halt`] was called.
+    pub fn is_halted(&self) -> bool {
+        self.shared.halted.load(Ordering::Acquire)
     }
 
     /// The thread's error, once it has stopped on one (its beats have stopped then).
@@ -198,6 +228,41 @@ mod tests {
         let instance = instance("d");
         let _first = HeartbeatPacer::start(&instance, PROGRESS_BOUND).unwrap();
         let err = HeartbeatPacer::start(&instance, PROGRESS_BOUND).unwrap_err();
-        assert!(err.to_string().contains("supervisor heartbeat"), "{err}");
+        let text = err.to_string();
+        assert!(text.contains("supervisor heartbeat"), "{text}");
+        // It says who holds it.
+        assert!(
+            text.contains(&format!("process {}", std::process::id())),
+            "{text}"
+        );
+    }
+
+    #[test]
+    fn the_first_beat_is_out_when_start_returns_and_a_halt_stops_the_beats() {
+        let instance = instance("h");
+        let bus = CellBus::open(&instance, "watcher").unwrap();
+        let beats = bus
+            .subscriber::<Heartbeat>(&catalogue::SUPERVISOR_HEARTBEAT)
+            .unwrap();
+        let pacer = HeartbeatPacer::start(&instance, PROGRESS_BOUND).unwrap();
+        let first = beats
+            .receive()
+            .unwrap()
+            .expect("a beat before start returned");
+        assert_eq!(first.pid, std::process::id());
+        assert_eq!(first.stamp.seq, 1);
+        while beats.receive().unwrap().is_some() {}
+        pacer.halt();
+        assert!(pacer.is_halted());
+        // Progress does not bring the beats back; at most one was under way at the halt.
+        let mut after_halt = 0;
+        for _ in 0..5 {
+            pacer.progress();
+            std::thread::sleep(HEARTBEAT_PERIOD);
+            while beats.receive().unwrap().is_some() {
+                after_halt += 1;
+            }
+        }
+        assert!(after_halt <= 1, "a halted pacer beat {after_halt} times");
     }
 }

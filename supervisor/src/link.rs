@@ -3,9 +3,19 @@
 //! which keeps the supervisor's heartbeat going ([`super::heartbeat`]; the controller stops
 //! the arm when it stops), and every step ends with an outcome that says what happened —
 //! never a silent hang.
+//!
+//! Requests: this process is the controller's one trusted writer (`controller/requests`
+//! allows one publisher; each request carries this process's id, which the controller checks
+//! against the heartbeat's). The queue never overwrites: a request that cannot be delivered
+//! fails here ([`WaitError::Undelivered`]), and a Stop is retried for [`STOP_RETRY_BUDGET`],
+//! then escalated — the heartbeat is halted, so the controller stops the arm on its own —
+//! and reported ([`WaitError::StopUndelivered`]). A request the controller refuses as stale
+//! (it waited too long somewhere) is sent again, a few times, with a new id.
 
+use std::sync::atomic::{AtomicU64, Ordering};
 use std::time::{Duration, Instant};
 
+use iceoryx2::port::SendError;
 use iceoryx2::port::publisher::Publisher;
 use iceoryx2::port::subscriber::Subscriber;
 use iceoryx2::prelude::*;
@@ -36,6 +46,12 @@ pub fn fault_description(s: &ControllerState) -> String {
         }
         Some(ArmFaultCause::FeedbackLost) => {
             parts.push("the arm's feedback stopped arriving".to_owned());
+        }
+        Some(ArmFaultCause::SetpointsNotApplied) => {
+            parts.push("the arm stopped applying the setpoints it was sent".to_owned());
+        }
+        Some(ArmFaultCause::FollowingError) => {
+            parts.push("the arm strayed from the path of its setpoints".to_owned());
         }
         None => parts.push(format!("arm fault cause {}", s.arm_fault_cause)),
     }
@@ -73,6 +89,53 @@ fn arm_is_at_setpoint(s: &ControllerState) -> bool {
 
 /// Poll interval of every wait.
 const POLL: Duration = Duration::from_micros(500);
+
+/// How long a Stop that cannot be delivered is retried before the heartbeat is halted.
+/// Each attempt on a full queue itself waits the catalogue's `FailSender` time.
+pub const STOP_RETRY_BUDGET: Duration = Duration::from_secs(1);
+
+/// How many times a request refused as stale is sent again.
+const STALE_RETRIES: u32 = 2;
+
+/// Request and capture ids: one counter for the process, so that a second link in the same
+/// process (the demo's next trial, a run attached again) never reuses an id the controller
+/// has already taken from this process (it refuses ids that do not increase).
+static NEXT_ID: AtomicU64 = AtomicU64::new(1);
+
+fn fresh_id() -> u64 {
+    NEXT_ID.fetch_add(1, Ordering::Relaxed)
+}
+
+/// Why a request did not reach the controller.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Undelivered {
+    /// No controller has `controller/requests` open.
+    NoReader,
+    /// The controller's queue stayed full for the catalogue's wait: it is not reading.
+    QueueFull,
+    Failed(SendError),
+}
+
+impl Undelivered {
+    fn describe(self, service: &str) -> String {
+        match self {
+            Undelivered::NoReader => format!("no controller reads {service:?}"),
+            Undelivered::QueueFull => {
+                let spec = catalogue::MOTION_REQUESTS;
+                let wait_ms = match spec.overflow {
+                    catalogue::Overflow::FailSender { wait_ns } => wait_ns / 1_000_000,
+                    catalogue::Overflow::DropOldest => 0,
+                };
+                format!(
+                    "the controller's queue on {service:?} stayed full ({} requests unread) \
+                     for {wait_ms} ms: the controller is not reading",
+                    spec.subscriber_buffer
+                )
+            }
+            Undelivered::Failed(e) => format!("sending on {service:?} failed: {e:?}"),
+        }
+    }
+}
 
 /// A controller's refusal: its code (what the supervisor decides by) and its text (what a
 /// person reads). `code` is `None` for a code this build does not know.
@@ -144,6 +207,13 @@ pub enum WaitError {
     Interrupted(String),
     #[error("bus: {0}")]
     Bus(String),
+    /// A request could not be handed to the controller (nothing was sent).
+    #[error("request not delivered: {0}")]
+    Undelivered(String),
+    /// A Stop could not be delivered within [`STOP_RETRY_BUDGET`]; the heartbeat was halted
+    /// so that the controller stops the arm by itself.
+    #[error("{0}")]
+    StopUndelivered(String),
 }
 
 fn bus_err(e: impl std::fmt::Debug) -> WaitError {
@@ -162,8 +232,16 @@ pub struct SupervisorLink {
     reports: Subscriber<ipc::Service, FrameReport, ()>,
     marks: Subscriber<ipc::Service, MarkObservation, ()>,
     objects: Subscriber<ipc::Service, ObjectEstimate, ()>,
+    /// Full name of `controller/requests`, for messages.
+    requests_service: String,
     seq: u64,
-    next_id: u64,
+    /// `Stamp::seq` of the requests, their own numbering (the controller counts its gaps as
+    /// requests lost).
+    request_seq: u64,
+    /// This process: the sender of every request, as the heartbeat names it.
+    pid: u32,
+    /// Request sends that failed (each also reported as an error).
+    pub requests_undelivered: u64,
     /// The newest controller state.
     pub last_state: Option<ControllerState>,
     /// Cell time the arm has moved for in the requests executed so far, as the controller's
@@ -178,15 +256,20 @@ pub struct SupervisorLink {
 impl std::fmt::Debug for SupervisorLink {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
         f.debug_struct("SupervisorLink")
-            .field("next_id", &self.next_id)
+            .field("requests_service", &self.requests_service)
+            .field("request_seq", &self.request_seq)
             .finish()
     }
 }
 
 impl SupervisorLink {
+    /// Opens the supervisor's ports on `instance`: the request queue first (it allows one
+    /// writer, so a second supervisor fails here, told which process holds it), then the
+    /// heartbeat, whose first beat is out when this returns.
     pub fn open(instance: &str) -> anyhow::Result<Self> {
         let bus = CellBus::open(instance, "supervisor")?;
         Ok(Self {
+            requests_service: bus.service_name(catalogue::MOTION_REQUESTS.name, None),
             requests: bus.publisher(&catalogue::MOTION_REQUESTS)?,
             heartbeat: HeartbeatPacer::start(instance, PROGRESS_BOUND)?,
             captures: bus.publisher(&catalogue::CAPTURE_REQUESTS)?,
@@ -198,7 +281,9 @@ impl SupervisorLink {
             objects: bus.subscriber(&catalogue::OBJECT_ESTIMATES)?,
             _bus: bus,
             seq: 0,
-            next_id: 1,
+            request_seq: 0,
+            pid: std::process::id(),
+            requests_undelivered: 0,
             last_state: None,
             moved_cell_s: 0.0,
             mark_inbox: Vec::new(),
@@ -269,13 +354,85 @@ impl SupervisorLink {
         }
     }
 
+    /// Sends `req` with a fresh id, this process as its sender and a fresh stamp; returns
+    /// the id. A Stop is retried and escalated ([`Self::stop`]); any other request that
+    /// cannot be delivered is an error at once.
     fn send(&mut self, mut req: MotionRequest) -> Result<u64, WaitError> {
-        let id = self.next_id;
-        self.next_id += 1;
+        let id = fresh_id();
         req.request_id = id;
-        req.stamp = self.stamp();
-        self.requests.send_copy(req).map_err(bus_err)?;
+        req.sender_pid = self.pid;
+        self.request_seq += 1;
+        req.stamp = Stamp {
+            tov_ns: shm_schema::time::monotonic_ns(),
+            seq: self.request_seq,
+        };
+        if MotionKind::from_raw(req.kind) == Some(MotionKind::Stop) {
+            self.deliver_stop(&req)?;
+            return Ok(id);
+        }
+        self.deliver(&req).map_err(|u| {
+            WaitError::Undelivered(format!(
+                "request {id} ({:?}): {}",
+                MotionKind::from_raw(req.kind),
+                u.describe(&self.requests_service)
+            ))
+        })?;
         Ok(id)
+    }
+
+    /// One attempt to hand `req` to the controller.
+    fn deliver(&mut self, req: &MotionRequest) -> Result<(), Undelivered> {
+        let result = match self.requests.send_copy(*req) {
+            Ok(0) => Err(Undelivered::NoReader),
+            Ok(_) => Ok(()),
+            Err(SendError::UnableToDeliver) => Err(Undelivered::QueueFull),
+            Err(e) => Err(Undelivered::Failed(e)),
+        };
+        if result.is_err() {
+            self.requests_undelivered += 1;
+        }
+        result
+    }
+
+    /// Delivers a Stop: retried while the controller's queue is full, for up to
+    /// [`STOP_RETRY_BUDGET`]; when it cannot be delivered (no controller reads the queue, or
+    /// it stayed full), the heartbeat is halted — the controller stops the arm when its
+    /// heartbeat timeout runs out, and refuses motion until a new supervisor's Reset — and
+    /// the error says so.
+    fn deliver_stop(&mut self, req: &MotionRequest) -> Result<(), WaitError> {
+        let start = Instant::now();
+        let mut attempts = 0u32;
+        loop {
+            attempts += 1;
+            let why = match self.deliver(req) {
+                Ok(()) => {
+                    if attempts > 1 {
+                        tracing::warn!(
+                            "Stop {} delivered at attempt {attempts}, after {} ms",
+                            req.request_id,
+                            start.elapsed().as_millis()
+                        );
+                    }
+                    return Ok(());
+                }
+                Err(why) => why,
+            };
+            if why == Undelivered::NoReader || start.elapsed() >= STOP_RETRY_BUDGET {
+                self.heartbeat.halt();
+                let text = format!(
+                    "Stop {} could not be delivered ({attempts} attempts over {} ms): {}. The \
+                     supervisor heartbeat is stopped: the controller stops the arm when its \
+                     heartbeat timeout runs out (the arm's own watchdog, if the controller is \
+                     not running)",
+                    req.request_id,
+                    start.elapsed().as_millis(),
+                    why.describe(&self.requests_service)
+                );
+                tracing::error!("{text}");
+                return Err(WaitError::StopUndelivered(text));
+            }
+            std::thread::sleep(POLL);
+        }
     }
 
     /// Sends a request and waits for its end; the cell time the arm moved for it is added
@@ -288,8 +445,20 @@ impl SupervisorLink {
     ) -> Result<Outcome, WaitError> {
         // Drop stale abort events first.
         while self.aborts.receive().map_err(bus_err)?.is_some() {}
-        let id = self.send(req)?;
-        let mut outcome = self.await_outcome(id, timeout, watch);
+        let mut stale = 0;
+        let (id, mut outcome) = loop {
+            let id = self.send(req)?;
+            let outcome = self.await_outcome(id, timeout, watch);
+            match &outcome {
+                // It waited too long between here and the controller (a starved process):
+                // nothing was done, so ask again, as a new request.
+                Ok(Outcome::Refused(r)) if r.is(&[RefusalCode::Stale]) && stale < STALE_RETRIES => {
+                    stale += 1;
+                    tracing::warn!("request {id} refused as stale ({r}): sending it again");
+                }
+                _ => break (id, outcome),
+            }
+        };
         let moves_the_arm = matches!(
             MotionKind::from_raw(req.kind),
             Some(MotionKind::MoveTo | MotionKind::Approach)
@@ -377,7 +546,9 @@ impl SupervisorLink {
         }
     }
 
-    /// Asks the controller to stop (fire and forget).
+    /// Asks the controller to stop, without waiting for the arm. Never dropped silently: a
+    /// Stop that cannot be delivered is retried, then escalated (the heartbeat is halted)
+    /// and reported as [`WaitError::StopUndelivered`].
     pub fn stop(&mut self) -> Result<(), WaitError> {
         self.send(request(MotionKind::Stop, Pose::IDENTITY))?;
         Ok(())
@@ -402,8 +573,7 @@ impl SupervisorLink {
         watch: &mut dyn Watch,
     ) -> Result<Vec<FrameReport>, WaitError> {
         while self.reports.receive().map_err(bus_err)?.is_some() {}
-        let id = self.next_id;
-        self.next_id += 1;
+        let id = fresh_id();
         let stamp = self.stamp();
         self.captures
             .send_copy(CaptureRequest {
@@ -471,6 +641,7 @@ pub fn request(kind: MotionKind, target: Pose) -> MotionRequest {
         stamp: Stamp::default(),
         request_id: 0,
         kind: kind as u32,
+        sender_pid: 0,
         target,
         speed_m_s: 0.0,
         watched_sensors: 0,

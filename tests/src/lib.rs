@@ -164,6 +164,9 @@ pub struct TestTimeouts {
     /// `gripper.response_timeout_ms` (2 retries: the gripper counts as not answering after
     /// three times this).
     pub gripper_response_ms: f64,
+    /// `safety.max_request_age_ms`: a request waits at most this long between the test's
+    /// send and the controller's read (a stall of the loaded machine must not refuse it).
+    pub max_request_age_ms: f64,
 }
 
 impl Default for TestTimeouts {
@@ -173,6 +176,7 @@ impl Default for TestTimeouts {
             heartbeat_ms: 400.0,
             arm_feedback_ms: 1000.0,
             gripper_response_ms: 200.0,
+            max_request_age_ms: 2000.0,
         }
     }
 }
@@ -218,9 +222,13 @@ impl ControllerOptions {
              [loop]\nrealtime_priority = 0\nlock_memory = false\n\
              [sensors]\ntimeout_ms = {:.1}\n\
              [arm]\nfeedback_timeout_ms = {:.1}\n\
-             [safety]\nsupervisor_heartbeat_timeout_ms = {:.1}\n\
+             [safety]\nsupervisor_heartbeat_timeout_ms = {:.1}\nmax_request_age_ms = {:.1}\n\
              [gripper]\nresponse_timeout_ms = {:.1}\n",
-            t.sensor_ms, t.arm_feedback_ms, t.heartbeat_ms, t.gripper_response_ms
+            t.sensor_ms,
+            t.arm_feedback_ms,
+            t.heartbeat_ms,
+            t.max_request_age_ms,
+            t.gripper_response_ms
         )
     }
 }
@@ -358,6 +366,59 @@ pub fn stop_child(mut child: Child) {
     }
     let _ = child.kill();
     let _ = child.wait();
+}
+
+/// A process of the test frozen with SIGSTOP (a controller that stops reading its inputs,
+/// as a hung one would), thawed with SIGCONT when dropped or [`Paused::resume`]d.
+pub struct Paused {
+    pid: u32,
+    resumed: bool,
+}
+
+impl Paused {
+    /// Sends SIGSTOP to `pid` (a child of this test) and waits until the kernel reports it
+    /// stopped (`T` in `/proc/<pid>/stat`), so nothing it does afterwards races the test.
+    pub fn stop(pid: u32) -> Self {
+        // SAFETY: signalling a child process of this test.
+        let rc = unsafe { libc::kill(pid as libc::pid_t, libc::SIGSTOP) };
+        assert_eq!(rc, 0, "SIGSTOP {pid}: {}", std::io::Error::last_os_error());
+        let paused = Self {
+            pid,
+            resumed: false,
+        };
+        let end = monotonic_ns() + DEADLINE.as_nanos() as u64;
+        loop {
+            let stat = std::fs::read_to_string(format!("/proc/{pid}/stat")).unwrap_or_default();
+            // The state follows the parenthesised command name.
+            let state = stat
+                .rsplit_once(')')
+                .and_then(|(_, rest)| rest.split_whitespace().next());
+            if matches!(state, Some("T" | "t")) {
+                return paused;
+            }
+            assert!(monotonic_ns() < end, "process {pid} did not stop: {stat:?}");
+            std::thread::sleep(Duration::from_millis(1));
+        }
+    }
+
+    /// SIGCONT.
+    pub fn resume(mut self) {
+        self.cont();
+    }
+
+    fn cont(&mut self) {
+        if !self.resumed {
+            self.resumed = true;
+            // SAFETY: signalling a child process of this test.
+            unsafe { libc::kill(self.pid as libc::pid_t, libc::SIGCONT) };
+        }
+    }
+}
+
+impl Drop for Paused {
+    fn drop(&mut self) {
+        self.cont();
+    }
 }
 
 /// Whether any iceoryx2 node (alive or dead) was created by process `pid`; `Some(true)` when
@@ -544,6 +605,7 @@ pub fn request(id: u64, kind: MotionKind, target: Pose) -> MotionRequest {
         },
         request_id: id,
         kind: kind as u32,
+        sender_pid: std::process::id(),
         target,
         speed_m_s: 0.0,
         watched_sensors: 0,
@@ -598,17 +660,23 @@ pub fn controller_ready(s: &ControllerState, sensors: u32, need_heartbeat: bool)
 /// A one-line summary of a state for failure messages.
 pub fn describe_state(s: &ControllerState) -> String {
     let mut out = format!(
-        "seq {} mode {:?} active {} completed {} refused {} ({:?}) aborts {} hb {} malformed {} garbage {} sensors [",
+        "seq {} mode {:?} active {} completed {} refused {} ({:?} {:?}) aborts {} hb {} malformed {} garbage {} requests {} (not admitted {}, lost {}) heartbeats lost {} publish errors {} sensors [",
         s.stamp.seq,
         ControllerMode::from_raw(s.mode),
         s.active_request_id,
         s.completed_request_id,
         s.refused_request_id,
+        shm_schema::RefusalCode::from_raw(s.refusal_code),
         s.refusal.as_str(),
         s.aborts,
         s.supervisor_heartbeat_ns,
         s.stats.malformed_frames,
         s.stats.serial_garbage_bytes,
+        s.stats.requests_received,
+        s.stats.requests_not_admitted,
+        s.stats.requests_lost,
+        s.stats.heartbeats_lost,
+        s.stats.publish_errors,
     );
     for r in s.sensors.iter().take(s.sensor_count.min(8) as usize) {
         let _ = write!(out, "{:.4} m/{} frames, ", r.distance_m, r.frames);
@@ -650,7 +718,11 @@ pub struct Rig<S: SensorEmulator, A: CanBus> {
     next_heartbeat_ns: u64,
     /// `CLOCK_MONOTONIC` of the last heartbeat sent.
     pub last_heartbeat_ns: u64,
-    requests: Publisher<ipc::Service, MotionRequest, ()>,
+    /// Heartbeats sent so far (their `Stamp::seq` counts the same).
+    pub heartbeats_sent: u64,
+    /// Opened at the first send: `controller/requests` allows one writer, which may be
+    /// another process of the test (a supervisor child).
+    requests: Option<Publisher<ipc::Service, MotionRequest, ()>>,
     states: Subscriber<ipc::Service, ControllerState, ()>,
     aborts: Subscriber<ipc::Service, AbortEvent, ()>,
     /// Newest controller state received.
@@ -676,9 +748,6 @@ impl<S: SensorEmulator, A: CanBus> Rig<S, A> {
             cell.publisher::<Heartbeat>(&catalogue::SUPERVISOR_HEARTBEAT)
                 .expect("supervisor heartbeat publisher")
         });
-        let requests = cell
-            .publisher::<MotionRequest>(&catalogue::MOTION_REQUESTS)
-            .expect("motion request publisher");
         let states = cell
             .subscriber::<ControllerState>(&catalogue::CONTROLLER_STATE)
             .expect("controller state subscriber");
@@ -696,7 +765,8 @@ impl<S: SensorEmulator, A: CanBus> Rig<S, A> {
             heartbeat_seq: 0,
             next_heartbeat_ns: 0,
             last_heartbeat_ns: 0,
-            requests,
+            heartbeats_sent: 0,
+            requests: None,
             states,
             aborts,
             latest: None,
@@ -714,6 +784,13 @@ impl<S: SensorEmulator, A: CanBus> Rig<S, A> {
             "this rig has no heartbeat publisher"
         );
         self.heartbeat_on = on;
+    }
+
+    /// Stops sending supervisor heartbeats and closes the publisher, so that another process
+    /// can take the service over (it allows one publisher).
+    pub fn release_heartbeat(&mut self) {
+        self.heartbeat_on = false;
+        self.heartbeats = None;
     }
 
     /// Steps every emulated device once, publishes a heartbeat when due, and takes in the
@@ -740,6 +817,7 @@ impl<S: SensorEmulator, A: CanBus> Rig<S, A> {
             self.heartbeat_seq += 1;
             p.send_copy(supervisor_heartbeat(self.heartbeat_seq))
                 .expect("send supervisor heartbeat");
+            self.heartbeats_sent = self.heartbeat_seq;
             self.last_heartbeat_ns = now;
             self.next_heartbeat_ns = now + HEARTBEAT_PERIOD_NS;
         }
@@ -861,9 +939,28 @@ impl<S: SensorEmulator, A: CanBus> Rig<S, A> {
         self.next_request_id
     }
 
-    /// Publishes `req` (its id should come from [`Rig::next_id`]).
+    /// Publishes `req` (its id should come from [`Rig::next_id`]); panics unless the
+    /// controller got it.
     pub fn send(&mut self, req: MotionRequest) {
-        self.requests.send_copy(req).expect("send motion request");
+        match self.try_send(req) {
+            Ok(1) => {}
+            other => panic!(
+                "motion request {} not delivered: {other:?}\n{}",
+                req.request_id,
+                self.describe()
+            ),
+        }
+    }
+
+    /// Publishes `req` and returns what iceoryx2 said: `Ok(n)` subscribers got it, or
+    /// `Err(UnableToDeliver)` when the controller's queue stayed full (nothing delivered).
+    pub fn try_send(&mut self, req: MotionRequest) -> Result<usize, iceoryx2::port::SendError> {
+        let requests = self.requests.get_or_insert_with(|| {
+            self.cell
+                .publisher::<MotionRequest>(&catalogue::MOTION_REQUESTS)
+                .unwrap_or_else(|e| panic!("motion request publisher: {e}"))
+        });
+        requests.send_copy(req)
     }
 
     /// Sends `req` and waits until the controller took it up (executing it, or finished with

@@ -21,7 +21,8 @@ use markcell_tests::*;
 use rand::{Rng, SeedableRng};
 use shm_schema::time::monotonic_ns;
 use shm_schema::{
-    AbortCause, CanWireFrame, ControllerMode, ControllerState, MotionKind, MotionRequest, catalogue,
+    AbortCause, CanWireFrame, ControllerMode, ControllerState, MotionKind, MotionRequest, Pose,
+    RefusalCode, catalogue,
 };
 use std::process::{Command, Stdio};
 use std::time::Duration;
@@ -939,6 +940,8 @@ fn malformed_and_out_of_workspace_requests_are_refused_and_move_nothing() {
         let id = rig.next_id();
         req.request_id = id;
         req.stamp.seq = id;
+        // Stamped now: built long before, it would be refused as stale.
+        req.stamp.tov_ns = monotonic_ns();
         let reason = rig.send_refused(req);
         assert!(
             reason.contains(want),
@@ -1037,4 +1040,505 @@ fn virtual_bus_drops_an_error_frame_with_the_extended_flag() {
         "an error frame (CAN_ERR_FLAG | CAN_EFF_FLAG) was delivered as data: {got:?}"
     );
     assert_eq!(rx.malformed_frames(), 1, "the error frame was not counted");
+}
+
+// ---- (d) one trusted writer, and a Stop is never lost ----------------------------------------
+
+/// The controller's newest state once it has read `n` requests in all.
+fn wait_requests_read(rig: &mut VirtualRig, n: u64) -> ControllerState {
+    rig.wait_state("the controller to read every request sent", |s| {
+        s.stats.requests_received >= n
+    })
+}
+
+/// Sends `req` and waits for the controller to refuse it (by its id), whatever it did with
+/// that id before; returns the refusing state.
+fn send_and_wait_refusal(rig: &mut VirtualRig, req: MotionRequest) -> ControllerState {
+    let id = req.request_id;
+    rig.send(req);
+    rig.wait_state("the controller to refuse the request", |s| {
+        s.refused_request_id == id
+    })
+}
+
+/// A full request queue: the sender is told (the send fails) and nothing queued is evicted.
+/// The controller is frozen (SIGSTOP) while a slow move runs; a Stop goes in first, then
+/// valid moves until the queue is full — the next send fails at the sender. Thawed, the
+/// controller acts on the Stop (under the old newest-wins queue the flood evicted it and the
+/// move went on). Then the other order: a full queue, a Stop that fails at the sender, is
+/// sent again once the controller reads, and is acted on.
+#[test]
+fn a_flood_of_requests_fails_at_the_sender_and_never_evicts_a_stop() {
+    let _wd = Watchdog::arm(
+        "a_flood_of_requests_fails_at_the_sender_and_never_evicts_a_stop",
+        TEST_LIMIT,
+    );
+    let (mut rig, opts) = virtual_rig("flood", 1, true);
+    rig.controller = Some(ControllerProcess::spawn(&opts));
+    let ready = rig.wait_ready(1);
+    let start = ready.measured_tcp;
+    let controller_pid = rig.controller.as_ref().expect("controller").pid();
+    let depth = catalogue::MOTION_REQUESTS.subscriber_buffer;
+    let flood_move = |id| MotionRequest {
+        speed_m_s: 0.01,
+        ..request(id, MotionKind::MoveTo, offset_z(start, -0.05))
+    };
+
+    // A slow move (0.2 m at 10 mm/s) that the Stop must cut short.
+    let slow = rig.next_id();
+    let mut far = start;
+    far.translation_m[0] += 0.2;
+    rig.send_accepted(MotionRequest {
+        speed_m_s: 0.01,
+        ..request(slow, MotionKind::MoveTo, far)
+    });
+    rig.wait_state("the slow move to run", |s| {
+        s.active_request_id == slow && s.mode == ControllerMode::Moving as u32
+    });
+
+    // Phase 1: the Stop first, then a flood.
+    let paused = Paused::stop(controller_pid);
+    let stop = rig.next_id();
+    assert_eq!(
+        rig.try_send(request(stop, MotionKind::Stop, Pose::IDENTITY)),
+        Ok(1)
+    );
+    let mut flood = Vec::new();
+    let failed = loop {
+        let id = rig.next_id();
+        match rig.try_send(flood_move(id)) {
+            Ok(1) => flood.push(id),
+            Err(iceoryx2::port::SendError::UnableToDeliver) => break id,
+            other => panic!("flood request {id}: {other:?}"),
+        }
+        assert!(flood.len() < 4 * depth, "the queue never filled up");
+    };
+    assert_eq!(
+        flood.len() + 1,
+        depth,
+        "the queue held the Stop and {} moves before a send failed (its depth is {depth})",
+        flood.len()
+    );
+    paused.resume();
+    let s = rig.wait_state("the Stop to be acted on", |s| {
+        s.active_request_id == stop && s.mode == ControllerMode::Holding as u32
+    });
+    assert_eq!(
+        s.refused_request_id,
+        *flood.last().expect("flood"),
+        "the flood after the Stop was refused\n{}",
+        rig.describe()
+    );
+    assert_eq!(
+        RefusalCode::from_raw(s.refusal_code),
+        Some(RefusalCode::Busy)
+    );
+    assert!(
+        rig.history
+            .iter()
+            .all(|s| !flood.contains(&s.active_request_id)),
+        "a flooded move was taken up\n{}",
+        rig.describe()
+    );
+    // Held where it braked (still streaming the held pose).
+    rig.wait_until("the arm to stand still", |r| r.arm.tcp_speed_m_s() < 1e-9);
+    let x = rig.arm.tcp_pose().translation_m[0];
+    assert!(
+        x < far.translation_m[0] - 0.1,
+        "the slow move was not cut short: the arm is at x = {x:.3} m, its target {:.3} m",
+        far.translation_m[0]
+    );
+
+    // Phase 2: a full queue, then a Stop that fails at the sender and is sent again.
+    let paused = Paused::stop(controller_pid);
+    let mut flood2 = Vec::new();
+    for _ in 0..depth {
+        let id = rig.next_id();
+        assert_eq!(rig.try_send(flood_move(id)), Ok(1), "flood request {id}");
+        flood2.push(id);
+    }
+    let stop2 = rig.next_id();
+    let stop2_req = request(stop2, MotionKind::Stop, Pose::IDENTITY);
+    assert_eq!(
+        rig.try_send(stop2_req),
+        Err(iceoryx2::port::SendError::UnableToDeliver),
+        "a Stop sent to a full queue must fail at the sender, not evict a request"
+    );
+    paused.resume();
+    let mut attempts = 1;
+    let end = monotonic_ns() + DEADLINE.as_nanos() as u64;
+    while rig.try_send(stop2_req) != Ok(1) {
+        attempts += 1;
+        assert!(monotonic_ns() < end, "the Stop was never delivered");
+        rig.pump();
+    }
+    let s = rig.wait_state("the second Stop to be acted on", |s| {
+        s.active_request_id == stop2 && s.mode == ControllerMode::Holding as u32
+    });
+    assert_eq!(s.refused_request_id, *flood2.last().expect("flood"));
+
+    // The controller's account: every delivered request read, and the one send that failed
+    // (phase 1's, never sent again) is a gap in the numbering it counted as lost. The
+    // second Stop, sent again with its own number, is not.
+    let delivered = 1 + 1 + flood.len() + flood2.len() + 1;
+    let s = wait_requests_read(&mut rig, delivered as u64);
+    assert_eq!(s.stats.requests_received, delivered as u64);
+    assert_eq!(
+        s.stats.requests_lost, 1,
+        "request {failed} was the one lost"
+    );
+    assert_eq!(s.stats.requests_not_admitted, 0);
+    println!(
+        "queue of {depth}: phase 1 Stop + {} moves queued, request {failed} failed at the \
+         sender; phase 2 Stop delivered at attempt {attempts}; controller: {} read, {} lost",
+        flood.len(),
+        s.stats.requests_received,
+        s.stats.requests_lost
+    );
+}
+
+/// Set in the environment of the re-executed test binary: the instance on which it plays a
+/// supervisor that only beats its heartbeat.
+const HEARTBEAT_CHILD_ENV: &str = "MARKCELL_FAULTS_HEARTBEAT_CHILD";
+const HEARTBEAT_CHILD_TEST: &str = "heartbeat_child_process";
+/// Set in the environment of the re-executed test binary: the instance on which it tries
+/// to open a second supervisor link.
+const SECOND_SUPERVISOR_ENV: &str = "MARKCELL_FAULTS_SECOND_SUPERVISOR";
+const SECOND_SUPERVISOR_TEST: &str = "second_supervisor_process";
+
+/// Not a test on its own: with [`HEARTBEAT_CHILD_ENV`] set, publishes supervisor heartbeats
+/// (and nothing else) until killed.
+#[test]
+fn heartbeat_child_process() {
+    let Ok(instance) = std::env::var(HEARTBEAT_CHILD_ENV) else {
+        return;
+    };
+    let cell = open_cell(&instance, "faults-heartbeat");
+    let heartbeats = cell
+        .publisher::<shm_schema::Heartbeat>(&catalogue::SUPERVISOR_HEARTBEAT)
+        .expect("child: heartbeat publisher");
+    let end = monotonic_ns() + 300_000_000_000;
+    let mut seq = 0;
+    while monotonic_ns() < end {
+        seq += 1;
+        heartbeats
+            .send_copy(supervisor_heartbeat(seq))
+            .expect("child: heartbeat");
+        std::thread::sleep(Duration::from_nanos(HEARTBEAT_PERIOD_NS));
+    }
+    std::process::exit(3);
+}
+
+/// Not a test on its own: with [`SECOND_SUPERVISOR_ENV`] set, opens a supervisor link on
+/// that instance and prints `REFUSED: <error>` (exit 0) or `OPENED` (exit 1).
+#[test]
+fn second_supervisor_process() {
+    let Ok(instance) = std::env::var(SECOND_SUPERVISOR_ENV) else {
+        return;
+    };
+    match supervisor::link::SupervisorLink::open(&instance) {
+        Ok(_) => {
+            println!("OPENED");
+            std::process::exit(1);
+        }
+        Err(e) => {
+            println!("REFUSED: {e:#}");
+            std::process::exit(0);
+        }
+    }
+}
+
+/// Re-executes this test binary as `test` with `env=instance`.
+fn child_test(test: &str, env: &str, instance: &str) -> Command {
+    let exe = std::env::current_exe().expect("test binary path");
+    let mut cmd = Command::new(exe);
+    cmd.args([test, "--exact", "--nocapture", "--test-threads=1"])
+        .env(env, instance)
+        .stdin(Stdio::null())
+        .stderr(Stdio::inherit());
+    die_with_parent(&mut cmd);
+    cmd
+}
+
+/// A second supervisor on the instance (a real process opening `SupervisorLink`) and a
+/// second `cell-controller` are refused at start, each told which process holds the port;
+/// the first controller goes on unharmed.
+#[test]
+fn a_second_supervisor_or_controller_is_refused_naming_the_holder() {
+    let _wd = Watchdog::arm(
+        "a_second_supervisor_or_controller_is_refused_naming_the_holder",
+        TEST_LIMIT,
+    );
+    let (mut rig, opts) = virtual_rig("second", 1, true);
+    rig.controller = Some(ControllerProcess::spawn(&opts));
+    rig.wait_ready(1);
+    // The rig becomes the writer of requests.
+    let id = rig.next_id();
+    rig.send_accepted(request(id, MotionKind::Stop, Pose::IDENTITY));
+    let rig_pid = std::process::id();
+
+    let out = child_test(
+        SECOND_SUPERVISOR_TEST,
+        SECOND_SUPERVISOR_ENV,
+        &opts.instance,
+    )
+    .stdout(Stdio::piped())
+    .output()
+    .expect("run the second supervisor");
+    let text = String::from_utf8_lossy(&out.stdout);
+    // The test harness prints its own words before the child's on the same line.
+    let line = text
+        .lines()
+        .find_map(|l| {
+            l.find("REFUSED")
+                .or_else(|| l.find("OPENED"))
+                .map(|at| &l[at..])
+        })
+        .unwrap_or_else(|| panic!("the second supervisor said nothing useful: {text}"));
+    assert!(
+        out.status.success(),
+        "the second supervisor was not refused: {line}"
+    );
+    for want in [
+        "controller/requests",
+        &format!("process {rig_pid}"),
+        "\"faults-rig\"",
+    ] {
+        assert!(line.contains(want), "{line:?} does not say {want:?}");
+    }
+    println!("second supervisor: {line}");
+
+    let first_pid = rig.controller.as_ref().expect("controller").pid();
+    let mut second = ControllerProcess::spawn(&opts);
+    let end = monotonic_ns() + DEADLINE.as_nanos() as u64;
+    let status = loop {
+        if let Some(status) = second.exited() {
+            break status;
+        }
+        assert!(monotonic_ns() < end, "the second controller kept running");
+        rig.pump();
+        std::thread::sleep(Duration::from_millis(5));
+    };
+    assert!(
+        !status.success(),
+        "the second controller exited with {status}"
+    );
+    let log = second.stderr();
+    for want in [
+        "controller/requests",
+        &format!("process {first_pid}"),
+        "cell-controller",
+    ] {
+        assert!(
+            log.contains(want),
+            "its error does not say {want:?}:\n{log}"
+        );
+    }
+    println!(
+        "second controller: {}",
+        log.lines()
+            .find(|l| l.contains("controller/requests"))
+            .unwrap_or_default()
+    );
+
+    // The first controller is unharmed and still takes the rig's requests.
+    let t = monotonic_ns();
+    rig.wait_state_after(t);
+    let id = rig.next_id();
+    rig.send_accepted(request(id, MotionKind::Reset, Pose::IDENTITY));
+}
+
+/// Requests the controller must not take, and that move nothing: one whose stamp is older
+/// than `safety.max_request_age_ms`, one stamped in the future, one whose id does not
+/// increase; and, across processes, a request from this process while the supervisor
+/// heartbeat comes from another one.
+#[test]
+fn stale_reused_and_untrusted_requests_are_refused_and_move_nothing() {
+    let _wd = Watchdog::arm(
+        "stale_reused_and_untrusted_requests_are_refused_and_move_nothing",
+        TEST_LIMIT,
+    );
+    let (mut rig, opts) = virtual_rig("trust", 1, true);
+    rig.controller = Some(ControllerProcess::spawn(&opts));
+    let ready = rig.wait_ready(1);
+    let near = offset_z(ready.measured_tcp, -0.05);
+    let max_age_ns = (opts.timeouts.max_request_age_ms * 1e6) as u64;
+    let setpoints = |rig: &VirtualRig| rig.arm.counters().setpoints_applied;
+
+    // Stale: asked long ago.
+    let id = rig.next_id();
+    let mut old = request(id, MotionKind::MoveTo, near);
+    old.stamp.tov_ns = monotonic_ns() - 5 * max_age_ns;
+    let s = send_and_wait_refusal(&mut rig, old);
+    assert_eq!(
+        RefusalCode::from_raw(s.refusal_code),
+        Some(RefusalCode::Stale),
+        "{}",
+        describe_state(&s)
+    );
+    assert!(s.refusal.as_str().contains("old"), "{:?}", s.refusal);
+    // From the future (one clock on the host: nobody honest stamps ahead of it).
+    let id = rig.next_id();
+    let mut ahead = request(id, MotionKind::MoveTo, near);
+    ahead.stamp.tov_ns = monotonic_ns() + 5 * max_age_ns;
+    let s = send_and_wait_refusal(&mut rig, ahead);
+    assert_eq!(
+        RefusalCode::from_raw(s.refusal_code),
+        Some(RefusalCode::Stale)
+    );
+
+    // Ids must increase: a good request, then its id again, then a smaller one.
+    let good = rig.next_id();
+    rig.send_accepted(request(good, MotionKind::Reset, Pose::IDENTITY));
+    for reused in [good, good - 1] {
+        let s = send_and_wait_refusal(&mut rig, request(reused, MotionKind::MoveTo, near));
+        assert_eq!(
+            RefusalCode::from_raw(s.refusal_code),
+            Some(RefusalCode::IdNotIncreasing),
+            "id {reused}: {}",
+            describe_state(&s)
+        );
+        // The state reports the refusal under that id; the next request must not reuse it.
+        assert!(
+            s.refusal.as_str().contains("does not increase"),
+            "{:?}",
+            s.refusal
+        );
+    }
+    let t = monotonic_ns();
+    let s = rig.wait_state_after(t);
+    assert_eq!(s.mode, ControllerMode::Holding as u32);
+    assert_eq!(setpoints(&rig), 0, "a refused request moved the arm");
+    assert_eq!(s.stats.requests_not_admitted, 4, "{}", describe_state(&s));
+
+    // Another process takes over the heartbeat: this one's requests are refused.
+    rig.release_heartbeat();
+    let mut child = child_test(HEARTBEAT_CHILD_TEST, HEARTBEAT_CHILD_ENV, &opts.instance)
+        .stdout(Stdio::null())
+        .spawn()
+        .expect("start the heartbeat child");
+    let child_pid = child.id();
+    // Wait for a heartbeat the rig did not send (the child's, newer than the rig's last).
+    let rig_last = rig.last_heartbeat_ns;
+    rig.wait_state("the child's heartbeat to be followed", |s| {
+        s.supervisor_heartbeat_ns > rig_last + 2 * HEARTBEAT_PERIOD_NS
+    });
+    let id = rig.next_id();
+    let s = send_and_wait_refusal(&mut rig, request(id, MotionKind::MoveTo, near));
+    assert_eq!(
+        RefusalCode::from_raw(s.refusal_code),
+        Some(RefusalCode::UntrustedSender),
+        "{}",
+        describe_state(&s)
+    );
+    let reason = s.refusal.as_str();
+    assert!(
+        reason.contains(&format!("process {}", std::process::id()))
+            && reason.contains(&format!("process {child_pid}")),
+        "the refusal names neither process: {reason:?}"
+    );
+    // A Reset from the stranger is refused too (only a Stop is taken from anyone).
+    let id = rig.next_id();
+    let s = send_and_wait_refusal(&mut rig, request(id, MotionKind::Reset, Pose::IDENTITY));
+    assert_eq!(
+        RefusalCode::from_raw(s.refusal_code),
+        Some(RefusalCode::UntrustedSender)
+    );
+    rig.wait_iterations(20);
+    let s = rig.latest.expect("state");
+    assert_eq!(s.mode, ControllerMode::Holding as u32, "{}", rig.describe());
+    assert_eq!(setpoints(&rig), 0, "an untrusted request moved the arm");
+    let log: Vec<ArmCommand> = rig.arm.bus().log().iter().map(|(_, c)| *c).collect();
+    assert!(
+        log.iter().all(|c| matches!(
+            c,
+            ArmCommand::Control {
+                command: ControlCommand::Halt,
+                ..
+            }
+        )),
+        "refused requests reached the arm: {log:?}"
+    );
+    let _ = child.kill();
+    let _ = child.wait();
+}
+
+/// The supervisor heartbeat's newest-wins buffer (8 deep) overflows while the controller is
+/// frozen: iceoryx2 drops the oldest silently, the controller counts the gap.
+#[test]
+fn heartbeats_dropped_by_a_full_buffer_are_counted() {
+    let _wd = Watchdog::arm(
+        "heartbeats_dropped_by_a_full_buffer_are_counted",
+        TEST_LIMIT,
+    );
+    let (mut rig, opts) = virtual_rig("hblost", 1, true);
+    rig.controller = Some(ControllerProcess::spawn(&opts));
+    rig.wait_ready(1);
+    let before = rig.latest.expect("state").stats.heartbeats_lost;
+    let pid = rig.controller.as_ref().expect("controller").pid();
+    let paused = Paused::stop(pid);
+    let from = rig.heartbeats_sent;
+    let sent = 20;
+    rig.wait_until("20 heartbeats sent to the frozen controller", |r| {
+        r.heartbeats_sent >= from + sent
+    });
+    paused.resume();
+    let buffer = catalogue::SUPERVISOR_HEARTBEAT.subscriber_buffer as u64;
+    let s = rig.wait_state("the controller to count the heartbeats it lost", |s| {
+        s.stats.heartbeats_lost >= before + sent - buffer
+    });
+    assert_eq!(s.mode, ControllerMode::Holding as u32);
+    println!(
+        "{sent} heartbeats sent while frozen, buffer {buffer}: {} counted lost",
+        s.stats.heartbeats_lost - before
+    );
+}
+
+/// `SupervisorLink::stop` on a controller that does not read: the Stop is retried, then
+/// escalated — the heartbeat is halted and the error says so — and the controller, once it
+/// runs again, loses the supervisor (which stops any motion: see the first test).
+#[test]
+fn a_stop_that_cannot_be_delivered_is_escalated_by_halting_the_heartbeat() {
+    use supervisor::link::{SupervisorLink, WaitError};
+    let _wd = Watchdog::arm(
+        "a_stop_that_cannot_be_delivered_is_escalated_by_halting_the_heartbeat",
+        TEST_LIMIT,
+    );
+    // The link is the supervisor (heartbeat and requests); the rig is sensor and arm.
+    let (mut rig, opts) = virtual_rig("escalate", 1, false);
+    rig.controller = Some(ControllerProcess::spawn(&opts));
+    let mut link = SupervisorLink::open(&opts.instance).expect("supervisor link");
+    rig.wait_until("the controller to come up with the link's heartbeat", |r| {
+        link.tick().expect("link tick");
+        r.latest.is_some_and(|s| controller_ready(&s, 1, true))
+    });
+    let pid = rig.controller.as_ref().expect("controller").pid();
+    let paused = Paused::stop(pid);
+    let depth = catalogue::MOTION_REQUESTS.subscriber_buffer;
+    for i in 0..depth {
+        link.stop()
+            .unwrap_or_else(|e| panic!("Stop {i} into a queue with room: {e}"));
+    }
+    let err = link
+        .stop()
+        .expect_err("a Stop into a full queue of a frozen controller");
+    let WaitError::StopUndelivered(text) = &err else {
+        panic!("not a StopUndelivered: {err:?}");
+    };
+    for want in ["controller/requests", "stayed full", "heartbeat is stopped"] {
+        assert!(text.contains(want), "{text:?} does not say {want:?}");
+    }
+    // Every attempt of the last Stop failed, and the link counted each.
+    assert!(link.requests_undelivered >= 1);
+    paused.resume();
+    let s = rig.wait_state("the controller to lose the halted supervisor", |s| {
+        s.mode == ControllerMode::SupervisorLost as u32
+    });
+    assert_eq!(
+        s.stats.requests_received,
+        depth as u64,
+        "{}",
+        describe_state(&s)
+    );
+    println!("escalated: {text}");
 }

@@ -342,6 +342,7 @@ impl Rig {
             },
             request_id: self.request_id,
             kind: kind as u32,
+            sender_pid: std::process::id(),
             target,
             speed_m_s,
             watched_sensors: watched,
