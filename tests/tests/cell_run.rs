@@ -337,3 +337,63 @@ fn cell_run_attaches_to_processes_it_did_not_start() {
     );
     let _ = std::fs::remove_dir_all(dir);
 }
+
+#[test]
+fn a_controller_killed_mid_run_ends_it_with_that_reason() {
+    let (config, dir) = private_cell("ctlkill", |t| t);
+    let _sim = Sim::start(&config);
+    let mut run = Command::new(cell_binary())
+        .args(["run", "--config"])
+        .arg(&config)
+        .arg("--report")
+        .arg(dir.join("report"))
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .expect("cell run starts");
+    let out = run.stdout.take().expect("stdout");
+    let (tx, rx) = std::sync::mpsc::channel();
+    std::thread::spawn(move || {
+        let mut all = String::new();
+        for line in BufReader::new(out).lines().map_while(Result::ok) {
+            if line.starts_with('[') {
+                let _ = tx.send(None);
+            }
+            all.push_str(&line);
+            all.push('\n');
+        }
+        let _ = tx.send(Some(all));
+    });
+    assert_eq!(
+        rx.recv_timeout(Duration::from_secs(60)).expect("a step"),
+        None
+    );
+    // The controller `cell run` started: its child of that name.
+    let children = std::fs::read_to_string(format!("/proc/{0}/task/{0}/children", run.id()))
+        .expect("children of cell run");
+    let controller = children
+        .split_whitespace()
+        .filter_map(|p| p.parse::<i32>().ok())
+        .find(|p| {
+            std::fs::read_to_string(format!("/proc/{p}/comm"))
+                .is_ok_and(|c| c.trim() == "cell-controller")
+        })
+        .expect("cell run's cell-controller");
+    // SAFETY: kill(2) on a process of this test's tree.
+    unsafe {
+        libc::kill(controller, libc::SIGKILL);
+    }
+    let status = run.wait().expect("cell run ends");
+    let stdout = loop {
+        match rx.recv_timeout(Duration::from_secs(10)).expect("stdout") {
+            Some(all) => break all,
+            None => continue,
+        }
+    };
+    assert_eq!(status.code(), Some(1), "{stdout}");
+    assert!(
+        stdout.contains("FAILED: cell-controller exited (signal: 9 (SIGKILL))"),
+        "{stdout}"
+    );
+    let _ = std::fs::remove_dir_all(dir);
+}
