@@ -26,6 +26,10 @@ pub struct DemoArgs {
     /// Trials to run.
     #[arg(long, default_value_t = 15)]
     pub trials: usize,
+    /// Number of the first trial (1-based): `--first-trial 142 --trials 1` replays trial 142
+    /// of a series alone, with its scene and its noise.
+    #[arg(long, default_value_t = 1)]
+    pub first_trial: usize,
     /// Seed of the trials (image noise, sensor noise; random scenes).
     #[arg(long, default_value_t = 1)]
     pub seed: u64,
@@ -69,6 +73,11 @@ pub struct DemoArgs {
 pub struct Summary {
     pub trials: usize,
     pub successes: usize,
+    /// Trials whose task certified the table clear at its end.
+    pub certified_clear: usize,
+    /// Trials that certified the table clear with an object left on it (the truth's word):
+    /// must be none.
+    pub left_on_certified_table: usize,
     pub worst_translation_error_mm: f64,
     pub worst_rotation_error_deg: f64,
     pub mean_work_time_s: f64,
@@ -91,6 +100,11 @@ fn validate(args: &DemoArgs) -> anyhow::Result<()> {
         args.speed.is_finite() && (10.0..=500.0).contains(&args.speed),
         "--speed {} mm/s is outside 10..=500 (the controller's limit is 500)",
         args.speed
+    );
+    anyhow::ensure!(
+        (1..=100_000).contains(&args.first_trial),
+        "--first-trial {} is outside 1..=100000",
+        args.first_trial
     );
     anyhow::ensure!(
         args.time_scale.is_finite() && (1.0..=1000.0).contains(&args.time_scale),
@@ -204,7 +218,11 @@ fn run_one(
             match run_cell(&cell, &opts, stop, &mut judge, vec![sim]) {
                 Ok(run) => {
                     let judged = judge.judge(&run);
-                    DemoTrial { run, judged }
+                    DemoTrial {
+                        number: k + 1,
+                        run,
+                        judged,
+                    }
                 }
                 Err(e) => failed(format!("the cell did not start: {e:#}")),
             }
@@ -251,10 +269,12 @@ pub fn run_demo(args: &DemoArgs) -> anyhow::Result<Summary> {
         bar.set_draw_target(indicatif::ProgressDrawTarget::hidden());
     }
     let mut per_trial = Vec::new();
-    for k in 0..args.trials {
+    let first = args.first_trial - 1;
+    for k in first..first + args.trials {
         let trial_instance = format!("{instance}-{k}");
         supervisor::flight_log::start();
-        let (spec, trial) = run_one(&base, args, &trial_instance, k, stop)?;
+        let (spec, mut trial) = run_one(&base, args, &trial_instance, k, stop)?;
+        trial.number = k + 1;
         report::write_trial_svg(&args.report, k + 1, &spec, &trial)?;
         let log = supervisor::flight_log::take();
         let failure = failure_of(&trial);
@@ -288,6 +308,12 @@ pub fn run_demo(args: &DemoArgs) -> anyhow::Result<Summary> {
     let summary = Summary {
         trials: per_trial.len(),
         successes,
+        certified_clear: (per_trial.iter())
+            .filter(|t| t.run.end.as_ref().is_some_and(|e| e.certified_clear))
+            .count(),
+        left_on_certified_table: (per_trial.iter())
+            .filter(|t| t.judged.left_on_certified_table)
+            .count(),
         worst_translation_error_mm: worst(|e| e.translation_error_mm),
         worst_rotation_error_deg: worst(|e| e.rotation_error_deg),
         mean_work_time_s: per_trial.iter().map(|t| t.run.cell_time_s).sum::<f64>()
@@ -319,14 +345,14 @@ pub fn print_summary(summary: &Summary, report_dir: &Path) {
         "plan s",
         "wall s"
     );
-    for (k, trial) in summary.per_trial.iter().enumerate() {
+    for trial in &summary.per_trial {
         let t = &trial.run;
         let judged = || t.estimates.iter().filter_map(|e| e.judged);
         let mm = judged().map(|e| e.translation_error_mm).fold(0.0, f64::max);
         let deg = judged().map(|e| e.rotation_error_deg).fold(0.0, f64::max);
         println!(
             "{:>5}  {:<7}  {:>8.2}  {:>7.2}  {:>9.1}  {:>9.1}  {:>8.2}  {:>7.1}  {:>8.3}  {:>7.1}  {}",
-            k + 1,
+            trial.number,
             if trial.judged.success { "ok" } else { "FAILED" },
             mm,
             deg,
@@ -340,12 +366,12 @@ pub fn print_summary(summary: &Summary, report_dir: &Path) {
         );
     }
     println!();
-    for (k, t) in summary.per_trial.iter().enumerate() {
+    for t in &summary.per_trial {
         for e in &t.run.estimates {
             let Some(j) = e.judged else { continue };
             println!(
                 "  trial {:>2}  {:<14} error {:>6.2} mm {:>5.2}°  marks used {} rejected {}",
-                k + 1,
+                t.number,
                 e.object,
                 j.translation_error_mm,
                 j.rotation_error_deg,
@@ -365,6 +391,10 @@ pub fn print_summary(summary: &Summary, report_dir: &Path) {
         summary.mean_work_time_s,
         summary.speed_mm_s,
         summary.wall_time_s
+    );
+    println!(
+        "{}/{} tables certified clear at the end; {} certified clear with an object left on them",
+        summary.certified_clear, summary.trials, summary.left_on_certified_table
     );
     println!(
         "report: {} (trial-NN.svg top views, trial-NN.log of a failed trial, summary.json)",

@@ -22,11 +22,17 @@ pub struct TrialJudgement {
     pub first_collision: Option<String>,
     /// The step during which the virtual cell first reported a collision.
     pub collision_during: Option<String>,
+    /// An object was left on the table of a run that certified the table clear: the end
+    /// the task must never report ([`supervisor::task::TableEnd`]).
+    pub left_on_certified_table: bool,
 }
 
 /// A trial of the demo: the run's record and the truth's judgement of it.
 #[derive(Debug, Clone, Default, Serialize)]
 pub struct DemoTrial {
+    /// Its number in the series (1-based): trial k of `--seed S` is random scene
+    /// S·1000 + k − 1.
+    pub number: usize,
     #[serde(flatten)]
     pub run: TrialRecord,
     #[serde(flatten)]
@@ -81,6 +87,7 @@ impl Judge {
             j.first_collision = Some(truth.first_collision.as_str().to_owned());
         }
         let mut all_in = truth.objects_len > 0;
+        let mut any_on_table = false;
         for o in truth.objects.iter().take(truth.objects_len as usize) {
             let state = match TruthState::from_raw(o.state) {
                 Some(TruthState::InContainer) => format!("in {}", o.container.as_str()),
@@ -91,9 +98,12 @@ impl Judge {
             if TruthState::from_raw(o.state) != Some(TruthState::InContainer) {
                 all_in = false;
             }
+            any_on_table |= TruthState::from_raw(o.state) == Some(TruthState::OnTable);
             j.final_state.insert(o.name.as_str().to_owned(), state);
         }
         j.success = run.failure.is_none() && all_in && truth.collisions == 0;
+        j.left_on_certified_table =
+            any_on_table && run.end.as_ref().is_some_and(|e| e.certified_clear);
         j
     }
 }
@@ -106,9 +116,10 @@ pub fn failure_of(t: &DemoTrial) -> Option<String> {
     if t.judged.success {
         return None;
     }
-    Some(match &t.judged.first_collision {
-        Some(c) => format!("collision: {c}"),
-        None => "not every object ended in a container".into(),
+    Some(match (&t.judged.first_collision, &t.run.end) {
+        (Some(c), _) => format!("collision: {c}"),
+        (None, Some(end)) => format!("not every object ended in a container ({})", end.how),
+        (None, None) => "not every object ended in a container".into(),
     })
 }
 

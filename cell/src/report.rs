@@ -187,15 +187,45 @@ pub fn trial_svg(trial: usize, spec: &SceneSpec, trial_record: &DemoTrial) -> St
             );
         }
     }
+    // How the table was judged clear: places not looked at (orange), out of every view's
+    // sight (grey), marks seen but never read (red ring).
+    if let Some(end) = &rec.end {
+        for (places, colour) in [
+            (&end.unseen_places_mm, "#e07b00"),
+            (&end.out_of_sight_places_mm, "#999"),
+        ] {
+            for p in places {
+                let (x, y) = v.px(p[0] * 1e-3, p[1] * 1e-3);
+                let _ = writeln!(
+                    out,
+                    r#"<rect x="{:.1}" y="{:.1}" width="8" height="8" fill="{colour}" fill-opacity="0.7"/>"#,
+                    x - 4.0,
+                    y - 4.0
+                );
+            }
+        }
+    }
+    for p in &rec.unread_marks_at_end {
+        let (x, y) = v.px(p[0] * 1e-3, p[1] * 1e-3);
+        let _ = writeln!(
+            out,
+            r##"<circle cx="{x:.1}" cy="{y:.1}" r="9" fill="none" stroke="#d62828" stroke-width="2.5"/>"##
+        );
+    }
+    let end = rec
+        .end
+        .as_ref()
+        .map_or(String::new(), |e| format!("; {}", e.how));
     let verdict = match &failure_of(trial_record) {
         None => "succeeded".to_owned(),
         Some(f) => format!("failed: {f}"),
     };
     let _ = writeln!(
         out,
-        r#"<text x="10" y="{:.0}" font-size="14">trial {trial}: {} — {} picked, {:.1} s cell time (search {:.1}, QR {:.2}, motion {:.1}, planning {:.3})</text>"#,
+        r#"<text x="10" y="{:.0}" font-size="14">trial {trial}: {}{} — {} picked, {:.1} s cell time (search {:.1}, QR {:.2}, motion {:.1}, planning {:.3})</text>"#,
         h - 35.0,
         escape(&verdict),
+        escape(&end),
         rec.picked.len(),
         rec.cell_time_s,
         rec.time.search_and_measurement_s,
@@ -205,7 +235,7 @@ pub fn trial_svg(trial: usize, spec: &SceneSpec, trial_record: &DemoTrial) -> St
     );
     let _ = writeln!(
         out,
-        r##"<text x="10" y="{:.0}" fill="#555">grey: true poses; blue dashed: fused estimates, 3σ position ellipse ×100; green/red: approaches done/aborted, ✕ sensor trip</text>"##,
+        r##"<text x="10" y="{:.0}" fill="#555">grey: true poses; blue dashed: fused estimates, 3σ position ellipse ×100; green/red: approaches done/aborted, ✕ sensor trip; at the end: orange ■ place not looked at, grey ■ out of every view's sight, red ○ mark never read</text>"##,
         h - 15.0
     );
     out.push_str("</svg>\n");

@@ -33,6 +33,10 @@ pub struct RunArgs {
     pub verbose: bool,
 }
 
+/// The exit code of a run that conveyed everything it knew of but could not certify the
+/// table clear (marks seen that never read, places not looked at).
+pub const NOT_CERTIFIED_CLEAR: u8 = 3;
+
 /// Runs the cell; the exit code says how it ended.
 pub fn run(args: &RunArgs) -> anyhow::Result<ExitCode> {
     let cell = match Cell::load(&args.config) {
@@ -86,6 +90,9 @@ pub fn run(args: &RunArgs) -> anyhow::Result<ExitCode> {
     }
     let stopped = stop.load(std::sync::atomic::Ordering::Relaxed);
     Ok(match &record.failure {
+        None if record.end.as_ref().is_some_and(|e| !e.certified_clear) => {
+            ExitCode::from(NOT_CERTIFIED_CLEAR)
+        }
         None => ExitCode::SUCCESS,
         Some(_) if stopped => ExitCode::from(130),
         Some(_) => ExitCode::FAILURE,
@@ -118,14 +125,25 @@ fn print_record(r: &TrialRecord, args: &RunArgs) {
     for a in &r.approaches {
         println!("  approach {} {}: {}", a.object, a.candidate, a.outcome);
     }
-    let end = match (&r.failure, &r.plan) {
-        (None, Some(_)) => "dry run done: nothing moved but the search views".to_owned(),
-        (None, None) => format!(
-            "the table is clear: {} objects conveyed ({})",
+    let end = match (&r.failure, &r.plan, &r.end) {
+        (None, Some(_), _) => "dry run done: nothing moved but the search views".to_owned(),
+        (None, None, Some(end)) if !end.certified_clear => format!(
+            "nothing known is left, but the table is {}: {} objects conveyed ({}); unread marks at {:?} mm, places not looked at {:?} mm",
+            end.how,
             r.picked.len(),
-            r.picked.join(", ")
+            r.picked.join(", "),
+            r.unread_marks_at_end,
+            end.unseen_places_mm
         ),
-        (Some(f), _) => format!("FAILED: {f}"),
+        (None, None, end) => format!(
+            "the table is clear: {} objects conveyed ({}){}",
+            r.picked.len(),
+            r.picked.join(", "),
+            end.as_ref()
+                .map(|e| format!("; {}", e.how))
+                .unwrap_or_default()
+        ),
+        (Some(f), _, _) => format!("FAILED: {f}"),
     };
     println!(
         "{end}\n{} rounds, {} frames, {:.1} s of cell time, {:.1} s wall; report: {}",

@@ -18,7 +18,8 @@
 //! | [`views`] | where the camera looks from: search, edge and place views, turned over the unseen |
 //! | [`clearance`] | is a hand pose, or a straight move, clear of the boxes the cell knows |
 //! | `candidates` | the planner's view of a described object: its box, its grasp candidates and their jaw openings |
-//! | `shown` | what the images of a trial showed of the table, and views that show what none did |
+//! | `shown` | what the images of a trial showed of the table: the marks no image showed |
+//! | [`next_view`] | views sampled around the marks no image showed, chosen by marks shown per second of motion |
 //! | `drops` | where a held object can go in its container, clear of the walls and of what is there |
 #![cfg_attr(
     not(test),
@@ -34,6 +35,7 @@ pub mod files;
 pub mod flight_log;
 pub mod heartbeat;
 pub mod link;
+pub mod next_view;
 pub mod planning;
 pub mod processes;
 pub mod run;

@@ -223,41 +223,15 @@ pub fn candidate_views(
 /// A chosen view shows the marks it is chosen for by this margin ([`shows_within`]).
 const CHOICE_MARGIN: f64 = 0.25;
 
-/// Up to `max` of `candidates`, chosen greedily, each showing (by `CHOICE_MARGIN`) the
-/// most of `unshown` not shown by those chosen before it and at least `min_gain` of them.
-pub fn covering_views(
+/// [`shows`] by a margin of its limits (at zoom 1): a view chosen for the marks on a grid
+/// shows the marks between its points too.
+pub fn shows_for_choice(
     camera: &Camera,
     seeing: &Seeing,
-    unshown: &[Facing],
-    candidates: &[Transform],
-    max: usize,
-    min_gain: usize,
-) -> Vec<Transform> {
-    let shown: Vec<Vec<usize>> = candidates
-        .iter()
-        .map(|v| {
-            (0..unshown.len())
-                .filter(|&k| shows_within(camera, seeing, v, 1.0, &unshown[k], CHOICE_MARGIN))
-                .collect()
-        })
-        .collect();
-    let mut covered = vec![false; unshown.len()];
-    let mut chosen = Vec::new();
-    while chosen.len() < max {
-        let best = (shown.iter().enumerate())
-            .map(|(c, ks)| (ks.iter().filter(|&&k| !covered[k]).count(), c))
-            .max();
-        match best {
-            Some((gain, c)) if gain >= min_gain.max(1) => {
-                for &k in &shown[c] {
-                    covered[k] = true;
-                }
-                chosen.push(candidates[c]);
-            }
-            _ => break,
-        }
-    }
-    chosen
+    robot_from_camera: &Transform,
+    f: &Facing,
+) -> bool {
+    shows_within(camera, seeing, robot_from_camera, 1.0, f, CHOICE_MARGIN)
 }
 
 #[cfg(test)]
@@ -367,6 +341,7 @@ mod tests {
 
     #[test]
     fn the_views_chosen_show_what_no_image_showed() {
+        use crate::next_view::{MotionCost, Wanted, next_best_views};
         let (cam, t) = (camera(), table());
         let all = facings(&t);
         let candidates = candidate_views(&t, 0.34, &[35.0, 45.0, 55.0], &|v| v.translation.z > 0.2);
@@ -375,16 +350,28 @@ mod tests {
             .filter(|f| f.normal.x > 0.9 && (f.point.y).abs() < 0.06)
             .copied()
             .collect();
-        let chosen = covering_views(&cam, &SEEING, &unshown_marks, &candidates, 4, 1);
+        let cost = MotionCost {
+            speed_m_s: 0.07,
+            turn_rad_s: 1.5,
+            per_view_s: 0.5,
+        };
+        let chosen = next_best_views(
+            &cam,
+            &SEEING,
+            &unshown_marks,
+            &candidates,
+            None,
+            &cost,
+            Wanted {
+                max: 4,
+                min_gain: 1,
+            },
+        );
         assert!(!chosen.is_empty() && chosen.len() <= 4);
         let first = chosen[0];
         let n = (unshown_marks.iter())
             .filter(|f| shows(&cam, &SEEING, &first, 1.0, f))
             .count();
         assert!(n >= 2, "the first view shows several of them, not {n}");
-        // Nothing left to show: no view.
-        assert!(covering_views(&cam, &SEEING, &[], &candidates, 4, 1).is_empty());
-        // No view shows as many as asked: none.
-        assert!(covering_views(&cam, &SEEING, &unshown_marks, &candidates, 4, 10_000).is_empty());
     }
 }

@@ -159,7 +159,8 @@ pub struct Tuning {
     /// Views taken to show what no image has, at most, per search and per trial.
     pub unshown_views_per_search: usize,
     pub unshown_views_per_trial: usize,
-    /// A view to show what no image has is taken only when it shows this many such marks.
+    /// A view to show what no image has is taken only when it shows this many such marks,
+    /// until none does; then views showing fewer, before the table is certified clear.
     pub unshown_min_marks: usize,
     /// Before the way down to a side standoff, the marks no image has shown within this of
     /// it (horizontally) are looked for (m).
@@ -231,7 +232,7 @@ impl Default for Tuning {
             unread_zoom: 2.0,
             around_views: 3,
             unshown_views_per_search: 4,
-            unshown_views_per_trial: 12,
+            unshown_views_per_trial: 40,
             unshown_min_marks: 6,
             unshown_near_standoff_m: 0.15,
             standoff_look_reuse_m: 0.10,

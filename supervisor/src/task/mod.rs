@@ -19,6 +19,7 @@
 //! | `looking` | the looks at one mark: centring, zoom, from above, around an unread mark |
 //! | `picking` | a pick: drop places, the look at a standoff, approach with fallbacks, grasp, lift, convey, release |
 //! | `record` | the trial's record and what an observer is told |
+//! | `table_end` | how the table was judged clear at the end: places unseen, out of sight, marks unread |
 //! | `tour` | the shortest tour of a set of views |
 
 mod belief;
@@ -29,6 +30,7 @@ mod routing;
 mod search;
 mod sightings;
 mod steps;
+mod table_end;
 mod tour;
 
 use std::collections::BTreeMap;
@@ -44,8 +46,8 @@ use crate::planning::{Approach, HandModel};
 
 pub use crate::task_config::TaskConfig;
 pub use record::{
-    ApproachRecord, EstimateJudgement, EstimateRecord, NoObserver, TaskObserver, TimeBreakdown,
-    TrialRecord,
+    ApproachRecord, EstimateJudgement, EstimateRecord, NoObserver, TableEnd, TaskObserver,
+    TimeBreakdown, TrialRecord,
 };
 
 use belief::Described;
@@ -200,7 +202,14 @@ impl Task<'_> {
             self.absorb_perception();
             // Nothing known left: views that show what no image has, if the hand can take
             // any (an object whose marks face where no search view looks from).
-            while self.estimates.is_empty() && self.search_unshown()? {
+            while self.estimates.is_empty()
+                && self.search_unshown(self.cfg.tuning.unshown_min_marks)?
+            {
+                self.absorb_perception();
+            }
+            // Before the table is called clear, every view the hand can take that shows a
+            // mark no image has: the end must say where the cell did not look.
+            while self.estimates.is_empty() && self.search_unshown(1)? {
                 self.absorb_perception();
             }
             if self.estimates.is_empty() {
@@ -217,6 +226,7 @@ impl Task<'_> {
                 if self.cfg.dry_run {
                     self.rec.plan = Some("nothing known on the table: nothing to pick".into());
                 }
+                self.rec.end = Some(self.table_end());
                 self.go_home()?;
                 return Ok(());
             }

@@ -117,12 +117,37 @@ pub struct TrialRecord {
     pub rounds: usize,
     /// Marks still seen but never read when the table was declared empty (robot frame, mm).
     pub unread_marks_at_end: Vec<[f64; 3]>,
+    /// How the table was judged clear when nothing known was left (`None`: the trial ended
+    /// before, with its `failure`).
+    pub end: Option<TableEnd>,
     /// Controller faults not of the request's doing (watchdogs on a starved machine) that
     /// were acknowledged and the request sent again.
     pub recoveries: Vec<String>,
     /// A dry run's plan, as `cell plan` explains it.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub plan: Option<String>,
+}
+
+/// How the task judged the table clear at its end. A place is one of [`crate::shown::facings`]'s
+/// points on the table (50 mm apart); a mark there may face up or one of 12 ways sideways.
+#[derive(Debug, Clone, Default, Serialize)]
+pub struct TableEnd {
+    /// No mark seen was left unread, and every way a mark may face at every place was shown
+    /// by some image, but for those no view the hand can take shows
+    /// (`out_of_sight_places_mm`): nothing the cell can find is left on the table.
+    pub certified_clear: bool,
+    /// The same in words, for the report.
+    pub how: String,
+    /// Places with a way a mark may face that a view the hand can take shows, though no
+    /// image has (the trial's budget of views spent) (robot frame, mm).
+    pub unseen_places_mm: Vec<[f64; 3]>,
+    /// Places with a way a mark may face that no view the hand can take shows: the cell's
+    /// blind spots (an object whose every mark faces one is not found by looking).
+    pub out_of_sight_places_mm: Vec<[f64; 3]>,
+    /// Ways a mark may face at a place, out of sight, in all.
+    pub out_of_sight_facings: usize,
+    /// Images the trial took.
+    pub images: usize,
 }
 
 /// What a run tells whoever drives it, as it goes: `cell run` prints a line per step, the

@@ -13,8 +13,8 @@ use super::{Step, Task};
 use crate::clearance;
 use crate::planning::HandModel;
 use crate::planning::frames::Transform;
-use crate::shown;
 use crate::views::{EdgeView, edge_views, raise_view, search_views, table_centre, views_of};
+use crate::{next_view, shown};
 
 impl Task<'_> {
     /// The point the search views look at.
@@ -24,7 +24,7 @@ impl Task<'_> {
 
     /// The edge views ([`edge_views`]) the hand can take, but those looked from since the
     /// last pick in their field.
-    fn edge_views_due(&self) -> Vec<EdgeView> {
+    pub(super) fn edge_views_due(&self) -> Vec<EdgeView> {
         let cfg = self.cfg;
         let free = cfg.free_space();
         let inv = cfg.hand_from_camera.inverse();
@@ -258,8 +258,8 @@ impl Task<'_> {
 
     /// Looks from views that show marks no image has shown yet ([`shown`]): up to the cell's
     /// `unshown_views_per_search` of them, `unshown_views_per_trial` in all, each showing at
-    /// least `unshown_min_marks` such marks ([`shown::facings`]: 13 a place). Were any taken?
-    pub(super) fn search_unshown(&mut self) -> Step<bool> {
+    /// least `min_gain` such marks ([`shown::facings`]: 13 a place). Were any taken?
+    pub(super) fn search_unshown(&mut self, min_gain: usize) -> Step<bool> {
         let budget = self
             .cfg
             .tuning
@@ -274,7 +274,7 @@ impl Task<'_> {
             None,
             &edges,
             budget.min(self.cfg.tuning.unshown_views_per_search),
-            self.cfg.tuning.unshown_min_marks,
+            min_gain,
         ) else {
             return Ok(false);
         };
@@ -292,10 +292,12 @@ impl Task<'_> {
         Ok(true)
     }
 
-    /// Up to `max` views ([`shown::covering_views`], each showing at least `min_gain`) of the
-    /// marks no image has shown — on the whole table, or within the cell's
-    /// `unshown_near_standoff_m` of `near` (horizontally) — from the candidate views the hand can take and the `edges`:
-    /// `None` when there are no such marks, empty when no view shows them.
+    /// Up to `max` views ([`next_view::next_best_views`], each showing at least `min_gain`)
+    /// of the marks no image has shown — on the whole table, or within the cell's
+    /// `unshown_near_standoff_m` of `near` (horizontally) — from the views the hand can
+    /// take: on the grid over the table, the `edges`, and aimed at those marks
+    /// ([`next_view::aimed_views`]). `None` when there are no such marks, empty when no view
+    /// shows them.
     pub(super) fn views_of_unshown(
         &mut self,
         near: Option<&Vector3<f64>>,
@@ -305,8 +307,45 @@ impl Task<'_> {
     ) -> Option<Vec<Transform>> {
         let t = Instant::now();
         let cfg = self.cfg;
-        let table = &cfg.table;
-        let mut all = shown::facings(table);
+        let (all, unshown) = self.unshown_now(near);
+        let candidates = self.view_candidates(&unshown, edges);
+        let views = if unshown.is_empty() {
+            Vec::new()
+        } else {
+            let camera_now = self.hand_pose().map(|h| h * cfg.hand_from_camera);
+            let cost = next_view::MotionCost {
+                speed_m_s: cfg.tuning.speed_m_s,
+                turn_rad_s: VIEW_TURN_RAD_S,
+                per_view_s: VIEW_CAPTURE_S,
+            };
+            next_view::next_best_views(
+                &cfg.camera,
+                &cfg.seeing,
+                &unshown,
+                &candidates,
+                camera_now.as_ref(),
+                &cost,
+                next_view::Wanted { max, min_gain },
+            )
+        };
+        self.rec.time.planning_s += t.elapsed().as_secs_f64();
+        tracing::debug!(
+            "{} of {all} marks unshown by {} images; {} candidate views, {} chosen ({:.0} ms)",
+            unshown.len(),
+            self.sights.len(),
+            candidates.len(),
+            views.len(),
+            t.elapsed().as_secs_f64() * 1e3
+        );
+        (!unshown.is_empty()).then_some(views)
+    }
+
+    /// The places and facings a mark may have on the table ([`shown::facings`]; within the
+    /// cell's `unshown_near_standoff_m` of `near`, horizontally, if given; none in a known
+    /// object's box): how many, and those no image has shown.
+    pub(super) fn unshown_now(&self, near: Option<&Vector3<f64>>) -> (usize, Vec<shown::Facing>) {
+        let cfg = self.cfg;
+        let mut all = shown::facings(&cfg.table);
         if let Some(p) = near {
             all.retain(|f| (f.point - p).xy().norm() < cfg.tuning.unshown_near_standoff_m);
         }
@@ -321,49 +360,47 @@ impl Task<'_> {
             &self.picked_boxes,
             &standing,
         );
+        (all.len(), unshown)
+    }
+
+    /// The views the hand can take that may show some of `unshown`: on the grid over the
+    /// table ([`shown::candidate_views`]), the `edges`, and aimed at them
+    /// ([`next_view::aimed_views`]).
+    pub(super) fn view_candidates(
+        &self,
+        unshown: &[shown::Facing],
+        edges: &[EdgeView],
+    ) -> Vec<Transform> {
+        let cfg = self.cfg;
         let inv = cfg.hand_from_camera.inverse();
         let moving = clearance::Moving::hand(&HandModel::paper_like(), self.opening());
         let containers = self.container_boxes();
         let free = cfg.free_space();
+        let may_take = |c: &Transform| {
+            let hand = c * inv;
+            cfg.in_workspace(&hand)
+                && hand.translation.z >= cfg.min_view_hand_z_m
+                && (moving.lowest_z(&hand) >= free.unknown_top_m
+                    || free.contains(moving.corners_at(&hand)))
+                && clearance::pose_clear(&moving, &hand, &containers, cfg.tuning.clearance_m)
+        };
         let mut candidates = shown::candidate_views(
-            table,
+            &cfg.table,
             cfg.tuning.unshown_view_distance_m,
             &cfg.tuning.unshown_view_elevations_deg,
-            &|c| {
-                let hand = c * inv;
-                cfg.in_workspace(&hand)
-                    && hand.translation.z >= cfg.min_view_hand_z_m
-                    && (moving.lowest_z(&hand) >= free.unknown_top_m
-                        || free.contains(moving.corners_at(&hand)))
-                    && clearance::pose_clear(&moving, &hand, &containers, cfg.tuning.clearance_m)
-            },
+            &may_take,
         );
         candidates.extend(edges.iter().map(|e| e.robot_from_camera));
-        let views = if unshown.is_empty() {
-            Vec::new()
-        } else {
-            shown::covering_views(
-                &cfg.camera,
-                &cfg.seeing,
-                &unshown,
-                &candidates,
-                max,
-                min_gain,
-            )
-        };
-        self.rec.time.planning_s += t.elapsed().as_secs_f64();
-        tracing::debug!(
-            "{} of {} marks unshown by {} images; {} candidate views, {} chosen ({:.0} ms)",
-            unshown.len(),
-            all.len(),
-            self.sights.len(),
-            candidates.len(),
-            views.len(),
-            t.elapsed().as_secs_f64() * 1e3
-        );
-        (!unshown.is_empty()).then_some(views)
+        candidates.extend(next_view::aimed_views(unshown, &cfg.seeing, &may_take));
+        candidates
     }
 }
+
+/// How fast the camera turns between views, for the choice of views (rad/s): the arm's
+/// free moves turn the hand at about this rate while it travels.
+const VIEW_TURN_RAD_S: f64 = 1.5;
+/// The time a view takes besides the move to it (s): the image and its settling.
+const VIEW_CAPTURE_S: f64 = 0.5;
 
 /// What a search looks at.
 #[derive(Debug)]
