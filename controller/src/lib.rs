@@ -11,6 +11,7 @@ pub mod bench;
 pub mod clock;
 pub mod config;
 pub mod core;
+pub mod device_lock;
 pub mod fail_stop;
 pub mod geometry;
 pub mod hard_loop;

@@ -90,6 +90,11 @@ fn arm_is_at_setpoint(s: &ControllerState) -> bool {
 /// Poll interval of every wait.
 const POLL: Duration = Duration::from_micros(500);
 
+/// The controller's newest state may be this old before it counts as hung: a thousand of
+/// its iterations (it publishes one each), well past any scheduling delay of a loaded
+/// machine, and well before a person would wonder why the arm stands.
+pub const CONTROLLER_SILENT: Duration = Duration::from_secs(1);
+
 /// How long a Stop that cannot be delivered is retried before the heartbeat is halted.
 /// Each attempt on a full queue itself waits the catalogue's `FailSender` time.
 pub const STOP_RETRY_BUDGET: Duration = Duration::from_secs(1);
@@ -251,6 +256,9 @@ pub struct SupervisorLink {
     pub mark_inbox: Vec<MarkObservation>,
     /// Object estimates received, in order (drained by the task).
     pub object_inbox: Vec<ObjectEstimate>,
+    /// When this link opened (`CLOCK_MONOTONIC`): a heartbeat the controller accepted since
+    /// is this supervisor's.
+    pub opened_ns: u64,
 }
 
 impl std::fmt::Debug for SupervisorLink {
@@ -268,7 +276,9 @@ impl SupervisorLink {
     /// heartbeat, whose first beat is out when this returns.
     pub fn open(instance: &str) -> anyhow::Result<Self> {
         let bus = CellBus::open(instance, "supervisor")?;
+        let opened_ns = shm_schema::time::monotonic_ns();
         Ok(Self {
+            opened_ns,
             requests_service: bus.service_name(catalogue::MOTION_REQUESTS.name, None),
             requests: bus.publisher(&catalogue::MOTION_REQUESTS)?,
             heartbeat: HeartbeatPacer::start(instance, PROGRESS_BOUND)?,
@@ -318,12 +328,28 @@ impl SupervisorLink {
         Ok(())
     }
 
+    /// Why the controller counts as hung, if it does: it publishes its state every
+    /// iteration, so a newest state older than [`CONTROLLER_SILENT`] is a controller that no
+    /// longer runs (stopped, SIGSTOP, or starved), though it lives. Asked after the process
+    /// watch, which names a controller that died.
+    fn controller_hung(&self) -> Option<String> {
+        let s = self.last_state.as_ref()?;
+        let age_ns = shm_schema::time::monotonic_ns().saturating_sub(s.stamp.tov_ns);
+        (age_ns > CONTROLLER_SILENT.as_nanos() as u64).then(|| {
+            format!(
+                "cell-controller hung: its newest state is {} ms old (stopped, or starved of CPU); \
+                 the arm's own watchdog stops the arm",
+                age_ns / 1_000_000
+            )
+        })
+    }
+
     /// Keeps ticking for `d` (heartbeat alive).
     pub fn idle(&mut self, d: Duration, watch: &mut dyn Watch) -> Result<(), WaitError> {
         let end = Instant::now() + d;
         while Instant::now() < end {
             self.tick()?;
-            if let Some(why) = watch.check() {
+            if let Some(why) = watch.check().or_else(|| self.controller_hung()) {
                 return Err(WaitError::Interrupted(why));
             }
             std::thread::sleep(POLL);
@@ -344,7 +370,7 @@ impl SupervisorLink {
             if self.last_state.as_ref().is_some_and(&mut f) {
                 return Ok(true);
             }
-            if let Some(why) = watch.check() {
+            if let Some(why) = watch.check().or_else(|| self.controller_hung()) {
                 return Err(WaitError::Interrupted(why));
             }
             if Instant::now() >= end {
@@ -534,7 +560,7 @@ impl SupervisorLink {
                     _ => {}
                 }
             }
-            if let Some(why) = watch.check() {
+            if let Some(why) = watch.check().or_else(|| self.controller_hung()) {
                 self.stop()?;
                 return Err(WaitError::Interrupted(why));
             }
@@ -599,7 +625,7 @@ impl SupervisorLink {
                 self.tick()?;
                 return Ok(got);
             }
-            if let Some(why) = watch.check() {
+            if let Some(why) = watch.check().or_else(|| self.controller_hung()) {
                 return Err(WaitError::Interrupted(why));
             }
             if Instant::now() >= end {

@@ -11,16 +11,15 @@
 
 use nalgebra::{UnitQuaternion, Vector3};
 
-use perception::Camera;
 use perception::geometry::look_at;
 
 use crate::planning::frames::Transform;
-use crate::shown::{self, Facing, Seeing};
+use crate::shown::{Facing, Seeing};
 use crate::views::fingers_up;
 
 /// At most this many unshown marks are aimed at (spread evenly over them): neighbours on the
 /// grid are shown by the same views, and each aim multiplies the candidates.
-const MAX_AIMS: usize = 48;
+const MAX_AIMS: usize = 32;
 /// Elevations of the line of sight over a side mark's horizon (deg): from nearly level (the
 /// camera beside the table, low) to steep (over the table, above what may stand on it).
 const SIDE_ELEVATIONS_DEG: [f64; 4] = [10.0, 25.0, 40.0, 55.0];
@@ -112,24 +111,24 @@ pub struct Wanted {
 }
 
 /// Up to `wanted.max` of `candidates`, chosen one after another from `start` (the camera
-/// now): each the one that shows the most of `unshown` not shown by those chosen before it
-/// per second of the motion from the last chosen ([`MotionCost`]), showing at least
-/// `wanted.min_gain` of them ([`shown::shows_for_choice`]).
+/// now): each the one that `shows` the most of `unshown` not shown by those chosen before
+/// it per second of the motion from the last chosen ([`MotionCost`]), showing at least
+/// `wanted.min_gain` of them. `shows` is [`shown::shows_for_choice`] past what stands in
+/// the way, in the task.
 pub fn next_best_views(
-    camera: &Camera,
-    seeing: &Seeing,
     unshown: &[Facing],
     candidates: &[Transform],
+    shows: &dyn Fn(&Transform, &Facing) -> bool,
     start: Option<&Transform>,
     cost: &MotionCost,
     wanted: Wanted,
 ) -> Vec<Transform> {
     let Wanted { max, min_gain } = wanted;
-    let shows: Vec<Vec<usize>> = candidates
+    let shown_by: Vec<Vec<usize>> = candidates
         .iter()
         .map(|v| {
             (0..unshown.len())
-                .filter(|&k| shown::shows_for_choice(camera, seeing, v, &unshown[k]))
+                .filter(|&k| shows(v, &unshown[k]))
                 .collect()
         })
         .collect();
@@ -138,7 +137,7 @@ pub fn next_best_views(
     let mut at = start.copied();
     while chosen.len() < max {
         let mut best: Option<(f64, usize, usize)> = None;
-        for (c, ks) in shows.iter().enumerate() {
+        for (c, ks) in shown_by.iter().enumerate() {
             let gain = ks.iter().filter(|&&k| !covered[k]).count();
             if gain < min_gain.max(1) {
                 continue;
@@ -150,7 +149,7 @@ pub fn next_best_views(
             }
         }
         let Some((_, _, c)) = best else { break };
-        for &k in &shows[c] {
+        for &k in &shown_by[c] {
             covered[k] = true;
         }
         chosen.push(candidates[c]);
@@ -163,6 +162,8 @@ pub fn next_best_views(
 mod tests {
     use super::*;
     use crate::planning::Table;
+    use crate::shown;
+    use perception::Camera;
 
     const SEEING: Seeing = Seeing {
         cone_deg: 65.0,
@@ -178,6 +179,10 @@ mod tests {
 
     fn camera() -> Camera {
         Camera::pinhole(640, 480, 600.0)
+    }
+
+    fn shows(v: &Transform, f: &Facing) -> bool {
+        shown::shows_for_choice(&camera(), &SEEING, v, f, &[])
     }
 
     /// The paper cell's table.
@@ -213,10 +218,9 @@ mod tests {
         assert!(!unshown.is_empty());
         let grid = shown::candidate_views(&table(), 0.34, &[35.0, 45.0, 55.0], &free);
         let from_grid = next_best_views(
-            &cam,
-            &SEEING,
             &unshown,
             &grid,
+            &shows,
             None,
             &COST,
             Wanted {
@@ -230,10 +234,9 @@ mod tests {
             "every aimed view is one the hand may take"
         );
         let chosen = next_best_views(
-            &cam,
-            &SEEING,
             &unshown,
             &aimed,
+            &shows,
             None,
             &COST,
             Wanted {
@@ -258,7 +261,6 @@ mod tests {
 
     #[test]
     fn of_two_views_that_show_as_much_the_nearer_is_taken_first() {
-        let cam = camera();
         let f = Facing {
             point: Vector3::new(0.6, 0.0, 0.06),
             normal: Vector3::z(),
@@ -267,10 +269,9 @@ mod tests {
         let a = look_at(&Vector3::new(0.58, 0.05, 0.35), &f.point);
         let b = look_at(&Vector3::new(0.62, -0.05, 0.35), &f.point);
         let chosen = next_best_views(
-            &cam,
-            &SEEING,
             &[f],
             &[b, a],
+            &shows,
             Some(&near_start),
             &COST,
             Wanted {
@@ -284,13 +285,12 @@ mod tests {
 
     #[test]
     fn no_view_is_chosen_that_shows_fewer_than_asked() {
-        let (cam, unshown) = (camera(), far_edge_facing_out());
+        let unshown = far_edge_facing_out();
         let aimed = aimed_views(&unshown, &SEEING, &free);
         let chosen = next_best_views(
-            &cam,
-            &SEEING,
             &unshown,
             &aimed,
+            &shows,
             None,
             &COST,
             Wanted {
@@ -301,10 +301,9 @@ mod tests {
         assert!(chosen.is_empty());
         assert!(
             next_best_views(
-                &cam,
-                &SEEING,
                 &[],
                 &aimed,
+                &shows,
                 None,
                 &COST,
                 Wanted {

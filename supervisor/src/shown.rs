@@ -223,15 +223,18 @@ pub fn candidate_views(
 /// A chosen view shows the marks it is chosen for by this margin ([`shows_within`]).
 const CHOICE_MARGIN: f64 = 0.25;
 
-/// [`shows`] by a margin of its limits (at zoom 1): a view chosen for the marks on a grid
-/// shows the marks between its points too.
+/// [`shows`] by a margin of its limits (at zoom 1), none of `in_the_way` between: a view
+/// chosen for the marks on a grid shows the marks between its points too.
 pub fn shows_for_choice(
     camera: &Camera,
     seeing: &Seeing,
     robot_from_camera: &Transform,
     f: &Facing,
+    in_the_way: &[KnownBox],
 ) -> bool {
+    let eye = robot_from_camera.translation.vector;
     shows_within(camera, seeing, robot_from_camera, 1.0, f, CHOICE_MARGIN)
+        && !in_the_way.iter().any(|b| crosses(&f.point, &eye, b))
 }
 
 #[cfg(test)]
@@ -355,11 +358,11 @@ mod tests {
             turn_rad_s: 1.5,
             per_view_s: 0.5,
         };
+        let for_choice = |v: &Transform, f: &Facing| shows_for_choice(&cam, &SEEING, v, f, &[]);
         let chosen = next_best_views(
-            &cam,
-            &SEEING,
             &unshown_marks,
             &candidates,
+            &for_choice,
             None,
             &cost,
             Wanted {

@@ -103,11 +103,23 @@ fn cell_sim_and_cell_run_pick_the_papers_three_objects() {
     let _sim = Sim::start(&config);
     let out = cell_run(&config, &dir.join("report"), &[]);
     let (stdout, stderr) = (text(&out.stdout), text(&out.stderr));
-    assert!(out.status.success(), "{stdout}\n{stderr}");
-    assert!(
-        stdout.contains("the table is clear: 3 objects conveyed"),
-        "{stdout}"
-    );
+    // Exit 0 with the table certified clear, or 3 with every object conveyed but the
+    // table not certified (a mark seen that never read: the run says so).
+    let certified = match out.status.code() {
+        Some(0) => {
+            assert!(
+                stdout.contains("the table is clear: 3 objects conveyed"),
+                "{stdout}"
+            );
+            true
+        }
+        Some(3) => {
+            assert!(stdout.contains("not certified clear: "), "{stdout}");
+            assert!(stdout.contains("3 objects conveyed"), "{stdout}");
+            false
+        }
+        other => panic!("exit {other:?}\n{stdout}\n{stderr}"),
+    };
     let record: Value = serde_json::from_str(
         &std::fs::read_to_string(dir.join("report/run.json")).expect("run.json"),
     )
@@ -126,6 +138,12 @@ fn cell_sim_and_cell_run_pick_the_papers_three_objects() {
         assert!(e["marks_used"].as_u64().expect("marks_used") >= 1, "{e}");
     }
     assert!(record.get("final_state").is_none(), "{record}");
+    // And how it judged the table clear, as the exit code said.
+    assert_eq!(
+        record["end"]["certified_clear"], certified,
+        "{}",
+        record["end"]
+    );
     let _ = std::fs::remove_dir_all(dir);
 }
 
@@ -322,7 +340,12 @@ fn cell_run_attaches_to_processes_it_did_not_start() {
     );
     let out = cell_run(&config, &dir.join("report"), &["--attach"]);
     let stdout = text(&out.stdout);
-    assert!(out.status.success(), "{stdout}\n{}", text(&out.stderr));
+    // 0: certified clear; 3: all conveyed, not certified (see the pick test above).
+    assert!(
+        matches!(out.status.code(), Some(0 | 3)),
+        "{stdout}\n{}",
+        text(&out.stderr)
+    );
     assert!(
         stdout.contains("attached to its running processes"),
         "{stdout}"
@@ -338,9 +361,11 @@ fn cell_run_attaches_to_processes_it_did_not_start() {
     let _ = std::fs::remove_dir_all(dir);
 }
 
-#[test]
-fn a_controller_killed_mid_run_ends_it_with_that_reason() {
-    let (config, dir) = private_cell("ctlkill", |t| t);
+/// Runs the paper cell, sends `signal` to the `cell-controller` that `cell run` started once
+/// the first step is printed, and returns how the run ended (the controller left stopped is
+/// killed afterwards).
+fn run_with_controller_signalled(tag: &str, signal: i32) -> (Option<i32>, String) {
+    let (config, dir) = private_cell(tag, |t| t);
     let _sim = Sim::start(&config);
     let mut run = Command::new(cell_binary())
         .args(["run", "--config"])
@@ -381,19 +406,37 @@ fn a_controller_killed_mid_run_ends_it_with_that_reason() {
         .expect("cell run's cell-controller");
     // SAFETY: kill(2) on a process of this test's tree.
     unsafe {
-        libc::kill(controller, libc::SIGKILL);
+        libc::kill(controller, signal);
     }
     let status = run.wait().expect("cell run ends");
+    // SAFETY: as above; a stopped controller is not left behind (it is gone already when
+    // killed).
+    unsafe {
+        libc::kill(controller, libc::SIGKILL);
+    }
     let stdout = loop {
         match rx.recv_timeout(Duration::from_secs(10)).expect("stdout") {
             Some(all) => break all,
             None => continue,
         }
     };
-    assert_eq!(status.code(), Some(1), "{stdout}");
+    let _ = std::fs::remove_dir_all(dir);
+    (status.code(), stdout)
+}
+
+#[test]
+fn a_controller_killed_mid_run_ends_it_with_that_reason() {
+    let (code, stdout) = run_with_controller_signalled("ctlkill", libc::SIGKILL);
+    assert_eq!(code, Some(1), "{stdout}");
     assert!(
         stdout.contains("FAILED: cell-controller exited (signal: 9 (SIGKILL))"),
         "{stdout}"
     );
-    let _ = std::fs::remove_dir_all(dir);
+}
+
+#[test]
+fn a_controller_stopped_mid_run_is_told_hung_not_dead() {
+    let (code, stdout) = run_with_controller_signalled("ctlstop", libc::SIGSTOP);
+    assert_eq!(code, Some(1), "{stdout}");
+    assert!(stdout.contains("FAILED: cell-controller hung"), "{stdout}");
 }

@@ -862,6 +862,63 @@ fn a_controller_that_crashes_quick_stops_the_arm_first() {
     }
 }
 
+/// `cell-controller` on vcan0 (sensors) and vcan1 (the arm) for instance `tag`.
+fn controller_on_vcan(tag: &str) -> std::process::Command {
+    let mut cmd = std::process::Command::new(markcell_tests::cell_controller_path());
+    cmd.args(["--instance", &instance_name("hil", tag)])
+        .args([
+            "--sensor-bus",
+            "vcan0",
+            "--arm-bus",
+            "vcan1",
+            "--sensors",
+            "1",
+        ])
+        .args(["--wait", "sleep", "--realtime-priority", "0"])
+        .stdin(std::process::Stdio::null());
+    markcell_tests::die_with_parent(&mut cmd);
+    cmd
+}
+
+/// Two controllers on one SocketCAN interface would both command the arm: the second, of
+/// another cell instance (which the instance's own single-controller rule cannot see), is
+/// refused at start-up, told which process holds the interface.
+#[test]
+fn a_second_controller_on_the_same_can_interface_is_refused_naming_the_first() {
+    let name = "a_second_controller_on_the_same_can_interface_is_refused_naming_the_first";
+    let Some(_buses) = hil::exclusive(name, &["vcan0", "vcan1"]) else {
+        return;
+    };
+    let _wd = Watchdog::arm(name, TEST_LIMIT);
+    let layout = ArmCanLayout::default();
+    let mut arm_side = open_bus("vcan1");
+    let mut first = controller_on_vcan("lock-first")
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::null())
+        .spawn()
+        .expect("the first cell-controller starts");
+    // Up: its first frame for the arm (sent once it holds its buses).
+    let deadline = Instant::now() + std::time::Duration::from_secs(20);
+    while layout
+        .offset_of(&recv_on(&mut arm_side, deadline))
+        .is_none()
+    {}
+    let second = controller_on_vcan("lock-second")
+        .output()
+        .expect("the second cell-controller runs");
+    let _ = first.kill();
+    let _ = first.wait();
+    let stderr = String::from_utf8_lossy(&second.stderr);
+    assert!(!second.status.success(), "{stderr}");
+    assert!(
+        stderr.contains(&format!(
+            "CAN interface vcan0 is in use by process {} (cell-controller)",
+            first.id()
+        )),
+        "{stderr}"
+    );
+}
+
 /// The kernel's rule that the virtual bus must copy: a `can_id` with CAN_ERR_FLAG (bit 29) is
 /// an error frame whether or not the extended flag (bit 31) is set, and a socket with an
 /// empty error mask (the project's) never receives it. Counterpart of the virtual-bus test

@@ -9,6 +9,7 @@ use anyhow::Context;
 use clap::Parser;
 use controller::clock::{Clock, MonotonicClock};
 use controller::config::{ControllerConfig, SensorTransport, WaitStrategy};
+use controller::device_lock::DeviceLock;
 use controller::hard_loop::{ControllerPorts, HardLoop, SensorInputs};
 use drivers::can::{AnyCanBus, CanBusSpec};
 use drivers::serial::TtySerial;
@@ -163,6 +164,7 @@ fn main() -> anyhow::Result<()> {
         );
     }
     let ports = ControllerPorts::open(&bus)?;
+    let _devices = lock_devices(&cfg)?;
     let sensor_can = match cfg.sensor_transport {
         SensorTransport::Can => Some(
             CanBusSpec::parse(&cfg.sensor_bus)
@@ -291,6 +293,35 @@ fn main() -> anyhow::Result<()> {
 
 /// Arms the fail-stop with the arm's QUICK_STOP frame and its socket, when the arm is on
 /// SocketCAN (on a virtual bus the arm's watchdog is the stop; see controller::fail_stop).
+/// Locks every SocketCAN interface and serial port of `cfg` for this process
+/// ([`DeviceLock`]): a second controller on one of them is refused, naming the first.
+fn lock_devices(cfg: &controller::config::Resolved) -> anyhow::Result<Vec<DeviceLock>> {
+    let mut names: Vec<(&'static str, String)> = Vec::new();
+    let mut can = |spec: &str| -> anyhow::Result<()> {
+        if let CanBusSpec::SocketCan(name) = CanBusSpec::parse(spec)? {
+            names.push(("CAN interface", name));
+        }
+        Ok(())
+    };
+    match cfg.sensor_transport {
+        SensorTransport::Can => can(&cfg.sensor_bus).context("bus.sensor_bus")?,
+        SensorTransport::Serial => {}
+    }
+    can(&cfg.arm_bus).context("bus.arm_bus")?;
+    if cfg.sensor_transport == SensorTransport::Serial {
+        names.push(("serial port", cfg.serial_port.clone()));
+    }
+    if let Some(g) = &cfg.gripper {
+        names.push(("serial port", g.serial_port.clone()));
+    }
+    names.sort();
+    names.dedup();
+    names
+        .iter()
+        .map(|(kind, name)| DeviceLock::acquire(kind, name).map_err(anyhow::Error::from))
+        .collect()
+}
+
 fn arm_fail_stop(base_id: u16, arm: Option<&AnyCanBus>) {
     let Some(AnyCanBus::SocketCan(bus)) = arm else {
         tracing::info!("arm on a virtual bus: a crash leaves the stop to the arm's watchdog");

@@ -307,8 +307,13 @@ impl Task<'_> {
     ) -> Option<Vec<Transform>> {
         let t = Instant::now();
         let cfg = self.cfg;
+        // The choice takes a second or more in a debug build: the heartbeat goes on only
+        // while the task ticks (`PROGRESS_BOUND`), so it ticks between its parts.
+        let _ = self.link.tick();
         let (all, unshown) = self.unshown_now(near);
+        let _ = self.link.tick();
         let candidates = self.view_candidates(&unshown, edges);
+        let _ = self.link.tick();
         let views = if unshown.is_empty() {
             Vec::new()
         } else {
@@ -318,11 +323,14 @@ impl Task<'_> {
                 turn_rad_s: VIEW_TURN_RAD_S,
                 per_view_s: VIEW_CAPTURE_S,
             };
+            let walls = self.container_boxes();
+            let shows = |v: &Transform, f: &shown::Facing| {
+                shown::shows_for_choice(&cfg.camera, &cfg.seeing, v, f, &walls)
+            };
             next_view::next_best_views(
-                &cfg.camera,
-                &cfg.seeing,
                 &unshown,
                 &candidates,
+                &shows,
                 camera_now.as_ref(),
                 &cost,
                 next_view::Wanted { max, min_gain },
@@ -352,13 +360,19 @@ impl Task<'_> {
         let standing = self.object_boxes();
         // No other object's mark is in (or at) one that is known.
         all.retain(|f| !standing.iter().any(|b| shown::within(b, &f.point, 0.02)));
+        // What stands in the way of a line of sight: the objects on the table, and the
+        // containers' walls and what stands in them (a mark beside a container, seen from
+        // over it, is behind its wall: random scene 47187, a juice pack never read and the
+        // table certified clear).
+        let mut in_the_way = standing;
+        in_the_way.extend(self.container_boxes());
         let unshown = shown::unshown(
             &cfg.camera,
             &cfg.seeing,
             &all,
             &self.sights,
             &self.picked_boxes,
-            &standing,
+            &in_the_way,
         );
         (all.len(), unshown)
     }

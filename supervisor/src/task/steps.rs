@@ -19,6 +19,10 @@ impl Task<'_> {
     pub(super) fn wait_ready(&mut self) -> Step<()> {
         let procs = &mut *self.procs;
         let within = self.cfg.tuning.ready_timeout_s;
+        // Requests are admitted only from the process whose heartbeat the controller holds:
+        // the first is sent once it holds ours (on a loaded machine the first beat can
+        // reach it after the controller says it is holding).
+        let opened_ns = self.link.opened_ns;
         let ok = self.link.wait_state(
             Duration::from_secs_f64(within),
             &mut ProcWatch(procs),
@@ -26,11 +30,12 @@ impl Task<'_> {
                 s.gripper.ready == 1
                     && ControllerMode::from_raw(s.mode) == Some(ControllerMode::Holding)
                     && s.arm_report_ns > 0
+                    && s.supervisor_heartbeat_ns >= opened_ns
             },
         )?;
         if !ok {
             return Err(Failure(format!(
-                "the controller did not report holding with a ready gripper within {within} s"
+                "the controller did not report holding with a ready gripper and this supervisor's heartbeat within {within} s"
             )));
         }
         Ok(())

@@ -6,6 +6,7 @@
 use nalgebra::Vector3;
 
 use super::{TableEnd, Task};
+use crate::clearance::KnownBox;
 use crate::planning::frames::Transform;
 use crate::shown::{self, Facing, Seeing};
 use perception::Camera;
@@ -16,30 +17,51 @@ const SAME_PLACE_M: f64 = 1e-6;
 impl Task<'_> {
     /// The end of the task ([`TableEnd`]), from what the images showed and the views the
     /// hand can take now ([`end_of`]).
-    pub(super) fn table_end(&self) -> TableEnd {
+    pub(super) fn table_end(&mut self) -> TableEnd {
         let cfg = self.cfg;
+        // Ticks between the parts, as the choice of views does ([`Self::views_of_unshown`]).
         let (_, unshown) = self.unshown_now(None);
         let edges = self.edge_views_due();
+        let _ = self.link.tick();
         let candidates = self.view_candidates(&unshown, &edges);
+        let _ = self.link.tick();
         end_of(
             &cfg.camera,
             &cfg.seeing,
+            &self.container_boxes(),
             &unshown,
             &candidates,
-            self.unreadable_at.len().min(self.unreadable),
+            self.unread_unexplained(),
             self.sights.len(),
         )
+    }
+
+    /// The marks of the last search seen but never read whose line of sight meets nothing
+    /// conveyed: a mark seen on the way to a container's contents (its depth, guessed from
+    /// its size, on the table) is of an object conveyed already.
+    fn unread_unexplained(&self) -> usize {
+        let conveyed: Vec<_> = self.placed.values().flatten().collect();
+        (self.unreadable_at.iter().take(self.unreadable))
+            .filter(|p| {
+                !self
+                    .spots
+                    .iter()
+                    .filter(|s| (s.point - **p).norm() < 1e-9)
+                    .any(|s| conveyed.iter().any(|b| s.explained_by(b)))
+            })
+            .count()
     }
 }
 
 /// The end of a task that took `images`, left `unread` marks seen but never read, and ended
 /// with the ways marks may face `unshown` by any image, the hand able to take `candidates`:
-/// a way is in sight when one of them shows it as a view is chosen for it
+/// a way is in sight when one of them shows it past what stands `in_the_way` as a view is chosen for it
 /// ([`shown::shows_for_choice`]), so that the views taken before the end would have taken
 /// it, their budget allowing.
 pub(super) fn end_of(
     camera: &Camera,
     seeing: &Seeing,
+    in_the_way: &[KnownBox],
     unshown: &[Facing],
     candidates: &[Transform],
     unread: usize,
@@ -48,7 +70,7 @@ pub(super) fn end_of(
     let (seeable, blind): (Vec<Facing>, Vec<Facing>) = unshown.iter().partition(|f| {
         candidates
             .iter()
-            .any(|v| shown::shows_for_choice(camera, seeing, v, f))
+            .any(|v| shown::shows_for_choice(camera, seeing, v, f, in_the_way))
     });
     let unseen_places_mm = places_mm(&seeable);
     let out_of_sight_places_mm = places_mm(&blind);
@@ -122,9 +144,9 @@ mod tests {
         let away = facing(0.8, Vector3::x());
         let above_up = look_at(&Vector3::new(0.48, 0.0, 0.36), &up.point);
         let views = [above_up];
-        let clear = end_of(&cam, &SEEING, &[], &views, 0, 9);
+        let clear = end_of(&cam, &SEEING, &[], &[], &views, 0, 9);
         assert!(clear.certified_clear, "{}", clear.how);
-        let unseen = end_of(&cam, &SEEING, &[up], &views, 0, 9);
+        let unseen = end_of(&cam, &SEEING, &[], &[up], &views, 0, 9);
         assert!(!unseen.certified_clear);
         assert_eq!(unseen.unseen_places_mm.len(), 1);
         assert!(
@@ -132,7 +154,7 @@ mod tests {
             "{}",
             unseen.how
         );
-        let blind = end_of(&cam, &SEEING, &[away, away], &views, 0, 9);
+        let blind = end_of(&cam, &SEEING, &[], &[away, away], &views, 0, 9);
         assert!(blind.certified_clear, "{}", blind.how);
         assert_eq!(
             blind.out_of_sight_places_mm.len(),
@@ -140,7 +162,7 @@ mod tests {
             "one place, two facings"
         );
         assert_eq!(blind.out_of_sight_facings, 2);
-        let unread = end_of(&cam, &SEEING, &[], &views, 1, 9);
+        let unread = end_of(&cam, &SEEING, &[], &[], &views, 1, 9);
         assert!(!unread.certified_clear);
         assert!(
             unread.how.contains("1 marks seen but never read"),

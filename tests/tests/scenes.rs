@@ -1,0 +1,65 @@
+//! Scenes that failed once, replayed: each test runs one trial of a `cell demo` series alone
+//! (`--first-trial`, with its scene and its noise) across the real processes, and checks
+//! what that scene taught the cell. Needs the workspace's binaries built
+//! (`cargo build --workspace --bins`).
+
+use std::process::Command;
+
+use markcell_tests::target_binary;
+use serde_json::Value;
+
+/// Trial `trial` of `cell demo --scene random --seed <seed>`: its summary's one trial.
+fn replay(seed: u64, trial: u32) -> Value {
+    let cell = target_binary("cell").expect("the cell binary (cargo build --workspace --bins)");
+    let tag = format!("{seed}-{trial}-{}", std::process::id());
+    let dir = std::env::temp_dir().join(format!("markcell-scene-{tag}"));
+    let out = Command::new(cell)
+        .args(["demo", "--scene", "random", "--trials", "1", "--json"])
+        .args(["--seed", &seed.to_string()])
+        .args(["--first-trial", &trial.to_string()])
+        .args(["--instance", &format!("scene-{tag}")])
+        .arg("--report")
+        .arg(&dir)
+        .output()
+        .expect("cell demo runs");
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    let summary: Value = serde_json::from_str(stdout.trim()).unwrap_or_else(|e| {
+        panic!(
+            "cell demo --json printed no summary ({e}): {stdout}\nstderr: {}",
+            String::from_utf8_lossy(&out.stderr)
+        )
+    });
+    let _ = std::fs::remove_dir_all(&dir);
+    let t = summary["per_trial"][0].clone();
+    assert_eq!(
+        t["number"], trial,
+        "the trial replayed is the one asked for: {t}"
+    );
+    t
+}
+
+/// Every object conveyed, no collision, and the end the task said consistent with it.
+fn assert_cleared(t: &Value) {
+    assert_eq!(t["success"], true, "{t}");
+    assert!(t["end"]["how"].is_string(), "{t}");
+    assert_eq!(t["left_on_certified_table"], false, "{t}");
+}
+
+/// Random scene 31037: a bottle whose marks face where no view of the fixed grid looks
+/// from, read only by the views aimed at what no image had shown (the trial ended "done"
+/// with the bottle on the table).
+#[test]
+fn scene_31037_a_bottle_no_grid_view_shows_is_found_by_views_aimed_at_the_unshown() {
+    assert_cleared(&replay(31, 38));
+}
+
+/// Random scene 47187: a juice pack at the table's near corner beside a container, never
+/// read, and the table certified clear with it standing there. Counting the containers'
+/// walls in the way of a line of sight fixed the release replay, not this one (the debug
+/// build's timing and noise): what the model calls shown of that corner, the camera did
+/// not see. Open (issue 22).
+#[test]
+#[ignore = "open: the table is certified clear with the juice pack left (issue 22)"]
+fn scene_47187_a_juice_pack_behind_a_containers_wall_is_looked_for_not_certified_away() {
+    assert_cleared(&replay(47, 188));
+}
