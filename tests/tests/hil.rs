@@ -786,20 +786,8 @@ fn crash_quick_stops_the_arm(how: Crash) {
         Crash::Signal(sig) => format!("crash-sig{sig}"),
         Crash::Panic => "crash-panic".to_owned(),
     };
-    let instance = instance_name("hil", &tag);
-    let mut cmd = std::process::Command::new(markcell_tests::cell_controller_path());
-    cmd.args(["--instance", &instance])
-        .args([
-            "--sensor-bus",
-            "vcan0",
-            "--arm-bus",
-            "vcan1",
-            "--sensors",
-            "1",
-        ])
-        .args(["--wait", "sleep", "--realtime-priority", "0"])
-        .stdin(std::process::Stdio::null())
-        .stdout(std::process::Stdio::null())
+    let mut cmd = controller_on_vcan(&tag);
+    cmd.stdout(std::process::Stdio::null())
         .stderr(std::process::Stdio::null());
     if let Crash::Panic = how {
         // No backtrace: symbolising a debug binary's takes more memory than the guest has
@@ -807,7 +795,6 @@ fn crash_quick_stops_the_arm(how: Crash) {
         cmd.env("MARKCELL_TEST_PANIC_AFTER_MS", "300")
             .env("RUST_BACKTRACE", "0");
     }
-    markcell_tests::die_with_parent(&mut cmd);
     let mut child = cmd.spawn().expect("cell-controller starts");
     // Up: its first frame for the arm (the halt it sends at start, after the fail-stop is
     // armed).
