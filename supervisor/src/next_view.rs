@@ -6,8 +6,8 @@
 //!
 //! A fixed set of candidate views (a grid over the table, [`shown::candidate_views`]) misses
 //! what none of them shows: a mark facing the table's far edge from near it, one in a
-//! corner beside a container (random scenes 10001, 10141, 10174: an object never read).
-//! Views aimed at what is unshown cannot miss it when the hand can take one.
+//! corner beside a container (`tests/tests/scenes.rs`). Views aimed at what is unshown
+//! cannot miss it when the hand can take one.
 
 use nalgebra::{UnitQuaternion, Vector3};
 

@@ -5,7 +5,7 @@
 //!
 //! The fixed search views look at the table's centre and the edge views at its edges: a
 //! mark facing a corner from the middle of a side, behind where an object stood, is shown
-//! by neither (random scenes 10029 and 10051: an object never read, the table called empty).
+//! by neither (`scenes_10029_and_10051_…` in `tests/tests/scenes.rs`).
 
 use nalgebra::{Point3, Vector3};
 

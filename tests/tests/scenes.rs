@@ -63,3 +63,40 @@ fn scene_31037_a_bottle_no_grid_view_shows_is_found_by_views_aimed_at_the_unshow
 fn scene_47187_a_juice_pack_behind_a_containers_wall_is_looked_for_not_certified_away() {
     assert_cleared(&replay(47, 188));
 }
+
+/// Scene 10001 (trial 2 of seed 10): an object beside a container whose mark only a view
+/// aimed at what no image had shown reads.
+#[test]
+fn scene_10001_a_mark_beside_a_container_is_read_by_an_aimed_view() {
+    assert_cleared(&replay(10, 2));
+}
+
+/// Scene 10010 (trial 11 of seed 10): a mark seen from over the table just off it beside a
+/// container is taken for something conveyed, not a column that blocks the way into it.
+#[test]
+fn scene_10010_a_mark_beside_a_container_does_not_block_the_way_into_it() {
+    assert_cleared(&replay(10, 11));
+}
+
+/// Scenes 10029 and 10051 (trials 30 and 52 of seed 10): a mark facing a corner from the
+/// middle of a side, behind where an object stood, that neither the search views nor the
+/// edge views show.
+#[test]
+fn scenes_10029_and_10051_a_mark_facing_a_corner_behind_a_picked_object_is_found() {
+    assert_cleared(&replay(10, 30));
+    assert_cleared(&replay(10, 52));
+}
+
+/// Scene 10057 (trial 58 of seed 10): moving in from a search view, a turn on the way would
+/// swing the fingers down into a bottle no view had read.
+#[test]
+fn scene_10057_the_way_in_to_a_centring_view_keeps_the_fingers_over_the_unseen() {
+    assert_cleared(&replay(10, 58));
+}
+
+/// Scene 10188 (trial 189 of seed 10): the way down to a side standoff passes a bottle
+/// whose one mark faced away from the four looks at the standoff.
+#[test]
+fn scene_10188_a_bottle_by_the_way_down_is_found_before_the_hand_goes_down() {
+    assert_cleared(&replay(10, 189));
+}

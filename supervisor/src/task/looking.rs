@@ -133,9 +133,9 @@ impl Task<'_> {
         }
         // In from the search view with all that moves kept over what may stand unseen (or
         // beside the table): the line of sight is free, but not the space the hand sweeps
-        // beside it — a turn on the way swings the fingers down (random scenes 10057 and
-        // 10157: a finger into a bottle no view had read). Else turned at the search view
-        // first, then in; else not this way.
+        // beside it — a turn on the way swings the fingers down (`scene_10057_…` in
+        // tests/tests/scenes.rs). Else turned at the search view first, then in; else not
+        // this way.
         let mut turned = hand_from;
         turned.rotation = hand_to.rotation;
         let Some(legs) = [vec![hand_to], vec![turned, hand_to]]

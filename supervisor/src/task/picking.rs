@@ -295,8 +295,8 @@ impl Task<'_> {
     /// The way down to a standoff of a hand not pointing down is not watched by its sensors
     /// (they look ahead, across the way): looks at that place first, from closer and four
     /// sides, for what the search did not see there; then from views chosen for the marks
-    /// there no image has shown yet, if any (random scene 10188: a finger, on the way down,
-    /// into a bottle whose one mark faced away from all four). True when that found an object
+    /// there no image has shown yet, if any (a bottle whose one mark faces away from all
+    /// four: `scene_10188_…` in tests/tests/scenes.rs). True when that found an object
     /// not known (or lost the object `name`): the plan is to be made again.
     fn look_at_standoff(&mut self, name: &str, standoff: &Transform) -> Step<bool> {
         let down = (standoff.rotation * Vector3::z()).z < -0.9;

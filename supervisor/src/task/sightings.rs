@@ -359,8 +359,8 @@ mod tests {
             let d = mark - eye;
             conveyed(&eye, &d.normalize(), d.norm(), &in_bin, &on_table)
         };
-        // From over the bin, a mark on the table 45 mm from its edge (random 10001): the ray
-        // passes over the bin's space, the mark may be on the table.
+        // From over the bin, a mark on the table 45 mm from its edge: the ray passes over
+        // the bin's space, the mark may be on the table.
         let over_bin = Vector3::new(0.438, 0.376, 0.255);
         assert!(!seen(over_bin, Vector3::new(0.385, 0.178, 0.055)));
         // From there, a mark in the bin below: conveyed.
@@ -371,7 +371,8 @@ mod tests {
             Vector3::new(0.45, 0.40, 0.05)
         ));
         // From over the table, likeliest just off it beside the bin, the ray passing over
-        // both on the way (random 10010: a column there blocked the way into the bin).
+        // both on the way: conveyed, not a column blocking the way into the bin
+        // (`scene_10010_…` in tests/tests/scenes.rs).
         assert!(seen(
             Vector3::new(0.6, 0.0, 0.3),
             Vector3::new(0.262, 0.36, 0.03)

@@ -337,8 +337,8 @@ enum Recovery {
     None,
     /// A controller fault, a refusal while the arm's stream or a device was faulted, or an
     /// approach aborted because a watched sensor fell silent (a starved process on a loaded
-    /// machine, random 10106: the arm was stopped, nothing was seen; the controller watches
-    /// it again when the request is sent again).
+    /// machine: the arm was stopped, nothing was seen; the controller watches it again when
+    /// the request is sent again; `recovery_of`'s tests).
     Now(String),
     /// An abort for the arm's or the gripper's fault: why is in the fault state to come.
     AfterFault(AbortCause),
