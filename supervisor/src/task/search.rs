@@ -7,7 +7,7 @@ use std::time::Instant;
 use nalgebra::Vector3;
 
 use super::looking::Measured;
-use super::sightings::{Target, collect_targets, triangulate};
+use super::sightings::{Target, collect_targets, kept_spots, triangulate};
 use super::tour::shortest_tour;
 use super::{Step, Task};
 use crate::clearance;
@@ -86,9 +86,15 @@ impl Task<'_> {
         } else if let Looks::Views(given) = looks {
             views = given;
         } else {
+            // A mark looked at and still unread is evidence of an object until a conveyed
+            // one explains it: one the table views do not see again still stands there (a
+            // bottle whose one mark faced only the looks of an earlier round: forgetting it
+            // took the hand down into it, `scene_10188_…` in tests/tests/scenes.rs). The
+            // other spots are seen afresh (a spot's place is a guess along its line of sight).
+            let spots = std::mem::take(&mut self.spots);
+            let unread: Vec<Vector3<f64>> = self.unreadable_at.drain(..).collect();
+            self.spots = kept_spots(spots, &unread, &self.picked_boxes);
             self.unreadable = 0;
-            self.unreadable_at.clear();
-            self.spots.clear();
             views.extend(
                 search_views(&self.cfg.table, elevation_deg, distance_m)
                     .iter()
@@ -236,9 +242,16 @@ impl Task<'_> {
                 );
                 continue;
             }
-            if self.look_at_target(&target)? == Measured::Unread {
-                self.unreadable += 1;
-                self.unreadable_at.push(point);
+            match self.look_at_target(&target)? {
+                Measured::Unread => {
+                    self.unreadable += 1;
+                    self.unreadable_at.push(point);
+                }
+                // The mark seen there is read now: what it says replaces the spot.
+                Measured::Read if target.object.is_none() => {
+                    self.spots.retain(|s| (s.point - point).norm() > 1e-9);
+                }
+                _ => {}
             }
         }
         if self.rec.perception_restarts != restarts {

@@ -101,6 +101,37 @@ impl Spot {
     }
 }
 
+/// Spots this close are one (m): the same mark seen again.
+const SPOT_MERGE_M: f64 = 0.005;
+
+/// The most spots kept from one search to the next (the newest).
+const MAX_KEPT_SPOTS: usize = 256;
+
+/// The unread spots that still say an object stands there at a new search of the table:
+/// those at a place looked at and still `unread`, but not those whose line of sight meets
+/// an object conveyed since (`conveyed`: its box where it stood); one of each place, the
+/// newest [`MAX_KEPT_SPOTS`].
+pub(super) fn kept_spots(
+    spots: Vec<Spot>,
+    unread: &[Vector3<f64>],
+    conveyed: &[clearance::KnownBox],
+) -> Vec<Spot> {
+    let mut kept: Vec<Spot> = Vec::new();
+    for s in spots.into_iter().rev() {
+        if kept.len() < MAX_KEPT_SPOTS
+            && unread.iter().any(|p| (p - s.point).norm() < 1e-9)
+            && !conveyed.iter().any(|b| s.explained_by(b))
+            && !kept
+                .iter()
+                .any(|k| (k.point - s.point).norm() < SPOT_MERGE_M)
+        {
+            kept.push(s);
+        }
+    }
+    kept.reverse();
+    kept
+}
+
 /// A mark to centre on.
 #[derive(Debug, Clone)]
 pub(super) struct Target {
@@ -336,6 +367,52 @@ mod tests {
         let mut s = spot(near);
         s.dir = (Vector3::new(0.57, 0.0, 0.06) - eye).normalize();
         assert!(!s.explained_by(&known));
+    }
+
+    #[test]
+    fn unread_marks_looked_at_outlive_a_search_until_a_conveyed_object_explains_them() {
+        let conveyed = clearance::KnownBox {
+            robot_from_object: Transform::translation(0.6, 0.0, 0.0),
+            shape: BoxShape {
+                center_m: Vector3::new(0.0, 0.0, 0.05),
+                half_extents_m: Vector3::new(0.03, 0.03, 0.05),
+            },
+        };
+        let eye = Vector3::new(0.2, 0.0, 0.3);
+        let spot = |target: Vector3<f64>| Spot {
+            point: target,
+            eye,
+            dir: (target - eye).normalize(),
+            depth_m: (target - eye).norm(),
+        };
+        let on_conveyed = spot(Vector3::new(0.57, 0.0, 0.06));
+        let beside = spot(Vector3::new(0.57, 0.15, 0.06));
+        let again = spot(Vector3::new(0.571, 0.15, 0.06));
+        let seen_once = spot(Vector3::new(0.4, 0.1, 0.06));
+        let all = vec![on_conveyed, beside, again, seen_once];
+        let looked_at: Vec<Vector3<f64>> = [on_conveyed, beside, again]
+            .iter()
+            .map(|s| s.point)
+            .collect();
+        let kept = kept_spots(all.clone(), &looked_at, &[conveyed]);
+        assert_eq!(kept.len(), 1, "{kept:?}");
+        assert!(
+            (kept[0].point - again.point).norm() < 1e-12,
+            "the newest kept"
+        );
+        // Nothing conveyed: every place looked at kept, none other.
+        assert_eq!(kept_spots(all, &looked_at, &[]).len(), 2);
+        let many: Vec<Spot> = (0..1000)
+            .map(|k| {
+                spot(Vector3::new(
+                    0.3 + 0.01 * f64::from(k % 50),
+                    0.01 * f64::from(k / 50),
+                    0.05,
+                ))
+            })
+            .collect();
+        let points: Vec<Vector3<f64>> = many.iter().map(|s| s.point).collect();
+        assert_eq!(kept_spots(many, &points, &[]).len(), MAX_KEPT_SPOTS);
     }
 
     #[test]
