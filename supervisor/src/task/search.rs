@@ -94,7 +94,9 @@ impl Task<'_> {
             let spots = std::mem::take(&mut self.spots);
             let unread: Vec<Vector3<f64>> = self.unreadable_at.drain(..).collect();
             self.spots = kept_spots(spots, &unread, &self.picked_boxes);
-            self.unreadable = 0;
+            // Those are unread marks still, at the end too.
+            self.unreadable_at = self.spots.iter().map(|s| s.point).collect();
+            self.unreadable = self.unreadable_at.len();
             views.extend(
                 search_views(&self.cfg.table, elevation_deg, distance_m)
                     .iter()
