@@ -60,6 +60,8 @@ pub enum BusError {
         port: &'static str,
         detail: String,
     },
+    #[error(transparent)]
+    Root(#[from] crate::root::RootError),
     #[error(
         "cannot create a {port} on {service:?}: the service allows {max} and {holders} \
          holds it. Is another one already running on this cell instance? Stop it first."
@@ -71,6 +73,21 @@ pub enum BusError {
         /// Who holds the ports: process id, executable and node name of each.
         holders: String,
     },
+}
+
+/// iceoryx2's configuration for this cell: its files under the user's private root
+/// ([`crate::root`]).
+pub fn cell_config() -> Result<Config, BusError> {
+    use iceoryx2_bb_container::semantic_string::SemanticString;
+    let root = crate::root::private_root()?;
+    let bytes = crate::root::iceoryx2_root_bytes(&root);
+    let path = Path::new(&bytes).map_err(|e| crate::root::RootError::Unsafe {
+        path: root.clone(),
+        why: format!("iceoryx2 does not take it as a path ({e:?})"),
+    })?;
+    let mut config = Config::default();
+    config.global.set_root_path(&path);
+    Ok(config)
 }
 
 /// One process's connection to the cell's shared memory.
@@ -106,7 +123,7 @@ impl CellBus {
         }
         // iceoryx2 logs every recoverable event to stderr; the cell reports errors itself.
         set_log_level(LogLevel::Error);
-        let config = Config::default();
+        let config = cell_config()?;
         let stale_nodes_removed = remove_stale_nodes(&config);
         let node_err = |detail: String| BusError::Node {
             node: node_name.to_owned(),

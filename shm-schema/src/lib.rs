@@ -13,8 +13,8 @@
 //!   and opened only by processes that carry the same one, so a process built from other
 //!   sources refuses to connect with an error that says so ([`bus::BusError::SchemaMismatch`]).
 //!
-//! [`bus::CellBus`] opens the node, cleans stale shared memory of crashed processes and
-//! hands out typed ports for catalogue entries.
+//! [`bus::CellBus`] opens the node under the user's private iceoryx2 root ([`root`]), cleans
+//! stale shared memory of crashed processes and hands out typed ports for catalogue entries.
 
 pub mod bus;
 pub mod catalogue;
@@ -22,6 +22,7 @@ pub mod cell_messages;
 pub mod fingerprint;
 pub mod messages;
 pub mod process;
+pub mod root;
 pub mod time;
 
 pub use bus::{BusError, CellBus};

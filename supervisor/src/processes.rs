@@ -104,9 +104,18 @@ impl Managed {
         if let Some(err) = child.stderr.take() {
             let kept = Arc::clone(&last_stderr);
             std::thread::spawn(move || {
+                // What follows a backtrace's heading is frames, not what went wrong.
+                let mut in_backtrace = false;
                 for line in BufReader::new(err).lines().map_while(Result::ok) {
                     if verbose {
                         eprintln!("{line}");
+                    }
+                    in_backtrace |= line
+                        .trim_start()
+                        .to_ascii_lowercase()
+                        .starts_with("stack backtrace");
+                    if in_backtrace {
+                        continue;
                     }
                     if let Ok(mut k) = kept.lock() {
                         if k.len() == KEPT_STDERR_LINES {

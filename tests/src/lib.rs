@@ -425,7 +425,10 @@ impl Drop for Paused {
 /// one is listed as dead.
 pub fn iceoryx2_node_of(pid: u32) -> Option<bool> {
     let mut found = None;
-    let _ = Node::<ipc::Service>::list(&Config::default(), |state| {
+    let Ok(config) = shm_schema::bus::cell_config() else {
+        return None;
+    };
+    let _ = Node::<ipc::Service>::list(&config, |state| {
         let (dead, details) = match &state {
             NodeState::Alive(v) => (false, v.details().clone()),
             NodeState::Dead(v) => (true, v.details().clone()),
