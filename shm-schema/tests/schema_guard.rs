@@ -56,7 +56,10 @@ fn camera_frames_travel_as_a_slice_with_their_header() {
 #[test]
 fn a_service_with_another_fingerprint_is_refused_by_name() {
     let instance = unique_instance("fp");
+    // A process built from other sources, on this user's cell root.
+    let config = shm_schema::bus::cell_config().unwrap();
     let node = NodeBuilder::new()
+        .config(&config)
         .signal_handling_mode(SignalHandlingMode::Disabled)
         .create::<ipc::Service>()
         .unwrap();

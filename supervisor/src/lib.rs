@@ -40,6 +40,7 @@ pub mod planning;
 pub mod processes;
 pub mod run;
 pub mod shown;
+pub mod silence;
 pub mod task;
 pub mod task_config;
 pub mod views;

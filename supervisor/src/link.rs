@@ -259,6 +259,8 @@ pub struct SupervisorLink {
     /// When this link opened (`CLOCK_MONOTONIC`): a heartbeat the controller accepted since
     /// is this supervisor's.
     pub opened_ns: u64,
+    /// Perception's and the virtual cell's heartbeats.
+    beats: crate::silence::Beats,
 }
 
 impl std::fmt::Debug for SupervisorLink {
@@ -289,6 +291,7 @@ impl SupervisorLink {
             reports: bus.subscriber(&catalogue::FRAME_REPORTS)?,
             marks: bus.subscriber(&catalogue::MARK_OBSERVATIONS)?,
             objects: bus.subscriber(&catalogue::OBJECT_ESTIMATES)?,
+            beats: crate::silence::Beats::open(&bus, opened_ns)?,
             _bus: bus,
             seq: 0,
             request_seq: 0,
@@ -325,7 +328,35 @@ impl SupervisorLink {
         while let Some(o) = self.objects.receive().map_err(bus_err)? {
             self.object_inbox.push(*o);
         }
+        self.beats.drain().map_err(WaitError::Bus)?;
         Ok(())
+    }
+
+    /// Why the controller or the virtual cell counts as hung, if one does.
+    fn hung(&self) -> Option<String> {
+        self.controller_hung().or_else(|| self.sim_hung())
+    }
+
+    /// Why the virtual cell counts as hung, if it does ([`crate::silence::SIM_SILENT`]).
+    pub fn sim_hung(&self) -> Option<String> {
+        let now = shm_schema::time::monotonic_ns();
+        self.beats
+            .sim
+            .hung("cell-sim", now, crate::silence::SIM_SILENT)
+    }
+
+    /// Why perception counts as hung, if it does ([`crate::silence::PERCEPTION_SILENT`]).
+    pub fn perception_hung(&self) -> Option<String> {
+        let now = shm_schema::time::monotonic_ns();
+        self.beats
+            .perception
+            .hung("cell-perception", now, crate::silence::PERCEPTION_SILENT)
+    }
+
+    /// Perception is being restarted: the old one's heartbeats no longer count.
+    pub fn perception_restarted(&mut self) {
+        self.beats
+            .perception_restarted(shm_schema::time::monotonic_ns());
     }
 
     /// Why the controller counts as hung, if it does: it publishes its state every
@@ -349,7 +380,7 @@ impl SupervisorLink {
         let end = Instant::now() + d;
         while Instant::now() < end {
             self.tick()?;
-            if let Some(why) = watch.check().or_else(|| self.controller_hung()) {
+            if let Some(why) = watch.check().or_else(|| self.hung()) {
                 return Err(WaitError::Interrupted(why));
             }
             std::thread::sleep(POLL);
@@ -370,7 +401,7 @@ impl SupervisorLink {
             if self.last_state.as_ref().is_some_and(&mut f) {
                 return Ok(true);
             }
-            if let Some(why) = watch.check().or_else(|| self.controller_hung()) {
+            if let Some(why) = watch.check().or_else(|| self.hung()) {
                 return Err(WaitError::Interrupted(why));
             }
             if Instant::now() >= end {
@@ -560,7 +591,7 @@ impl SupervisorLink {
                     _ => {}
                 }
             }
-            if let Some(why) = watch.check().or_else(|| self.controller_hung()) {
+            if let Some(why) = watch.check().or_else(|| self.hung()) {
                 self.stop()?;
                 return Err(WaitError::Interrupted(why));
             }
@@ -625,7 +656,10 @@ impl SupervisorLink {
                 self.tick()?;
                 return Ok(got);
             }
-            if let Some(why) = watch.check().or_else(|| self.controller_hung()) {
+            if let Some(why) = (watch.check())
+                .or_else(|| self.hung())
+                .or_else(|| self.perception_hung())
+            {
                 return Err(WaitError::Interrupted(why));
             }
             if Instant::now() >= end {

@@ -77,6 +77,8 @@ impl Drop for Sim {
         // SAFETY: kill(2) on our own child.
         unsafe {
             libc::kill(self.0.id() as libc::pid_t, libc::SIGTERM);
+            // One a test stopped (SIGSTOP) takes the SIGTERM once it runs again.
+            libc::kill(self.0.id() as libc::pid_t, libc::SIGCONT);
         }
         let _ = self.0.wait();
     }
@@ -290,6 +292,8 @@ impl Drop for Started {
         // SAFETY: kill(2) on our own child.
         unsafe {
             libc::kill(self.0.id() as libc::pid_t, libc::SIGTERM);
+            // One a test stopped (SIGSTOP) takes the SIGTERM once it runs again.
+            libc::kill(self.0.id() as libc::pid_t, libc::SIGCONT);
         }
         let _ = self.0.wait();
     }
@@ -361,12 +365,21 @@ fn cell_run_attaches_to_processes_it_did_not_start() {
     let _ = std::fs::remove_dir_all(dir);
 }
 
-/// Runs the paper cell, sends `signal` to the `cell-controller` that `cell run` started once
-/// the first step is printed, and returns how the run ended (the controller left stopped is
-/// killed afterwards).
-fn run_with_controller_signalled(tag: &str, signal: i32) -> (Option<i32>, String) {
+/// A process of the cell a test signals mid-run.
+#[derive(Clone, Copy)]
+enum Whom {
+    /// `cell run`'s child of this name.
+    Child(&'static str),
+    /// The virtual cell (`cell sim`, the test's own child).
+    Sim,
+}
+
+/// Runs the paper cell, sends `signal` to `whom` once the first step is printed, and returns
+/// how the run ended, what it printed and its record (`run.json`); a process left stopped is
+/// killed afterwards.
+fn run_with_signalled(tag: &str, whom: Whom, signal: i32) -> (Option<i32>, String, String) {
     let (config, dir) = private_cell(tag, |t| t);
-    let _sim = Sim::start(&config);
+    let sim = Sim::start(&config);
     let mut run = Command::new(cell_binary())
         .args(["run", "--config"])
         .arg(&config)
@@ -393,35 +406,73 @@ fn run_with_controller_signalled(tag: &str, signal: i32) -> (Option<i32>, String
         rx.recv_timeout(Duration::from_secs(60)).expect("a step"),
         None
     );
-    // The controller `cell run` started: its child of that name.
-    let children = std::fs::read_to_string(format!("/proc/{0}/task/{0}/children", run.id()))
-        .expect("children of cell run");
-    let controller = children
-        .split_whitespace()
-        .filter_map(|p| p.parse::<i32>().ok())
-        .find(|p| {
-            std::fs::read_to_string(format!("/proc/{p}/comm"))
-                .is_ok_and(|c| c.trim() == "cell-controller")
-        })
-        .expect("cell run's cell-controller");
+    let target = match whom {
+        Whom::Sim => sim.0.id() as i32,
+        Whom::Child(name) => {
+            let children =
+                std::fs::read_to_string(format!("/proc/{0}/task/{0}/children", run.id()))
+                    .expect("children of cell run");
+            children
+                .split_whitespace()
+                .filter_map(|p| p.parse::<i32>().ok())
+                .find(|p| {
+                    std::fs::read_to_string(format!("/proc/{p}/comm"))
+                        .is_ok_and(|c| c.trim() == name)
+                })
+                .unwrap_or_else(|| panic!("cell run's {name}"))
+        }
+    };
     // SAFETY: kill(2) on a process of this test's tree.
     unsafe {
-        libc::kill(controller, signal);
+        libc::kill(target, signal);
     }
     let status = run.wait().expect("cell run ends");
-    // SAFETY: as above; a stopped controller is not left behind (it is gone already when
-    // killed).
-    unsafe {
-        libc::kill(controller, libc::SIGKILL);
+    // SAFETY: as above; a stopped process is not left behind (one gone already, or
+    // replaced by `cell run`, is not ours to kill: its pid is not reused this soon).
+    if !matches!(whom, Whom::Sim) {
+        unsafe {
+            libc::kill(target, libc::SIGKILL);
+        }
     }
+    drop(sim);
     let stdout = loop {
         match rx.recv_timeout(Duration::from_secs(10)).expect("stdout") {
             Some(all) => break all,
             None => continue,
         }
     };
+    let record = std::fs::read_to_string(dir.join("report").join("run.json")).unwrap_or_default();
     let _ = std::fs::remove_dir_all(dir);
-    (status.code(), stdout)
+    (status.code(), stdout, record)
+}
+
+fn run_with_controller_signalled(tag: &str, signal: i32) -> (Option<i32>, String) {
+    let (code, stdout, _) = run_with_signalled(tag, Whom::Child("cell-controller"), signal);
+    (code, stdout)
+}
+
+/// Perception stopped (SIGSTOP) mid-run: its heartbeat stops, it is told hung, killed and
+/// started again, and the run goes on to clear the table.
+#[test]
+fn a_perception_stopped_mid_run_is_restarted_and_the_run_goes_on() {
+    let (code, stdout, record) =
+        run_with_signalled("percstop", Whom::Child("cell-perception"), libc::SIGSTOP);
+    assert!(matches!(code, Some(0 | 3)), "{stdout}");
+    let record: serde_json::Value = serde_json::from_str(&record).expect("run.json");
+    assert!(
+        record["perception_restarts"].as_u64() >= Some(1),
+        "{record}"
+    );
+    let recoveries = record["recoveries"].to_string();
+    assert!(recoveries.contains("cell-perception hung"), "{recoveries}");
+}
+
+/// The virtual cell stopped (SIGSTOP) mid-run: the run ends saying so.
+#[test]
+fn a_virtual_cell_stopped_mid_run_ends_it_told_hung() {
+    let (code, stdout, _) = run_with_signalled("simstop", Whom::Sim, libc::SIGSTOP);
+    assert_eq!(code, Some(1), "{stdout}");
+    assert!(stdout.contains("cell-sim hung"), "{stdout}");
 }
 
 #[test]

@@ -281,7 +281,15 @@ impl Task<'_> {
             self.link.stop()?;
             return Err(Failure(fatal));
         }
+        // A hung virtual cell leaves no frames to measure whatever perception does.
+        if let Some(hung) = self.link.sim_hung() {
+            let _ = self.link.stop();
+            return Err(Failure(hung));
+        }
         tracing::warn!("{why}: restarting perception");
+        self.rec
+            .recoveries
+            .push(format!("{why}: perception restarted"));
         self.link.stop()?;
         // Nothing moves while perception is down: wait for the arm to hold still, and
         // record what the controller said.
@@ -303,6 +311,7 @@ impl Task<'_> {
                 "{why}; the arm did not come to a hold ({mode:?})"
             )));
         }
+        self.link.perception_restarted();
         self.procs
             .restart_perception()
             .map_err(|e| Failure(format!("{why}; restarting perception failed: {e:#}")))?;
