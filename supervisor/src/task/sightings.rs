@@ -342,22 +342,32 @@ mod tests {
         assert!(triangulate(&mut parallel).is_empty());
     }
 
-    #[test]
-    fn a_spot_is_explained_by_a_known_box_its_line_of_sight_meets() {
-        let known = clearance::KnownBox {
+    /// A box 60 mm square and 100 mm tall standing 600 mm along x.
+    fn box_at_600_mm() -> clearance::KnownBox {
+        clearance::KnownBox {
             robot_from_object: Transform::translation(0.6, 0.0, 0.0),
             shape: BoxShape {
                 center_m: Vector3::new(0.0, 0.0, 0.05),
                 half_extents_m: Vector3::new(0.03, 0.03, 0.05),
             },
-        };
-        let eye = Vector3::new(0.2, 0.0, 0.3);
-        let spot = |target: Vector3<f64>| Spot {
+        }
+    }
+
+    /// An unread mark at `target`, seen from `eye` at its true depth.
+    fn spot_of(eye: Vector3<f64>, target: Vector3<f64>) -> Spot {
+        Spot {
             point: target,
             eye,
             dir: (target - eye).normalize(),
             depth_m: (target - eye).norm(),
-        };
+        }
+    }
+
+    #[test]
+    fn a_spot_is_explained_by_a_known_box_its_line_of_sight_meets() {
+        let known = box_at_600_mm();
+        let eye = Vector3::new(0.2, 0.0, 0.3);
+        let spot = |target: Vector3<f64>| spot_of(eye, target);
         // Looking at the box's front face: explained.
         assert!(spot(Vector3::new(0.57, 0.0, 0.06)).explained_by(&known));
         // Looking 150 mm beside it: an unknown object.
@@ -371,20 +381,9 @@ mod tests {
 
     #[test]
     fn unread_marks_looked_at_outlive_a_search_until_a_conveyed_object_explains_them() {
-        let conveyed = clearance::KnownBox {
-            robot_from_object: Transform::translation(0.6, 0.0, 0.0),
-            shape: BoxShape {
-                center_m: Vector3::new(0.0, 0.0, 0.05),
-                half_extents_m: Vector3::new(0.03, 0.03, 0.05),
-            },
-        };
+        let conveyed = box_at_600_mm();
         let eye = Vector3::new(0.2, 0.0, 0.3);
-        let spot = |target: Vector3<f64>| Spot {
-            point: target,
-            eye,
-            dir: (target - eye).normalize(),
-            depth_m: (target - eye).norm(),
-        };
+        let spot = |target: Vector3<f64>| spot_of(eye, target);
         let on_conveyed = spot(Vector3::new(0.57, 0.0, 0.06));
         let beside = spot(Vector3::new(0.57, 0.15, 0.06));
         let again = spot(Vector3::new(0.571, 0.15, 0.06));
