@@ -7,7 +7,7 @@ use std::time::Instant;
 use nalgebra::Vector3;
 
 use super::looking::Measured;
-use super::sightings::{Target, collect_targets, kept_spots, triangulate};
+use super::sightings::{Spot, Target, collect_targets, kept_spots, refuted_by, triangulate};
 use super::tour::shortest_tour;
 use super::{Step, Task};
 use crate::clearance;
@@ -91,7 +91,12 @@ impl Task<'_> {
             // bottle whose one mark faced only the looks of an earlier round: forgetting it
             // took the hand down into it, `scene_10188_…` in tests/tests/scenes.rs). The
             // other spots are seen afresh (a spot's place is a guess along its line of sight).
-            let spots = std::mem::take(&mut self.spots);
+            // Only what may stand on the table is to be found there.
+            let free = self.cfg.free_space();
+            let spots: Vec<Spot> = std::mem::take(&mut self.spots)
+                .into_iter()
+                .filter(|s| free.may_hold(&s.point))
+                .collect();
             let unread: Vec<Vector3<f64>> = self.unreadable_at.drain(..).collect();
             self.spots = kept_spots(spots, &unread, &self.picked_boxes);
             // Those are unread marks still, at the end too.
@@ -178,7 +183,18 @@ impl Task<'_> {
                     &mut spots,
                 );
             }
-            self.spots = spots;
+            // A spot kept from an earlier search that a view along its line of sight no
+            // longer sees was not an object's mark (or its object is gone).
+            let camera = &self.cfg.camera;
+            let (kept, refuted): (Vec<Spot>, Vec<Spot>) = spots
+                .into_iter()
+                .partition(|s| !reports.iter().any(|r| refuted_by(s, r, camera)));
+            self.spots = kept;
+            if !refuted.is_empty() {
+                self.unreadable_at
+                    .retain(|p| !refuted.iter().any(|s| (s.point - p).norm() < 1e-9));
+                self.unreadable = self.unreadable_at.len();
+            }
             // What lies in a container was conveyed already.
             let in_bin = |p: &Vector3<f64>| self.in_container(p);
             targets.extend(found.into_iter().filter(|t| !in_bin(&t.point)));

@@ -54,6 +54,8 @@ pub(super) struct Spot {
     pub(super) dir: Vector3<f64>,
     /// Distance from the camera to `point` (m).
     pub(super) depth_m: f64,
+    /// Kept from an earlier search of the table ([`kept_spots`]).
+    pub(super) earlier: bool,
 }
 
 /// An unread sighting whose line of sight passes this close to the centre of a mark read
@@ -125,11 +127,53 @@ pub(super) fn kept_spots(
                 .iter()
                 .any(|k| (k.point - s.point).norm() < SPOT_MERGE_M)
         {
-            kept.push(s);
+            kept.push(Spot { earlier: true, ..s });
         }
     }
     kept.reverse();
     kept
+}
+
+/// A later view whose line of sight to a spot is this close to the spot's own sees the same
+/// face of what is there (rad).
+const SAME_FACE_RAD: f64 = 0.5;
+
+/// A sighting this close to where a spot projects is that spot seen again (px).
+const SEEN_AGAIN_PX: f64 = 60.0;
+
+/// Is the spot `s`, kept from an earlier search, refuted by the frame `r`: its place well in
+/// the image, seen along nearly its own line of sight from no farther than it was, and
+/// nothing sighted (read or not) where it projects? A mark facing the camera that saw it then
+/// faces this one: not seen now, it was not there (a reflection, or one since moved away).
+pub(super) fn refuted_by(s: &Spot, r: &FrameReport, camera: &perception::Camera) -> bool {
+    let Some(cam) = transform_from_shm_pose(&r.robot_from_camera) else {
+        return false;
+    };
+    let eye = cam.translation.vector;
+    let to_spot = s.point - eye;
+    let Some(dir) = to_spot.try_normalize(1e-9) else {
+        return false;
+    };
+    if !s.earlier || dir.dot(&s.dir) < SAME_FACE_RAD.cos() || to_spot.norm() > s.depth_m * 1.2 {
+        return false;
+    }
+    let p = cam.inverse() * Point3::from(s.point);
+    let Some(q) = camera.project(&p.coords) else {
+        return false;
+    };
+    let (u, v) = (
+        camera.cx_px + (q.x - camera.cx_px) * r.zoom,
+        camera.cy_px + (q.y - camera.cy_px) * r.zoom,
+    );
+    let (w, h) = (f64::from(camera.width_px), f64::from(camera.height_px));
+    let margin = 0.1 * w.min(h);
+    if !(margin..w - margin).contains(&u) || !(margin..h - margin).contains(&v) {
+        return false;
+    }
+    !r.sightings
+        .iter()
+        .take(r.sightings_len as usize)
+        .any(|g| (g.centre_px[0] - u).hypot(g.centre_px[1] - v) < SEEN_AGAIN_PX)
 }
 
 /// A mark to centre on.
@@ -265,6 +309,7 @@ pub(super) fn collect_targets(
                 eye,
                 dir: world_ray.normalize(),
                 depth_m: (p - eye).norm(),
+                earlier: false,
             });
             p
         };
@@ -360,6 +405,7 @@ mod tests {
             eye,
             dir: (target - eye).normalize(),
             depth_m: (target - eye).norm(),
+            earlier: false,
         }
     }
 
@@ -415,6 +461,36 @@ mod tests {
     }
 
     #[test]
+    fn an_earlier_spot_is_refuted_by_a_view_along_its_line_of_sight_that_sees_nothing_there() {
+        let camera = perception::Camera::pinhole(640, 480, 600.0);
+        let (eye, mark) = (Vector3::new(0.2, 0.0, 0.3), Vector3::new(0.5, 0.0, 0.05));
+        let kept = Spot {
+            earlier: true,
+            ..spot_of(eye, mark)
+        };
+        let frame_from = |at: Vector3<f64>| FrameReport {
+            zoom: 1.0,
+            robot_from_camera: crate::planning::frames::shm_pose_from_transform(&look_at(
+                &at, &mark,
+            )),
+            ..Default::default()
+        };
+        let closer = eye + (mark - eye) * 0.2;
+        let empty = frame_from(closer);
+        assert!(refuted_by(&kept, &empty, &camera));
+        // Seen again there: not refuted.
+        let mut again = frame_from(closer);
+        again.sightings_len = 1;
+        again.sightings[0].centre_px = [325.0, 236.0];
+        assert!(!refuted_by(&kept, &again, &camera));
+        // From the other side a mark facing the first camera is not in sight.
+        let behind = frame_from(mark + (mark - eye));
+        assert!(!refuted_by(&kept, &behind, &camera));
+        // A spot of this search is not judged by its own frames.
+        assert!(!refuted_by(&spot_of(eye, mark), &empty, &camera));
+    }
+
+    #[test]
     fn an_unread_mark_is_conveyed_only_when_it_cannot_be_on_the_table() {
         // The table at x 0.3–0.9, y ±0.225; a bin beside it at y 0.26–0.50.
         let table = Table {
@@ -467,6 +543,7 @@ mod tests {
             eye: Vector3::new(0.2, 0.0, 0.35),
             dir: Vector3::new(0.3, 0.0, -0.3).normalize(),
             depth_m: 0.3f64.hypot(0.3),
+            earlier: false,
         };
         let across = Vector3::new(0.0, 1.0, 0.0);
         // On the line of sight, nearer or farther than its depth from the size: the same.
