@@ -386,6 +386,20 @@ impl ControllerCore {
 
     /// The arm is implausible or silent during a motion: stop it (quick-stop, abort event
     /// `ArmFault`) and latch `Fault` with `cause` until a Reset.
+    /// A CAN interface reported a fault of the bus itself (`arm_bus`: the arm's, else the
+    /// sensors'): a motion is aborted (`AbortCause::BusFault`) and the controller stays in
+    /// `Fault` until a Reset, moving or not; what travels on that bus is not to be trusted.
+    pub fn on_bus_fault(&mut self, arm_bus: bool, now_ns: u64) {
+        self.abort(AbortCause::BusFault, NO_SENSOR, f64::NAN, now_ns);
+        self.arm_streaming_requested = false;
+        self.mode = ControllerMode::Fault;
+        self.arm_fault_cause = if arm_bus {
+            ArmFaultCause::ArmBus
+        } else {
+            ArmFaultCause::SensorBus
+        };
+    }
+
     fn arm_fault(&mut self, cause: ArmFaultCause, now_ns: u64) {
         self.abort(AbortCause::ArmFault, NO_SENSOR, f64::NAN, now_ns);
         self.mode = ControllerMode::Fault;
@@ -868,7 +882,9 @@ impl ControllerCore {
                 StopReason::SensorFault
             }
             AbortCause::SupervisorLost => StopReason::SupervisorLost,
-            AbortCause::ArmFault | AbortCause::GripperFault => StopReason::Requested,
+            AbortCause::ArmFault | AbortCause::GripperFault | AbortCause::BusFault => {
+                StopReason::Requested
+            }
         });
         // A quick-stop overrides any setpoint or control queued in the same call.
         self.outbox.setpoint = None;

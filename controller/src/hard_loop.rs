@@ -90,6 +90,8 @@ pub struct IoCounters {
     pub transmit_errors: u64,
     pub receive_errors: u64,
     pub publish_errors: u64,
+    /// Bus-off and error-passive reports of the CAN interfaces.
+    pub bus_faults: u64,
 }
 
 /// The sensor inputs: CAN, serial, or both.
@@ -241,7 +243,12 @@ impl<B: CanBus, S: SerialLink> HardLoop<B, S> {
                 self.sensors.can.as_mut()
             };
             let Some(bus) = bus else { return };
-            match bus.receive() {
+            let got = bus.receive();
+            if bus.take_bus_fault().is_some() {
+                self.io.bus_faults += 1;
+                self.core.on_bus_fault(arm, clock.now_ns());
+            }
+            match got {
                 Ok(Some(frame)) => {
                     let now = clock.now_ns();
                     self.route(&frame, now);

@@ -1470,3 +1470,39 @@ fn an_arm_catching_up_with_a_setpoint_that_jumped_after_a_stall_is_not_a_followi
         }
     }
 }
+
+#[test]
+fn a_bus_fault_of_the_sensors_stops_an_approach_in_the_same_call_and_holds_until_a_reset() {
+    let mut rig = Rig::new();
+    rig.start_approach();
+    for _ in 0..3 {
+        rig.feed_world(0.5);
+        assert!(rig.tick().quick_stop.is_none());
+    }
+    // The sensors' interface says bus-off: no reading of theirs is to be trusted.
+    rig.core.on_bus_fault(false, rig.now);
+    let out = rig.core.take_outbox();
+    assert_eq!(out.quick_stop, Some(StopReason::Requested));
+    assert!(out.setpoint.is_none());
+    assert_eq!(out.abort.unwrap().cause, AbortCause::BusFault as u32);
+    assert_eq!(rig.core.mode(), ControllerMode::Fault);
+    assert_eq!(rig.state().arm_fault_cause, ArmFaultCause::SensorBus as u32);
+    let reason = rig.refusal_of(request(8, MotionKind::MoveTo, pose(0.4, 0.0, 0.3)));
+    assert!(reason.contains("Fault"), "{reason}");
+    rig.core
+        .on_request(&request(9, MotionKind::Reset, Pose::IDENTITY), rig.now);
+    assert_eq!(rig.core.mode(), ControllerMode::Holding);
+    assert_eq!(rig.state().arm_fault_cause, ArmFaultCause::None as u32);
+}
+
+#[test]
+fn a_bus_fault_of_the_arm_while_holding_leaves_nothing_to_move_until_a_reset() {
+    let mut rig = Rig::new();
+    rig.core.on_bus_fault(true, rig.now);
+    assert_eq!(rig.core.mode(), ControllerMode::Fault);
+    assert_eq!(rig.state().arm_fault_cause, ArmFaultCause::ArmBus as u32);
+    // Nothing was moving: no abort event.
+    assert!(rig.core.take_outbox().abort.is_none());
+    let reason = rig.refusal_of(request(3, MotionKind::MoveTo, pose(0.4, 0.0, 0.3)));
+    assert!(reason.contains("Fault"), "{reason}");
+}

@@ -563,6 +563,11 @@ pub enum ArmFaultCause {
     /// from the path of the setpoints sent shortly (`arm.following_window_ms`) before the one
     /// it says it applied.
     FollowingError = 4,
+    /// The arm's CAN interface reported bus-off or error-passive (an error frame): what
+    /// travels on that bus can no longer be trusted.
+    ArmBus = 5,
+    /// The sensors' CAN interface reported bus-off or error-passive.
+    SensorBus = 6,
 }
 
 impl ArmFaultCause {
@@ -573,6 +578,8 @@ impl ArmFaultCause {
             2 => Some(Self::FeedbackLost),
             3 => Some(Self::SetpointsNotApplied),
             4 => Some(Self::FollowingError),
+            5 => Some(Self::ArmBus),
+            6 => Some(Self::SensorBus),
             _ => None,
         }
     }
@@ -663,6 +670,9 @@ pub enum AbortCause {
     /// A watched sensor is frozen: its frames keep coming but their sample counter has not
     /// advanced for `sensors.max_repeated_counter` frames in a row.
     SensorFrozen = 7,
+    /// A CAN interface of the cell reported bus-off or error-passive (see
+    /// [`ControllerState::arm_fault_cause`] for which).
+    BusFault = 8,
 }
 
 impl AbortCause {
@@ -675,6 +685,7 @@ impl AbortCause {
             5 => Some(Self::ArmFault),
             6 => Some(Self::GripperFault),
             7 => Some(Self::SensorFrozen),
+            8 => Some(Self::BusFault),
             _ => None,
         }
     }

@@ -53,6 +53,12 @@ pub fn fault_description(s: &ControllerState) -> String {
         Some(ArmFaultCause::FollowingError) => {
             parts.push("the arm strayed from the path of its setpoints".to_owned());
         }
+        Some(ArmFaultCause::ArmBus) => {
+            parts.push("the arm's CAN bus reported bus-off or error-passive".to_owned());
+        }
+        Some(ArmFaultCause::SensorBus) => {
+            parts.push("the sensors' CAN bus reported bus-off or error-passive".to_owned());
+        }
         None => parts.push(format!("arm fault cause {}", s.arm_fault_cause)),
     }
     match GripperFaultCause::from_raw(s.gripper.fault_cause) {

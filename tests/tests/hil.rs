@@ -31,7 +31,7 @@ use markcell_tests::{
     ControllerOptions, ControllerProcess, FAR_M, NEAR_M, Rig, TEST_LIMIT, Watchdog,
     can_sensor_nodes, instance_name, open_cell,
 };
-use shm_schema::ControllerMode;
+use shm_schema::{AbortCause, ControllerMode};
 use socketcan::{CanFrame, CanSocket, EmbeddedFrame, ExtendedId, Id, StandardId};
 
 /// Helpers shared by every HIL test.
@@ -765,6 +765,56 @@ fn abort_scenario_on_vcan_quick_stops_the_arm() {
     );
 }
 
+/// The sensors' interface reports bus-off (an error frame, as a CAN controller that lost
+/// the bus sends it) during an approach: the controller aborts it in that iteration
+/// (`AbortCause::BusFault`), the arm gets a quick-stop, and the controller stays in `Fault`
+/// naming the sensors' bus until a Reset.
+#[test]
+fn a_bus_off_report_on_the_sensor_bus_stops_the_approach_and_faults_until_a_reset() {
+    const TEST: &str =
+        "a_bus_off_report_on_the_sensor_bus_stops_the_approach_and_faults_until_a_reset";
+    let Some(_buses) = hil::exclusive(TEST, &["vcan0", "vcan1"]) else {
+        return;
+    };
+    let _wd = Watchdog::arm(TEST, TEST_LIMIT);
+    let instance = instance_name("hil", "busoff");
+    let cell = open_cell(&instance, "hil-rig");
+    let nodes = can_sensor_nodes(1, || open_bus("vcan0"));
+    let mut rig = Rig::new(cell, nodes, open_bus("vcan1"), true);
+    rig.sensors[0].set_distance(FAR_M);
+    let mut opts = ControllerOptions::virtual_buses(&instance, 1);
+    opts.sensor_bus = "vcan0".to_owned();
+    opts.arm_bus = "vcan1".to_owned();
+    rig.controller = Some(ControllerProcess::spawn(&opts));
+    rig.wait_ready(1);
+    let id = rig.start_approach(0.1, 1);
+    let reported = shm_schema::time::monotonic_ns();
+    // CAN_ERR_FLAG | CAN_ERR_BUSOFF, as the kernel's driver reports it.
+    open_bus("vcan0")
+        .transmit_raw(0x2000_0040, 8, [0; 8])
+        .expect("error frame");
+    let abort = rig.wait_abort("the bus-off report to abort the approach", |a| {
+        a.request_id == id
+    });
+    assert_eq!(
+        AbortCause::from_raw(abort.cause),
+        Some(AbortCause::BusFault),
+        "{abort:?}"
+    );
+    rig.wait_until("the quick-stop at the arm", |r| {
+        markcell_tests::first_quick_stop(r.arm_log_since(reported)).is_some()
+    });
+    let s = rig.wait_state("the controller in Fault", |s| {
+        s.mode == ControllerMode::Fault as u32
+    });
+    assert_eq!(
+        s.arm_fault_cause,
+        shm_schema::ArmFaultCause::SensorBus as u32,
+        "{}",
+        rig.describe()
+    );
+}
+
 // ---- fail-stop: a controller that crashes quick-stops the arm -----------------------------
 
 /// How the controller is made to crash.
@@ -907,8 +957,9 @@ fn a_second_controller_on_the_same_can_interface_is_refused_naming_the_first() {
 }
 
 /// The kernel's rule that the virtual bus must copy: a `can_id` with CAN_ERR_FLAG (bit 29) is
-/// an error frame whether or not the extended flag (bit 31) is set, and a socket with an
-/// empty error mask (the project's) never receives it. Counterpart of the virtual-bus test
+/// an error frame whether or not the extended flag (bit 31) is set, and a socket whose error
+/// mask does not have its classes (the project's asks for bus-off and controller problems
+/// only) never receives it. Counterpart of the virtual-bus test
 /// `virtual_bus_drops_an_error_frame_with_the_extended_flag` in faults.rs.
 #[test]
 fn an_error_frame_with_the_extended_flag_never_reaches_a_socket() {

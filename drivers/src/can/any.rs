@@ -203,6 +203,13 @@ impl CanBus for AnyCanBus {
             Self::SocketCan(bus) => bus.last_frame_bus_time_ns(),
         }
     }
+
+    fn take_bus_fault(&mut self) -> Option<super::BusFault> {
+        match self {
+            Self::Virtual(bus) => bus.take_bus_fault(),
+            Self::SocketCan(bus) => bus.take_bus_fault(),
+        }
+    }
 }
 
 #[cfg(test)]

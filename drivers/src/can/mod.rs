@@ -10,6 +10,7 @@ pub mod virtual_bus;
 pub use any::{AnyCanBus, CanBusSpec, CanBusSpecError};
 pub use frame::{CanFrame, CanId, FrameError};
 pub use socketcan_bus::SocketCanBus;
+pub use socketcan_bus::bus_fault_of;
 pub use virtual_bus::VirtualCanBus;
 
 /// Errors of a CAN transport; each names the interface.
@@ -45,4 +46,21 @@ pub trait CanBus {
     fn last_frame_bus_time_ns(&self) -> Option<u64> {
         None
     }
+    /// The worst fault the interface itself reported (an error frame: bus-off, or its
+    /// controller error-passive) since the last call; `None` where it reports none or the
+    /// transport has no such reports (the virtual bus).
+    fn take_bus_fault(&mut self) -> Option<BusFault> {
+        None
+    }
+}
+
+/// A fault of the bus itself, as the interface's CAN controller reports it in an error
+/// frame: not of a device on it, and no frame of theirs says so.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord)]
+pub enum BusFault {
+    /// The controller is error-passive (its error counters passed 127): frames are being
+    /// lost or corrupted on the wire.
+    ErrorPassive,
+    /// The controller went bus-off: it neither sends nor receives until restarted.
+    BusOff,
 }

@@ -11,7 +11,7 @@
 //! A kernel without CAN (`CONFIG_CAN` unset) makes [`SocketCanBus::open`] fail with a
 //! [`CanError::Open`] that says so and points at the virtual bus or the QEMU HIL runner.
 
-use super::{CanBus, CanError, CanFrame, CanId};
+use super::{BusFault, CanBus, CanError, CanFrame, CanId};
 use socketcan::{CanSocket, Socket, SocketOptions};
 use std::io;
 use std::os::fd::AsRawFd;
@@ -53,12 +53,41 @@ pub fn valid_ifname(name: &str) -> bool {
             .all(|b| b.is_ascii_alphanumeric() || b == b'-' || b == b'_' || b == b'.')
 }
 
+/// `CAN_ERR_FLAG`: the frame is an error report of the interface, not data.
+const CAN_ERR_FLAG: u32 = 0x2000_0000;
+/// Error classes of `linux/can/error.h` in the id: controller problems, bus-off.
+const CAN_ERR_CRTL: u32 = 0x0000_0004;
+const CAN_ERR_BUSOFF: u32 = 0x0000_0040;
+/// In `data[1]` of a controller-problem report: reached the error-passive level.
+const CAN_ERR_CRTL_PASSIVE: u8 = 0x10 | 0x20;
+/// The error classes this socket asks the kernel for (the rest are noise to the loop).
+const ERROR_MASK: u32 = CAN_ERR_CRTL | CAN_ERR_BUSOFF;
+
+/// The bus fault an error frame (`can_id` with `CAN_ERR_FLAG`, its `data`) reports, if any:
+/// bus-off before error-passive.
+pub fn bus_fault_of(can_id: u32, data: &[u8; 8]) -> Option<BusFault> {
+    if can_id & CAN_ERR_FLAG == 0 {
+        return None;
+    }
+    if can_id & CAN_ERR_BUSOFF != 0 {
+        Some(BusFault::BusOff)
+    } else if can_id & CAN_ERR_CRTL != 0 && data[1] & CAN_ERR_CRTL_PASSIVE != 0 {
+        Some(BusFault::ErrorPassive)
+    } else {
+        None
+    }
+}
+
 /// One raw CAN socket bound to one interface.
 #[derive(Debug)]
 pub struct SocketCanBus {
     socket: CanSocket,
     ifname: heapless::String<MAX_IFNAME_LEN>,
     malformed: u64,
+    /// The worst bus fault reported since [`CanBus::take_bus_fault`] was last called.
+    bus_fault: Option<BusFault>,
+    /// Error frames received (the classes of [`ERROR_MASK`]).
+    error_frames: u64,
 }
 
 impl SocketCanBus {
@@ -92,7 +121,7 @@ impl SocketCanBus {
             .set_recv_own_msgs(false)
             .map_err(|e| option("CAN_RAW_RECV_OWN_MSGS", e))?;
         socket
-            .set_error_filter_drop_all()
+            .set_error_filter(ERROR_MASK)
             .map_err(|e| option("CAN_RAW_ERR_FILTER", e))?;
         socket
             .set_filter_accept_all()
@@ -101,12 +130,19 @@ impl SocketCanBus {
             socket,
             ifname: name,
             malformed: 0,
+            bus_fault: None,
+            error_frames: 0,
         })
     }
 
     /// The interface name.
     pub fn interface(&self) -> &str {
         &self.ifname
+    }
+
+    /// Error frames received so far (bus-off and controller-problem reports).
+    pub fn error_frames(&self) -> u64 {
+        self.error_frames
     }
 
     /// Writes a raw `struct can_frame` without validation, for fault injection in tests
@@ -210,6 +246,14 @@ impl CanBus for SocketCanBus {
                 self.malformed = self.malformed.saturating_add(1);
                 continue;
             }
+            if raw.can_id & CAN_ERR_FLAG != 0 {
+                // A report of the interface: kept as the bus's state, never data.
+                self.error_frames = self.error_frames.saturating_add(1);
+                if let Some(f) = bus_fault_of(raw.can_id, &raw.data) {
+                    self.bus_fault = self.bus_fault.max(Some(f));
+                }
+                continue;
+            }
             let len = usize::from(raw.len);
             let frame = if len <= raw.data.len() {
                 CanId::from_socketcan(raw.can_id)
@@ -227,6 +271,10 @@ impl CanBus for SocketCanBus {
 
     fn malformed_frames(&self) -> u64 {
         self.malformed
+    }
+
+    fn take_bus_fault(&mut self) -> Option<BusFault> {
+        self.bus_fault.take()
     }
 }
 
@@ -277,6 +325,25 @@ fn af_can_available() -> bool {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn error_frames_say_bus_off_or_error_passive_and_nothing_else() {
+        let none = [0u8; 8];
+        let mut passive = [0u8; 8];
+        passive[1] = 0x20; // CAN_ERR_CRTL_TX_PASSIVE
+        let mut warning = [0u8; 8];
+        warning[1] = 0x04; // CAN_ERR_CRTL_RX_WARNING: not yet a fault
+        assert_eq!(bus_fault_of(0x2000_0040, &none), Some(BusFault::BusOff));
+        assert_eq!(bus_fault_of(0x2000_0044, &passive), Some(BusFault::BusOff));
+        assert_eq!(
+            bus_fault_of(0x2000_0004, &passive),
+            Some(BusFault::ErrorPassive)
+        );
+        assert_eq!(bus_fault_of(0x2000_0004, &warning), None);
+        // No error flag: data, whatever the bits.
+        assert_eq!(bus_fault_of(0x0000_0040, &passive), None);
+        assert!(BusFault::BusOff > BusFault::ErrorPassive);
+    }
 
     #[test]
     fn interface_names_are_validated_before_the_kernel_sees_them() {
