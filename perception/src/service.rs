@@ -249,8 +249,8 @@ impl PerceptionNode {
         }
     }
 
-    /// Handles everything waiting: heartbeat, commands, frames. Returns the frames handled.
-    pub fn spin_once(&mut self) -> anyhow::Result<usize> {
+    /// Beats when the last beat is a period old.
+    fn beat_if_due(&mut self) -> anyhow::Result<()> {
         if self
             .last_heartbeat
             .is_none_or(|t| t.elapsed() >= HEARTBEAT_PERIOD)
@@ -264,6 +264,12 @@ impl PerceptionNode {
                 schema_fingerprint: shm_schema::SCHEMA_FINGERPRINT,
             })?;
         }
+        Ok(())
+    }
+
+    /// Handles everything waiting: heartbeat, commands, frames. Returns the frames handled.
+    pub fn spin_once(&mut self) -> anyhow::Result<usize> {
+        self.beat_if_due()?;
         while let Some(cmd) = self.commands.receive()? {
             self.stats.commands += 1;
             match PerceptionCommandKind::from_raw(cmd.kind) {
@@ -279,6 +285,9 @@ impl PerceptionNode {
         }
         let mut handled = 0;
         while let Some(sample) = self.frames.receive()? {
+            // Between frames too: a burst of frames is no silence (the supervisor tells a
+            // hung perception by its heartbeat).
+            self.beat_if_due()?;
             handled += 1;
             let header = *sample.user_header();
             match validate_frame(&header, sample.payload().len(), &self.setup.camera) {

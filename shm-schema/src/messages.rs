@@ -816,9 +816,12 @@ mod tests {
             ArmFaultCause::from_raw(4),
             Some(ArmFaultCause::FollowingError)
         );
-        assert_eq!(ArmFaultCause::from_raw(5), None);
+        assert_eq!(ArmFaultCause::from_raw(5), Some(ArmFaultCause::ArmBus));
+        assert_eq!(ArmFaultCause::from_raw(6), Some(ArmFaultCause::SensorBus));
+        assert_eq!(ArmFaultCause::from_raw(7), None);
         assert_eq!(AbortCause::from_raw(7), Some(AbortCause::SensorFrozen));
-        assert_eq!(AbortCause::from_raw(8), None);
+        assert_eq!(AbortCause::from_raw(8), Some(AbortCause::BusFault));
+        assert_eq!(AbortCause::from_raw(9), None);
         assert_eq!(RefusalCode::from_raw(15), Some(RefusalCode::SensorFrozen));
         assert_eq!(RefusalCode::from_raw(16), None);
         assert_eq!(AbortCause::from_raw(3), Some(AbortCause::SensorSilent));
