@@ -705,6 +705,21 @@ fn arm_commands_over_vcan1_drive_the_arm_emulator() {
 
 // ---- the abort scenario with cell-controller on vcan0/vcan1 ----------------------------------
 
+/// A rig with one sensor node on vcan0 (reading far), the arm emulator on vcan1, and
+/// `cell-controller` started on both.
+fn rig_on_vcan(tag: &str) -> Rig<ProximityCanNode<SocketCanBus>, SocketCanBus> {
+    let instance = instance_name("hil", tag);
+    let cell = open_cell(&instance, "hil-rig");
+    let nodes = can_sensor_nodes(1, || open_bus("vcan0"));
+    let mut rig = Rig::new(cell, nodes, open_bus("vcan1"), true);
+    rig.sensors[0].set_distance(FAR_M);
+    let mut opts = ControllerOptions::virtual_buses(&instance, 1);
+    opts.sensor_bus = "vcan0".to_owned();
+    opts.arm_bus = "vcan1".to_owned();
+    rig.controller = Some(ControllerProcess::spawn(&opts));
+    rig
+}
+
 #[test]
 fn abort_scenario_on_vcan_quick_stops_the_arm() {
     let Some(_buses) = hil::exclusive(
@@ -714,15 +729,7 @@ fn abort_scenario_on_vcan_quick_stops_the_arm() {
         return;
     };
     let _wd = Watchdog::arm("abort_scenario_on_vcan_quick_stops_the_arm", TEST_LIMIT);
-    let instance = instance_name("hil", "abort");
-    let cell = open_cell(&instance, "hil-rig");
-    let nodes = can_sensor_nodes(1, || open_bus("vcan0"));
-    let mut rig = Rig::new(cell, nodes, open_bus("vcan1"), true);
-    rig.sensors[0].set_distance(FAR_M);
-    let mut opts = ControllerOptions::virtual_buses(&instance, 1);
-    opts.sensor_bus = "vcan0".to_owned();
-    opts.arm_bus = "vcan1".to_owned();
-    rig.controller = Some(ControllerProcess::spawn(&opts));
+    let mut rig = rig_on_vcan("abort");
     let ready = rig.wait_ready(1);
     assert_eq!(ready.stats.malformed_frames, 0);
 
@@ -777,15 +784,7 @@ fn a_bus_off_report_on_the_sensor_bus_stops_the_approach_and_faults_until_a_rese
         return;
     };
     let _wd = Watchdog::arm(TEST, TEST_LIMIT);
-    let instance = instance_name("hil", "busoff");
-    let cell = open_cell(&instance, "hil-rig");
-    let nodes = can_sensor_nodes(1, || open_bus("vcan0"));
-    let mut rig = Rig::new(cell, nodes, open_bus("vcan1"), true);
-    rig.sensors[0].set_distance(FAR_M);
-    let mut opts = ControllerOptions::virtual_buses(&instance, 1);
-    opts.sensor_bus = "vcan0".to_owned();
-    opts.arm_bus = "vcan1".to_owned();
-    rig.controller = Some(ControllerProcess::spawn(&opts));
+    let mut rig = rig_on_vcan("busoff");
     rig.wait_ready(1);
     let id = rig.start_approach(0.1, 1);
     let reported = shm_schema::time::monotonic_ns();
