@@ -90,6 +90,18 @@ pub fn target_binary(name: &str) -> Result<PathBuf, String> {
     ))
 }
 
+/// The summary `cell demo --json` printed (its whole stdout); panics with what it printed,
+/// stderr too, when that is no summary.
+pub fn demo_summary(out: &std::process::Output) -> serde_json::Value {
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    serde_json::from_str(stdout.trim()).unwrap_or_else(|e| {
+        panic!(
+            "cell demo --json printed no summary ({e}): {stdout}\nstderr: {}",
+            String::from_utf8_lossy(&out.stderr)
+        )
+    })
+}
+
 /// Path of `cell-controller`; panics with the fix when it was not built.
 pub fn cell_controller_path() -> PathBuf {
     target_binary("cell-controller").unwrap_or_else(|e| panic!("{e}"))

@@ -4,7 +4,7 @@
 
 use std::process::Command;
 
-use markcell_tests::target_binary;
+use markcell_tests::{demo_summary, target_binary};
 use serde_json::Value;
 
 fn run_demo(tag: &str, extra: &[&str]) -> (Value, std::process::ExitStatus) {
@@ -25,13 +25,7 @@ fn run_demo(tag: &str, extra: &[&str]) -> (Value, std::process::ExitStatus) {
         .args(extra)
         .output()
         .expect("cell demo runs");
-    let stdout = String::from_utf8_lossy(&out.stdout);
-    let summary: Value = serde_json::from_str(stdout.trim()).unwrap_or_else(|e| {
-        panic!(
-            "cell demo --json printed no summary ({e}): {stdout}\nstderr: {}",
-            String::from_utf8_lossy(&out.stderr)
-        )
-    });
+    let summary = demo_summary(&out);
     let on_disk: Value = serde_json::from_str(
         &std::fs::read_to_string(dir.join("summary.json")).expect("summary.json written"),
     )

@@ -5,7 +5,7 @@
 
 use std::process::Command;
 
-use markcell_tests::target_binary;
+use markcell_tests::{demo_summary, target_binary};
 use serde_json::Value;
 
 /// Trial `trial` of `cell demo --scene random --seed <seed>`: its summary's one trial.
@@ -22,13 +22,7 @@ fn replay(seed: u64, trial: u32) -> Value {
         .arg(&dir)
         .output()
         .expect("cell demo runs");
-    let stdout = String::from_utf8_lossy(&out.stdout);
-    let summary: Value = serde_json::from_str(stdout.trim()).unwrap_or_else(|e| {
-        panic!(
-            "cell demo --json printed no summary ({e}): {stdout}\nstderr: {}",
-            String::from_utf8_lossy(&out.stderr)
-        )
-    });
+    let summary = demo_summary(&out);
     let _ = std::fs::remove_dir_all(&dir);
     let t = summary["per_trial"][0].clone();
     assert_eq!(
@@ -99,6 +93,15 @@ fn scene_47187_a_juice_pack_behind_a_containers_wall_is_looked_for_not_certified
 #[test]
 fn scene_10001_a_mark_beside_a_container_is_read_by_an_aimed_view() {
     assert_cleared(10, 2);
+}
+
+/// Scene 10141 (trial 142 of seed 10): an object whose marks no view of the fixed grid
+/// shows, never read before the views were aimed at what no image had shown. Cleared alone;
+/// beside the other tests of a run all three replays once left it unread (open, issue 22).
+#[test]
+#[ignore = "open: not cleared in any of three replays beside other tests once (issue 22)"]
+fn scene_10141_an_object_no_grid_view_shows_is_read_by_an_aimed_view() {
+    assert_cleared(10, 142);
 }
 
 /// Scene 10010 (trial 11 of seed 10): a mark seen from over the table just off it beside a

@@ -95,7 +95,6 @@ pub fn run_trial(
         described: BTreeMap::new(),
         estimates: BTreeMap::new(),
         captures: 0,
-        unreadable: 0,
         placed: BTreeMap::new(),
         spots: Vec::new(),
         unreadable_at: Vec::new(),
@@ -133,13 +132,12 @@ struct Task<'a> {
     described: BTreeMap<String, Described>,
     estimates: BTreeMap<String, ObjectEstimate>,
     captures: u64,
-    /// Centring views of the last search that saw a mark but read none.
-    unreadable: usize,
     /// What was dropped into each container, where it stands (robot frame).
     placed: BTreeMap<String, Vec<clearance::KnownBox>>,
     /// Marks of the current search seen but not (yet) read: something is there.
     spots: Vec<Spot>,
-    /// Where the marks of the last search that stayed unread are (robot frame).
+    /// Where the marks looked at and still unread are (robot frame): the last search's, and
+    /// those kept from earlier ones ([`sightings::kept_spots`]).
     unreadable_at: Vec<Vector3<f64>>,
     /// Where a proximity sensor saw something no known object explains (robot frame):
     /// an object not known yet stands there.
@@ -213,7 +211,7 @@ impl Task<'_> {
                 self.absorb_perception();
             }
             if self.estimates.is_empty() {
-                if self.unreadable > 0 {
+                if !self.unreadable_at.is_empty() {
                     // Seen, never read, however closely looked at: not an object the cell
                     // knows. Reported, and the task ends (what counts is where the objects
                     // are, judged from the truth).

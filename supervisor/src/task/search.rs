@@ -101,7 +101,6 @@ impl Task<'_> {
             self.spots = kept_spots(spots, &unread, &self.picked_boxes);
             // Those are unread marks still, at the end too.
             self.unreadable_at = self.spots.iter().map(|s| s.point).collect();
-            self.unreadable = self.unreadable_at.len();
             views.extend(
                 search_views(&self.cfg.table, elevation_deg, distance_m)
                     .iter()
@@ -193,7 +192,6 @@ impl Task<'_> {
             if !refuted.is_empty() {
                 self.unreadable_at
                     .retain(|p| !refuted.iter().any(|s| (s.point - p).norm() < 1e-9));
-                self.unreadable = self.unreadable_at.len();
             }
             // What lies in a container was conveyed already.
             let in_bin = |p: &Vector3<f64>| self.in_container(p);
@@ -262,7 +260,6 @@ impl Task<'_> {
             }
             match self.look_at_target(&target)? {
                 Measured::Unread => {
-                    self.unreadable += 1;
                     self.unreadable_at.push(point);
                 }
                 // The mark seen there is read now: what it says replaces the spot.

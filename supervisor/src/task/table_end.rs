@@ -41,7 +41,8 @@ impl Task<'_> {
     /// its size, on the table) is of an object conveyed already.
     fn unread_unexplained(&self) -> usize {
         let conveyed: Vec<_> = self.placed.values().flatten().collect();
-        (self.unreadable_at.iter().take(self.unreadable))
+        self.unreadable_at
+            .iter()
             .filter(|p| {
                 !self
                     .spots
