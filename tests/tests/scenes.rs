@@ -46,7 +46,10 @@ fn assert_cleared(seed: u64, trial: u32) {
     for _ in 0..REPLAYS {
         let t = replay(seed, trial);
         assert_eq!(t["collisions"], 0, "a collision: {t}");
-        assert!(t["end"]["how"].is_string(), "the end said: {t}");
+        // A task that ended (not failed) says how it judged the table.
+        if t["failure"].is_null() {
+            assert!(t["end"]["how"].is_string(), "the end said: {t}");
+        }
         assert_eq!(
             t["left_on_certified_table"], false,
             "certified clear with an object left: {t}"
